@@ -1,0 +1,57 @@
+"""DAC (drivable_area_compliance), DDC (driving_direction_compliance), TLC (traffic_light_compliance)."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from .context import FrameContext, register
+
+DDC_WINDOW_STEPS = 10  # 1.0 s at 10 Hz
+DDC_COMPLIANT_M = 2.0
+DDC_VIOLATION_M = 6.0
+
+
+@register("drivable_area_compliance")
+def drivable_area_compliance(ctx: FrameContext) -> float:
+    """DAC in {0, 1}: 0 if any ego corner is outside the drivable area at any step (a corner on the
+    boundary counts as outside, like NAVSIM's strict point-in-polygon test)."""
+    return 0.0 if ctx.areas.non_drivable.any() else 1.0
+
+
+def wrong_way_distance(ctx: FrameContext) -> float:
+    """Maximum over 1.0 s windows of the ego-centre travel while outside on-route lanes and
+    intersections [m]. Step t's displacement |c_t - c_(t-1)| counts when the centre at t is off-route."""
+    center = ctx.ego_center
+    step = np.zeros(len(center))
+    step[1:] = np.hypot(*(center[1:] - center[:-1]).T)
+    areas = ctx.areas
+    step[areas.center_on_route | areas.in_intersection] = 0.0
+    csum = np.cumsum(step)
+    window = csum.copy()
+    window[DDC_WINDOW_STEPS:] -= csum[:-DDC_WINDOW_STEPS]
+    return float(window.max())
+
+
+@register("driving_direction_compliance")
+def driving_direction_compliance(ctx: FrameContext) -> float:
+    """DDC in {0, 0.5, 1}: wrong-way distance in 1 s < 2 m -> 1, < 6 m -> 0.5, else 0."""
+    distance = wrong_way_distance(ctx)
+    if distance < DDC_COMPLIANT_M:
+        return 1.0
+    if distance < DDC_VIOLATION_M:
+        return 0.5
+    return 0.0
+
+
+@register("traffic_light_compliance")
+def traffic_light_compliance(ctx: FrameContext) -> float:
+    """TLC in {0, 1}: 0 if the ego box intersects an on-route connector while its signal is red."""
+    red = ctx.inputs.red & ctx.inputs.map.connector_on_route[None, :]  # (T, K)
+    if not red.any():
+        return 1.0
+    steps, connectors = np.nonzero(red)
+    corners = ctx.ego_corners[steps]
+    polygons = shapely.polygons(corners)
+    geometry = ctx.inputs.map.geometry["connectors"][connectors]
+    return 0.0 if shapely.intersects(polygons, geometry).any() else 1.0

@@ -1,0 +1,166 @@
+"""HC (history_comfort) and EC (two_frame_extended_comfort), following nuPlan / NAVSIM exactly.
+
+How this matches nuPlan's ``ego_is_comfortable`` (as used by NAVSIM's ``pdm_comfort_metrics``):
+
+Signals (n = number of states, dt = 0.1 s):
+  * Longitudinal / lateral acceleration: the rear-axle acceleration (a_lon, a_lat) shifted to the box
+    centre with nuPlan's ``get_acceleration_shifted`` for the displacement (d, 0), d = rear axle to
+    centre: a_x += d * (yaw_rate^2 + yaw_acc), a_y unchanged (nuPlan's formula, kept as is).
+  * Acceleration magnitude: hypot of the *rear-axle* (a_lon, a_lat), as NAVSIM does.
+  * Accelerations are Savitzky-Golay filtered (scipy ``savgol_filter``, mode 'interp'), polynomial
+    order 2, window ``min(8, n)``, then rounded to 8 decimals. The window is passed to scipy as is,
+    like nuPlan and NAVSIM do: scipy accepts the even window 8, no odd adjustment happens.
+  * Jerk (magnitude and longitudinal): first derivative (delta = dt) of the filtered, rounded
+    accelerations by Savitzky-Golay, order 2, window ``min(15, n)``, rounded to 8 decimals.
+  * Yaw rate: first derivative of the phase-unwrapped heading, order 2, window ``min(5, n)``
+    (nuPlan's default window; NAVSIM's ``window_length=15`` argument is not passed on), rounded.
+  * Yaw acceleration: second derivative of the unwrapped heading, order 3, window ``min(5, n)``.
+
+Bounds (strict, every step must satisfy them): lon. acceleration in (-4.05, 2.40) m/s^2;
+|lat. acceleration| < 4.89 m/s^2; |jerk| < 8.37 m/s^3; |lon. jerk| < 4.13 m/s^3;
+|yaw acceleration| < 1.93 rad/s^2; |yaw rate| < 0.95 rad/s.
+
+HC runs this over the ego's history (NAVSIM: 14 past states) followed by the 41 simulated states.
+
+EC (NAVSIM's ``ego_is_two_frame_extended_comfort``): the later plan's states [:-5] and the earlier
+plan's states [5:] (36 overlapping states for 41-state frames) each give four features, computed on
+the overlapping slice alone: acceleration magnitude (filtered as above), jerk magnitude, yaw rate,
+and yaw acceleration (second derivative with polynomial order 2, window 5, as NAVSIM's
+``extract_features`` calls it). EC passes when the RMS over time of each feature difference is
+<= 0.7 m/s^2, <= 0.5 m/s^3, <= 0.1 rad/s, <= 0.1 rad/s^2. Without a partner frame EC is NaN and the
+frame score drops its weight.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from .context import FrameContext, register
+from .inputs import EgoStates
+
+DECIMALS = 8
+ACC_WINDOW = 8
+JERK_WINDOW = 15
+YAW_WINDOW = 5
+
+MIN_LON_ACCEL = -4.05
+MAX_LON_ACCEL = 2.40
+MAX_ABS_LAT_ACCEL = 4.89
+MAX_ABS_MAG_JERK = 8.37
+MAX_ABS_LON_JERK = 4.13
+MAX_ABS_YAW_ACCEL = 1.93
+MAX_ABS_YAW_RATE = 0.95
+
+EC_ACCELERATION = 0.7
+EC_JERK = 0.5
+EC_YAW_RATE = 0.1
+EC_YAW_ACCEL = 0.1
+EC_FRAME_GAP = 5  # steps between the two plans (0.5 s)
+
+HC_BOUNDS = ("lon_acceleration", "lat_acceleration", "jerk", "lon_jerk", "yaw_acceleration", "yaw_rate")
+EC_FEATURES = ("acceleration", "jerk", "yaw_rate", "yaw_acceleration")
+
+
+def _unwrap(heading: np.ndarray) -> np.ndarray:
+    """nuPlan's phase unwrap: successive differences brought into [-pi, pi] by multiples of 2 pi."""
+    two_pi = 2.0 * np.pi
+    adjust = np.zeros_like(heading)
+    adjust[..., 1:] = np.cumsum(np.round(np.diff(heading, axis=-1) / two_pi), axis=-1)
+    return heading - two_pi * adjust
+
+
+def _filter(values: np.ndarray, window: int, order: int, deriv: int = 0, dt: float = 1.0) -> np.ndarray:
+    n = values.shape[-1]
+    window = min(window, n)
+    if order >= window:
+        raise ValueError(f"comfort needs more than {order} states, got {n}")
+    out = savgol_filter(values, window_length=window, polyorder=order, deriv=deriv, delta=dt, axis=-1)
+    return np.round(out, DECIMALS)
+
+
+def _yaw_signals(heading: np.ndarray, dt: float, accel_order: int) -> tuple[np.ndarray, np.ndarray]:
+    unwrapped = _unwrap(heading)
+    rate = _filter(unwrapped, YAW_WINDOW, 2, deriv=1, dt=dt)
+    accel = _filter(unwrapped, YAW_WINDOW, accel_order, deriv=2, dt=dt)
+    return rate, accel
+
+
+def comfort_signals(ego: EgoStates, dt: float) -> dict[str, np.ndarray]:
+    """The six filtered nuPlan comfort signals of a state sequence, each (n,)."""
+    d = ego.rear_axle_to_center
+    lon_center = ego.a_lon + d * (ego.yaw_rate**2 + ego.yaw_acc)
+    acc = _filter(np.stack([lon_center, ego.a_lat, np.hypot(ego.a_lon, ego.a_lat)]), ACC_WINDOW, 2)
+    jerk = _filter(acc[[2, 0]], JERK_WINDOW, 2, deriv=1, dt=dt)
+    yaw_rate, yaw_accel = _yaw_signals(ego.heading, dt, accel_order=3)
+    return {
+        "lon_acceleration": acc[0],
+        "lat_acceleration": acc[1],
+        "jerk": jerk[0],
+        "lon_jerk": jerk[1],
+        "yaw_acceleration": yaw_accel,
+        "yaw_rate": yaw_rate,
+    }
+
+
+def comfort_bounds(ego: EgoStates, dt: float) -> dict[str, bool]:
+    """Which of the six nuPlan comfort bounds hold over the whole sequence (strict bounds)."""
+    s = comfort_signals(ego, dt)
+    return {
+        "lon_acceleration": bool(np.all((s["lon_acceleration"] > MIN_LON_ACCEL) & (s["lon_acceleration"] < MAX_LON_ACCEL))),
+        "lat_acceleration": bool(np.all(np.abs(s["lat_acceleration"]) < MAX_ABS_LAT_ACCEL)),
+        "jerk": bool(np.all(np.abs(s["jerk"]) < MAX_ABS_MAG_JERK)),
+        "lon_jerk": bool(np.all(np.abs(s["lon_jerk"]) < MAX_ABS_LON_JERK)),
+        "yaw_acceleration": bool(np.all(np.abs(s["yaw_acceleration"]) < MAX_ABS_YAW_ACCEL)),
+        "yaw_rate": bool(np.all(np.abs(s["yaw_rate"]) < MAX_ABS_YAW_RATE)),
+    }
+
+
+def history_states(ctx: FrameContext) -> EgoStates:
+    history = ctx.inputs.history
+    if history is None:
+        return ctx.ego
+    return EgoStates.concatenate([history, ctx.ego])
+
+
+@register("history_comfort")
+def history_comfort(ctx: FrameContext) -> float:
+    """HC in {0, 1}: all six nuPlan comfort bounds hold over history + simulated states."""
+    return 1.0 if all(comfort_bounds(history_states(ctx), ctx.inputs.dt).values()) else 0.0
+
+
+def extended_comfort_features(ego: EgoStates, dt: float) -> dict[str, np.ndarray]:
+    """NAVSIM's four EC features of one (already sliced) state sequence."""
+    acc = _filter(np.hypot(ego.a_lon, ego.a_lat), ACC_WINDOW, 2)
+    jerk = _filter(acc, JERK_WINDOW, 2, deriv=1, dt=dt)
+    yaw_rate, yaw_accel = _yaw_signals(ego.heading, dt, accel_order=2)
+    return {"acceleration": acc, "jerk": jerk, "yaw_rate": yaw_rate, "yaw_acceleration": yaw_accel}
+
+
+def extended_comfort_rms(later: EgoStates, earlier: EgoStates, dt: float,
+                         gap: int = EC_FRAME_GAP) -> dict[str, float]:
+    """RMS over the overlap of each EC feature difference: later[:-gap] against earlier[gap:]."""
+    if len(later) != len(earlier):
+        raise ValueError(f"EC needs frames of equal length, got {len(later)} and {len(earlier)}")
+    if len(later) <= gap:
+        raise ValueError(f"EC needs more than {gap} states per frame")
+    f_later = extended_comfort_features(later.slice(slice(None, -gap)), dt)
+    f_earlier = extended_comfort_features(earlier.slice(slice(gap, None)), dt)
+    return {k: float(np.sqrt(np.mean((f_later[k] - f_earlier[k]) ** 2))) for k in EC_FEATURES}
+
+
+def two_frame_extended_comfort_value(later: EgoStates, earlier: EgoStates, dt: float) -> float:
+    rms = extended_comfort_rms(later, earlier, dt)
+    ok = (rms["acceleration"] <= EC_ACCELERATION and rms["jerk"] <= EC_JERK
+          and rms["yaw_rate"] <= EC_YAW_RATE and rms["yaw_acceleration"] <= EC_YAW_ACCEL)
+    return 1.0 if ok else 0.0
+
+
+@register("two_frame_extended_comfort")
+def two_frame_extended_comfort(ctx: FrameContext) -> float:
+    """EC in {0, 1}, or NaN without a partner frame."""
+    if ctx.partner is None:
+        return float("nan")
+    if ctx.partner_is_earlier:
+        return two_frame_extended_comfort_value(ctx.ego, ctx.partner, ctx.inputs.dt)
+    return two_frame_extended_comfort_value(ctx.partner, ctx.ego, ctx.inputs.dt)

@@ -1,0 +1,139 @@
+"""The checked schema of scenario families and splits (TOML files in this package).
+
+A family describes a distribution of scenes (road, traffic, drivers, ego start, route); a split lists
+families with seed ranges. Every scene is named by a stable token `<family>-<seed:06d>`.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+RoadKind = Literal["highway", "merge", "exit", "roundabout", "intersection"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+
+
+class Range(_Strict):
+    """A uniform distribution [low, high]; written in TOML as a number or a two-element list."""
+
+    low: float
+    high: float
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_toml(cls, value):
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return {"low": value, "high": value}
+        if isinstance(value, list | tuple):
+            if len(value) != 2:
+                raise ValueError(f"a range is [low, high], got {list(value)}")
+            return {"low": value[0], "high": value[1]}
+        return value
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not self.high >= self.low:
+            raise ValueError(f"range high {self.high} is below low {self.low}")
+        return self
+
+
+class IDMParams(_Strict):
+    """Intelligent Driver Model parameters (highway-env's names in brackets), drawn per vehicle."""
+
+    time_wanted: Range = Range(low=1.5, high=1.5)  # TIME_WANTED [s]
+    distance_wanted: Range = Range(low=10.0, high=10.0)  # DISTANCE_WANTED [m], jam distance incl. length
+    comfort_acc_max: Range = Range(low=3.0, high=3.0)  # COMFORT_ACC_MAX [m/s2]
+    comfort_acc_min: Range = Range(low=-5.0, high=-5.0)  # COMFORT_ACC_MIN [m/s2]
+    delta: Range = Range(low=3.5, high=4.5)  # DELTA, the velocity exponent
+
+    @model_validator(mode="after")
+    def _signs(self):
+        if self.time_wanted.low <= 0 or self.distance_wanted.low <= 0 or self.comfort_acc_max.low <= 0:
+            raise ValueError("time_wanted, distance_wanted and comfort_acc_max must be positive")
+        if self.comfort_acc_min.high >= 0:
+            raise ValueError("comfort_acc_min must be negative")
+        return self
+
+
+class MOBILParams(_Strict):
+    politeness: Range = Range(low=0.0, high=0.0)  # POLITENESS in [0, 1]
+    min_acc_gain: Range = Range(low=0.2, high=0.2)  # LANE_CHANGE_MIN_ACC_GAIN [m/s2]
+    max_braking_imposed: Range = Range(low=2.0, high=2.0)  # LANE_CHANGE_MAX_BRAKING_IMPOSED [m/s2]
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        if not (0.0 <= self.politeness.low and self.politeness.high <= 1.0):
+            raise ValueError("politeness must lie in [0, 1]")
+        return self
+
+
+class RoadParams(_Strict):
+    """Parameters of the base road; each road kind reads the ones it has (see docs/scenarios.md)."""
+
+    lanes: Annotated[int, Field(ge=1, le=6)] = 3
+    length: Annotated[float, Field(gt=50.0, le=20000.0)] = 2000.0  # [m] highway, exit: road length
+    speed_limit: Annotated[float, Field(gt=0.0, le=40.0)] = 30.0  # [m/s]
+    exit_position: Annotated[float, Field(gt=0.0)] = 400.0  # [m] exit: where the exit lane begins
+    radius: Annotated[float, Field(gt=5.0, le=100.0)] = 20.0  # [m] roundabout: inner ring radius
+
+
+class TrafficParams(_Strict):
+    density: Annotated[float, Field(ge=0.0, le=200.0)] = 20.0  # vehicles per km and lane
+    spawn_behind: Annotated[float, Field(ge=0.0)] = 100.0  # [m] spawn window behind the ego along lanes
+    spawn_ahead: Annotated[float, Field(ge=0.0)] = 250.0  # [m] spawn window ahead of the ego
+    speed: Range = Range(low=20.0, high=26.0)  # [m/s] initial and desired speeds
+    idm: IDMParams = IDMParams()
+    mobil: MOBILParams = MOBILParams()
+
+    @model_validator(mode="after")
+    def _speed(self):
+        if self.speed.low < 0:
+            raise ValueError("traffic speed must not be negative")
+        return self
+
+
+class EgoParams(_Strict):
+    start_edge: tuple[str, str]  # road-network edge (from node, to node) of the start lane
+    start_lane: Annotated[int, Field(ge=0)] = 0
+    start_position: Range = Range(low=100.0, high=100.0)  # [m] along the start lane
+    speed: Range = Range(low=20.0, high=25.0)  # [m/s]
+    goals: tuple[str, ...]  # destination nodes; each scene draws one
+    route_lanes: dict[str, int] = {}  # "from:to" -> lane id the route must take on that edge
+    lane_change: bool = True  # whether the human reference driver may change lanes (MOBIL)
+
+    @model_validator(mode="after")
+    def _goals(self):
+        if not self.goals:
+            raise ValueError("goals must name at least one destination node")
+        if self.speed.low < 0:
+            raise ValueError("ego speed must not be negative")
+        return self
+
+
+class FamilySpec(_Strict):
+    name: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]*$")]
+    description: str
+    road: RoadKind
+    road_params: RoadParams = RoadParams()
+    traffic: TrafficParams = TrafficParams()
+    ego: EgoParams
+    warmup: Annotated[float, Field(ge=1.5, le=30.0)] = 2.0  # [s] simulated before t = 0 (>= 1.5 s history)
+    duration: Annotated[float, Field(ge=4.0, le=120.0)] = 12.0  # [s] scene length after t = 0
+
+
+class SplitEntry(_Strict):
+    family: str
+    first_seed: Annotated[int, Field(ge=0)]
+    count: Annotated[int, Field(ge=1)]
+
+
+class SplitSpec(_Strict):
+    name: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_-]*$")]
+    description: str
+    scenes: tuple[SplitEntry, ...]

@@ -1,0 +1,119 @@
+"""Static map geometry of a highway-env road network, in simdrive's frame.
+
+Lanes are sampled into polylines and polygons; the drivable area is their union with explicit junction
+patches (the convex hull of the ends of every connected lane pair) and a small morphological closing,
+because highway-env's junctions leave gaps (roundabout entries meet the ring ~5.6 m apart).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from highway_env.road.lane import LineType
+from highway_env.road.road import RoadNetwork
+
+from simdrive import frames
+from simdrive.types import Lane, MapGeometry, Route
+
+SAMPLE_SPACING = 1.0  # [m] along lanes
+JUNCTION_PATCH_LENGTH = 4.0  # [m] of each lane end joined into a junction patch
+JUNCTION_MAX_GAP = 8.0  # [m] lane ends farther apart than this are not joined
+CLOSING_RADIUS = 0.25  # [m] closes slivers between adjacent lane polygons
+
+_LINE_NAMES = {LineType.NONE: "none", LineType.STRIPED: "striped", LineType.CONTINUOUS: "continuous",
+               LineType.CONTINUOUS_LINE: "continuous_line"}
+
+
+def lane_id(index) -> str:
+    return f"{index[0]}:{index[1]}:{index[2]}"
+
+
+def lane_index(identifier: str):
+    _from, _to, _id = identifier.split(":")
+    return _from, _to, int(_id)
+
+
+def _stations(length: float, spacing: float = SAMPLE_SPACING) -> np.ndarray:
+    count = max(2, int(np.ceil(length / spacing)) + 1)
+    return np.linspace(0.0, length, count)
+
+
+def _sample(lane, stations, lateral_left: float) -> np.ndarray:
+    """Points of a highway-env lane at arc lengths `stations` and a lateral offset to the left, simdrive frame."""
+    r = float(frames.lateral_to_hw(lateral_left))
+    return frames.points_from_hw(np.array([lane.position(s, r) for s in stations]))
+
+
+def lane_polygon(lane, start: float = 0.0, end: float | None = None) -> shapely.Polygon:
+    end = lane.length if end is None else end
+    stations = np.linspace(start, end, max(2, int(np.ceil((end - start) / SAMPLE_SPACING)) + 1))
+    half = lane.width / 2
+    left, right = _sample(lane, stations, half), _sample(lane, stations, -half)
+    return shapely.make_valid(shapely.Polygon(np.concatenate([left, right[::-1]])))
+
+
+def _junction_patches(network: RoadNetwork) -> list[shapely.Geometry]:
+    patches = []
+    for _from, tos in network.graph.items():
+        for _to, lanes in tos.items():
+            for incoming in lanes:
+                tail = lane_polygon(incoming, max(0.0, incoming.length - JUNCTION_PATCH_LENGTH))
+                end_point = incoming.position(incoming.length, 0)
+                for _next, next_lanes in network.graph.get(_to, {}).items():
+                    for outgoing in next_lanes:
+                        if np.linalg.norm(outgoing.position(0, 0) - end_point) > JUNCTION_MAX_GAP:
+                            continue
+                        head = lane_polygon(outgoing, 0.0, min(outgoing.length, JUNCTION_PATCH_LENGTH))
+                        patches.append(shapely.convex_hull(shapely.union(tail, head)))
+    return patches
+
+
+def build_map(network: RoadNetwork, route_edges: set[tuple[str, str]], connector_edges) -> MapGeometry:
+    lanes = []
+    for index in [
+        (f, t, i) for f, tos in network.graph.items() for t, ls in tos.items() for i in range(len(ls))
+    ]:
+        lane = network.get_lane(index)
+        stations = _stations(lane.length)
+        half = lane.width / 2
+        lanes.append(Lane(
+            id=lane_id(index),
+            centerline=_sample(lane, stations, 0.0),
+            left_boundary=_sample(lane, stations, half),
+            right_boundary=_sample(lane, stations, -half),
+            direction=frames.heading_from_hw([lane.heading_at(s) for s in stations]),
+            left_line=_LINE_NAMES[lane.line_types[0]],
+            right_line=_LINE_NAMES[lane.line_types[1]],
+            width=float(lane.width),
+            speed_limit=float(lane.speed_limit),
+            on_route=index[:2] in route_edges,
+            in_intersection=index[:2] in connector_edges,
+            polygon=lane_polygon(lane),
+        ))
+    connectors = [lane.polygon for lane in lanes if lane.in_intersection]
+    intersections = ()
+    if connectors:
+        intersections = (shapely.convex_hull(shapely.union_all(connectors)),)
+    pieces = [lane.polygon for lane in lanes] + _junction_patches(network) + list(intersections)
+    area = shapely.union_all(pieces)
+    area = area.buffer(CLOSING_RADIUS, join_style="mitre").buffer(-CLOSING_RADIUS, join_style="mitre")
+    area = shapely.union(area, shapely.union_all(pieces))  # the closing never removes road
+    shapely.prepare(area)
+    return MapGeometry(lanes=tuple(lanes), intersections=intersections, drivable_area=area)
+
+
+def build_route(network: RoadNetwork, lane_path: list[tuple[str, str, int]]) -> Route:
+    """The route along the given lanes, as one centerline polyline with its arc length."""
+    points = []
+    for index in lane_path:
+        lane = network.get_lane(index)
+        sampled = _sample(lane, _stations(lane.length), 0.0)
+        if points and np.linalg.norm(points[-1][-1] - sampled[0]) < 1e-6:
+            sampled = sampled[1:]
+        points.append(sampled)
+    centerline = np.concatenate(points)
+    steps = np.linalg.norm(np.diff(centerline, axis=0), axis=1)
+    keep = np.concatenate([[True], steps > 1e-6])
+    centerline = centerline[keep]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centerline, axis=0), axis=1))])
+    return Route(lane_ids=tuple(lane_id(i) for i in lane_path), centerline=centerline, arc_length=arc)

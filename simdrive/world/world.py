@@ -1,0 +1,233 @@
+"""A scene's world: the highway-env road with its traffic and the ego, stepped at 10 Hz.
+
+`World.build(family, seed)` makes the road, the route, the traffic and the ego (driving as the human
+reference), runs the warm-up so that history exists at t = 0, and leaves the world at step 0. Steps
+are counted as integers (highway-env's float `env.time` drifts). `snapshot()` exports an immutable
+`Snapshot` in simdrive's frame; nothing downstream touches highway-env objects.
+"""
+
+from __future__ import annotations
+
+import copy
+import zlib
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.vehicle.objects import Obstacle
+
+from simdrive import frames
+from simdrive.scenarios import SceneRef, load_family, make_token
+from simdrive.scenarios.schema import FamilySpec
+from simdrive.types import (
+    HISTORY_STEPS, SIM_DT, STEPS_PER_PLAN_POSE, Command, EgoStates, MapGeometry, ObjectStates, ObjectType,
+    Route, Snapshot, Trajectory,
+)
+from simdrive.world.ego import EgoVehicle
+from simdrive.world.geometry import build_map, build_route, lane_id
+from simdrive.world.roads import RoadLayout, build_layout, isolated_vehicle_classes
+from simdrive.world.traffic import draw, spawn_traffic
+
+DEPARTED_MARGIN = 20.0  # [m] past the end of a dead-end lane, a vehicle has left the map
+COMMAND_LOOKAHEAD = 20.0  # [m] OpenScene's rule: the route point 20 m ahead ...
+COMMAND_LATERAL = 2.0  # [m] ... more than 2 m to the side means a turn
+
+
+def steps_of(seconds: float) -> int:
+    return int(round(seconds / SIM_DT))
+
+
+def scene_rng(family: str, seed: int) -> np.random.Generator:
+    """One generator per scene; the family name enters so that equal seeds of two families differ."""
+    return np.random.default_rng([seed, zlib.crc32(family.encode())])
+
+
+@dataclass
+class _EgoRecord:
+    """Ego rows [x, y, heading, vx, vy, ax, ay, yaw_rate, steering] with their integer steps."""
+
+    steps: list[int]
+    rows: list[np.ndarray]
+
+    def states(self, start: int | None = None, stop: int | None = None) -> EgoStates:
+        index = [i for i, s in enumerate(self.steps) if (start is None or s >= start) and (stop is None or s < stop)]
+        rows = np.array([self.rows[i] for i in index]).reshape(-1, 9)
+        time = np.array([self.steps[i] for i in index], dtype=float) * SIM_DT
+        return EgoStates(pose=rows[:, 0:3], velocity=rows[:, 3:5], acceleration=rows[:, 5:7], yaw_rate=rows[:, 7],
+                         steering_angle=rows[:, 8], time=time)
+
+
+class World:
+    def __init__(self, family: FamilySpec, seed: int):
+        self.family = family
+        self.seed = seed
+        self.token = make_token(family.name, seed)
+        self.rng = scene_rng(family.name, seed)
+        with isolated_vehicle_classes():
+            self._build()
+
+    @classmethod
+    def build(cls, family: str | FamilySpec, seed: int) -> World:
+        spec = load_family(family) if isinstance(family, str) else family
+        return cls(spec, seed)
+
+    @classmethod
+    def from_scene(cls, scene: SceneRef) -> World:
+        return cls.build(scene.family, scene.seed)
+
+    # -- construction ----------------------------------------------------------------------------
+    def _build(self) -> None:
+        spec, rng = self.family, self.rng
+        self.layout: RoadLayout = build_layout(spec.road, spec.road_params)
+        network = self.layout.network
+        self.road = self.layout.make_road(np.random.default_rng(rng.integers(2**63)))
+
+        ego_spec = spec.ego
+        goal = str(rng.choice(ego_spec.goals))
+        start_index = (ego_spec.start_edge[0], ego_spec.start_edge[1], ego_spec.start_lane)
+        start_lane = network.get_lane(start_index)
+        s0 = draw(rng, ego_spec.start_position)
+        speed = draw(rng, ego_spec.speed)
+        route_lanes = {tuple(k.split(":")): v for k, v in ego_spec.route_lanes.items()}
+        lane_path = self._lane_path(start_index, goal, route_lanes)
+        self.route: Route = build_route(network, lane_path)
+        hw_route = [(f, t, None) for f, t, _ in lane_path]
+        self.ego = EgoVehicle(self.road, start_lane.position(s0, 0), start_lane.heading_at(s0), speed,
+                              route=hw_route, route_lanes=route_lanes, lane_change=ego_spec.lane_change)
+        self.ego.target_lane_index = start_index
+        for key, value in {"TIME_WANTED": 1.5, "DISTANCE_WANTED": 10.0}.items():
+            setattr(self.ego, key, value)
+        traffic = spawn_traffic(self.road, self.layout, spec.traffic, self.ego.position, self.ego.heading, rng)
+        self.road.vehicles = [self.ego, *traffic]
+        next_id = 1 + len(traffic)
+        for offset, position in enumerate(self.layout.obstacles):
+            obstacle = Obstacle(self.road, position)
+            obstacle.simdrive_id = next_id + offset
+            self.road.objects.append(obstacle)
+
+        route_edges = {(f, t) for f, t, _ in lane_path}
+        self.map: MapGeometry = build_map(network, route_edges, self.layout.connector_edges)
+        self.step_count = -steps_of(spec.warmup)
+        self.end_step = steps_of(spec.duration)
+        self.ego_record = _EgoRecord([self.step_count], [self.ego.record()])
+        while self.step_count < 0:
+            self.step()
+        self.ego_record = _EgoRecord(self.ego_record.steps[-HISTORY_STEPS - 1:],
+                                     self.ego_record.rows[-HISTORY_STEPS - 1:])
+
+    def _lane_path(self, start_index, goal, route_lanes) -> list[tuple[str, str, int]]:
+        """The lanes the route follows: the start lane, then same-id or closest lanes, or those pinned."""
+        network = self.layout.network
+        nodes = network.shortest_path(start_index[1], goal)
+        if not nodes and start_index[1] != goal:
+            raise ValueError(f"family {self.family.name}: no route from {start_index[:2]} to goal {goal!r}")
+        path = [start_index]
+        for _to in nodes[1:] if nodes and nodes[0] == start_index[1] else nodes:
+            _from, current, lane_number = path[-1][1], path[-1], path[-1][2]
+            pinned = route_lanes.get((_from, _to))
+            if pinned is not None:
+                path.append((_from, _to, pinned))
+                continue
+            end = network.get_lane(current).position(network.get_lane(current).length, 0)
+            candidates = range(len(network.graph[_from][_to]))
+            if len(network.graph[current[0]][current[1]]) == len(candidates):
+                path.append((_from, _to, lane_number))
+            else:
+                path.append((_from, _to, min(candidates,
+                                             key=lambda i: network.get_lane((_from, _to, i)).distance(end))))
+        return path
+
+    # -- simulation ------------------------------------------------------------------------------
+    def step(self) -> None:
+        """Advance 0.1 s: everyone decides, everyone moves, collisions are resolved."""
+        self.road.act()
+        self.road.step(SIM_DT)
+        self._remove_departed()
+        self.step_count += 1
+        self.ego_record.steps.append(self.step_count)
+        self.ego_record.rows.append(self.ego.record())
+
+    def _remove_departed(self) -> None:
+        network = self.road.network
+        kept = []
+        for vehicle in self.road.vehicles:
+            if vehicle is not self.ego:
+                lane = network.get_lane(vehicle.lane_index)
+                at_end = not network.graph.get(vehicle.lane_index[1])
+                if at_end and lane.local_coordinates(vehicle.position)[0] > lane.length + DEPARTED_MARGIN:
+                    continue
+            kept.append(vehicle)
+        self.road.vehicles = kept
+
+    def set_plan(self, trajectory: Trajectory) -> None:
+        self.ego.set_plan(trajectory.poses)
+
+    def execute(self, trajectory: Trajectory, steps: int) -> None:
+        self.set_plan(trajectory)
+        for _ in range(steps):
+            self.step()
+
+    @property
+    def crashed(self) -> bool:
+        return bool(self.ego.crashed)
+
+    @property
+    def done(self) -> bool:
+        return self.step_count >= self.end_step
+
+    def copy(self) -> World:
+        """An independent world in the same state, RNG included (deepcopy restores bit-identically)."""
+        return copy.deepcopy(self)
+
+    # -- export ----------------------------------------------------------------------------------
+    def objects(self) -> ObjectStates:
+        vehicles = [v for v in self.road.vehicles if v is not self.ego]
+        things = vehicles + list(self.road.objects)
+        if not things:
+            return ObjectStates.empty()
+        heading_hw = np.array([t.heading for t in things])
+        heading = frames.heading_from_hw(heading_hw)
+        speed = np.array([getattr(t, "speed", 0.0) for t in things])
+        accel = np.array([float(t.action["acceleration"]) if hasattr(t, "action") else 0.0 for t in things])
+        direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+        return ObjectStates(
+            ids=np.array([t.simdrive_id for t in things]),
+            types=np.array([ObjectType.VEHICLE] * len(vehicles) + [ObjectType.STATIC] * len(self.road.objects)),
+            center=frames.points_from_hw(np.array([t.position for t in things])),
+            heading=heading,
+            length=np.array([t.LENGTH for t in things]),
+            width=np.array([t.WIDTH for t in things]),
+            velocity=speed[:, None] * direction,
+            acceleration=accel[:, None] * direction,
+        )
+
+    def history(self) -> EgoStates:
+        return self.ego_record.states(self.step_count - HISTORY_STEPS, self.step_count + 1)
+
+    def command(self, pose: np.ndarray | None = None) -> Command:
+        """OpenScene's 20 m / 2 m rule, on the route: where the route is 20 m past the ego's projection onto
+        it, seen from the route's own frame at that projection, more than 2 m to a side is a turn (so a lane
+        change within the road is no turn)."""
+        pose = self.ego.state[:3] if pose is None else pose
+        arc, line = self.route.arc_length, self.route.centerline
+        s = float(self.route.project(pose[:2]))
+        if s + COMMAND_LOOKAHEAD > arc[-1] + 1e-9:
+            return Command.UNKNOWN
+        here, ahead = (np.array([np.interp(d, arc, line[:, k]) for k in (0, 1)]) for d in (s, s + COMMAND_LOOKAHEAD))
+        tangent = np.array([np.interp(s + 1.0, arc, line[:, k]) for k in (0, 1)]) - here
+        lateral = frames.to_local(ahead, [*here, np.arctan2(tangent[1], tangent[0])])[1]
+        if lateral > COMMAND_LATERAL:
+            return Command.LEFT
+        if lateral < -COMMAND_LATERAL:
+            return Command.RIGHT
+        return Command.STRAIGHT
+
+    def snapshot(self, human_future: Trajectory | None = None) -> Snapshot:
+        return Snapshot(token=self.token, step=self.step_count, ego=self.history(), objects=self.objects(),
+                        map=self.map, route=self.route, command=self.command(), human_future=human_future)
+
+    def current_lane_id(self) -> str:
+        return lane_id(self.ego.lane_index)
+
+
+assert STEPS_PER_PLAN_POSE * SIM_DT == 0.5
