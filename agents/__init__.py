@@ -1,0 +1,7 @@
+"""Agents: the interface, the registry and the built-in agents."""
+
+from simdrive.agents.base import ALL_INPUTS, Agent, Observation, SceneInfo
+from simdrive.agents.registry import AgentNotFound, agent_class, available, load_agent
+
+__all__ = ["ALL_INPUTS", "Agent", "AgentNotFound", "Observation", "SceneInfo", "agent_class", "available",
+           "load_agent"]

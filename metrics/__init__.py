@@ -1,0 +1,32 @@
+"""simdrive.metrics: NAVSIM v2 EPDMS over plain arrays (numpy, shapely, scipy only).
+
+Build :class:`FrameInputs` (ego states, objects, map, red lights, history), call :func:`score_frame`,
+aggregate two stages with :func:`epdms_scene` and :func:`report_rows`. Every sub-metric is also a
+registered function ``METRICS[name](FrameContext(inputs, reference, partner))``.
+"""
+
+from .aggregate import (
+    COMBINED_TOKEN,
+    REPORT_COLUMNS,
+    STAGE_ONE_TOKEN,
+    STAGE_TWO_TOKEN,
+    SceneResult,
+    combined_score,
+    epdms_scene,
+    invalid_scene,
+    report_rows,
+    stage_two_weights,
+)
+from .comfort import comfort_bounds, extended_comfort_rms
+from .context import METRICS, FrameContext, register
+from .inputs import EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
+from .progress import raw_progress, reference_from_frame
+from .score import METRIC_NAMES, FrameScores, SubMetrics, frame_score, human_filter, score_frame
+
+__all__ = [
+    "COMBINED_TOKEN", "METRICS", "METRIC_NAMES", "REPORT_COLUMNS", "STAGE_ONE_TOKEN", "STAGE_TWO_TOKEN",
+    "EgoStates", "FrameContext", "FrameInputs", "FrameScores", "InputError", "MapGeometry", "Objects",
+    "Reference", "SceneResult", "SubMetrics", "combined_score", "comfort_bounds", "epdms_scene",
+    "extended_comfort_rms", "frame_score", "human_filter", "invalid_scene", "raw_progress",
+    "reference_from_frame", "register", "report_rows", "score_frame", "stage_two_weights",
+]

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .context import FrameContext, register
-from .geometry import convex_intersect, relative_bearing_deg
+from .geometry import candidate_pairs, convex_intersect, relative_bearing_deg
 
 STOPPED_SPEED_NC = 5e-2  # m/s, nuPlan's stopped_speed_threshold for collision classification
 STOPPED_SPEED_TTC = 5e-3  # m/s, NAVSIM's stopped_speed_threshold for TTC
@@ -111,13 +111,19 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     offsets = np.asarray(TTC_OFFSETS)
     direction = np.stack([np.cos(ego.heading), np.sin(ego.heading)], axis=-1)  # (T, 2)
     shift = (speed[:n_start, None, None] * offsets[None, :, None] * ctx.inputs.dt) * direction[:n_start, None, :]
-    moved = ctx.ego_corners[:n_start, None] + shift[:, :, None, :]  # (S, O, 4, 2)
     target_steps = starts[:, None] + offsets[None, :]  # (S, O)
-    hits = convex_intersect(moved[:, :, None], ctx.object_corners[target_steps])  # (S, O, N)
-    hits &= objects.valid[target_steps]
-    hits &= (speed[:n_start] >= STOPPED_SPEED_TTC)[:, None, None]
-    s_idx, o_idx, n_idx = np.nonzero(hits)  # time order, then offset, then object
+    moved_center = ctx.ego_center[:n_start, None] + shift  # (S, O, 2)
+    candidates = objects.valid[target_steps] & candidate_pairs(
+        moved_center[:, :, None], 0.5 * np.hypot(ego.length, ego.width), ctx.object_center[target_steps],
+        ctx.object_radius[target_steps])  # (S, O, N)
+    candidates &= (speed[:n_start] >= STOPPED_SPEED_TTC)[:, None, None]
+    s_idx, o_idx, n_idx = np.nonzero(candidates)
     if len(s_idx) == 0:
+        return 1.0, ()
+    moved = ctx.ego_corners[s_idx] + shift[s_idx, o_idx][:, None, :]
+    keep = convex_intersect(moved, ctx.object_corners[target_steps[s_idx, o_idx], n_idx])
+    s_idx, o_idx, n_idx = s_idx[keep], o_idx[keep], n_idx[keep]
+    if len(s_idx) == 0:  # (s, o, n) stay in time order, then offset, then object
         return 1.0, ()
     ignored_from = nc_details(ctx).ignored_from
     areas = ctx.areas

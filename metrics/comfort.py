@@ -33,6 +33,8 @@ frame score drops its weight.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.signal import savgol_filter
 
@@ -70,12 +72,25 @@ def _unwrap(heading: np.ndarray) -> np.ndarray:
     return heading - two_pi * adjust
 
 
+@lru_cache(maxsize=256)
+def _savgol_operator(n: int, window: int, order: int, deriv: int, dt: float) -> np.ndarray:
+    """(n, n) matrix M with M @ y == savgol_filter(y, ...) (mode 'interp' is linear in y)."""
+    operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, deriv=deriv, delta=dt, axis=0)
+    operator.setflags(write=False)
+    return operator
+
+
 def _filter(values: np.ndarray, window: int, order: int, deriv: int = 0, dt: float = 1.0) -> np.ndarray:
+    """scipy's savgol_filter (mode 'interp') along the last axis, then rounding to 8 decimals.
+
+    Applied as a cached linear operator built from scipy itself: equal to calling savgol_filter up
+    to floating-point summation order (~1e-15), far below the 8-decimal rounding.
+    """
     n = values.shape[-1]
     window = min(window, n)
     if order >= window:
         raise ValueError(f"comfort needs more than {order} states, got {n}")
-    out = savgol_filter(values, window_length=window, polyorder=order, deriv=deriv, delta=dt, axis=-1)
+    out = values @ _savgol_operator(n, window, order, deriv, float(dt)).T
     return np.round(out, DECIMALS)
 
 

@@ -14,7 +14,7 @@ from functools import cached_property
 import numpy as np
 import shapely
 
-from .geometry import convex_intersect
+from .geometry import candidate_pairs, convex_intersect
 from .inputs import EgoStates, FrameInputs, Reference
 
 METRICS: dict[str, Callable[[FrameContext], float]] = {}
@@ -114,5 +114,18 @@ class FrameContext:
         objects = self.inputs.objects
         if len(objects) == 0:
             return np.zeros((len(self.ego_corners), 0), dtype=bool)
-        hits = convex_intersect(self.ego_corners[:, None], self.object_corners)
-        return hits & objects.valid
+        ego = self.inputs.ego
+        candidates = objects.valid & candidate_pairs(
+            self.ego_center[:, None], 0.5 * np.hypot(ego.length, ego.width), self.object_center,
+            self.object_radius)
+        steps, indices = np.nonzero(candidates)
+        hits = np.zeros_like(candidates)
+        if len(steps):
+            hits[steps, indices] = convex_intersect(self.ego_corners[steps], self.object_corners[steps, indices])
+        return hits
+
+    @cached_property
+    def object_radius(self) -> np.ndarray:
+        """(T, N) bounding-circle radius of each object box."""
+        objects = self.inputs.objects
+        return 0.5 * np.hypot(objects.length, objects.width)

@@ -13,12 +13,21 @@ def convex_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     zero axes, which never separate. Equivalent to shapely's ``intersects`` for convex polygons.
     """
     a, b = np.broadcast_arrays(a, b)
-    edges = np.concatenate([np.roll(a, -1, axis=-2) - a, np.roll(b, -1, axis=-2) - b], axis=-2)
-    axes = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # (..., 8, 2)
-    pa = np.einsum("...ak,...pk->...ap", axes, a)  # (..., 8, 4)
-    pb = np.einsum("...ak,...pk->...ap", axes, b)
+    both = np.concatenate([a, b], axis=-2)  # (..., 8, 2)
+    edges = np.concatenate([a[..., [1, 2, 3, 0], :] - a, b[..., [1, 2, 3, 0], :] - b], axis=-2)
+    # projections of every vertex (8) on every edge normal (8): (..., axis, vertex)
+    proj = both[..., None, :, 1] * edges[..., :, None, 0] - both[..., None, :, 0] * edges[..., :, None, 1]
+    pa, pb = proj[..., :4], proj[..., 4:]
     separated = (pa.max(axis=-1) < pb.min(axis=-1)) | (pb.max(axis=-1) < pa.min(axis=-1))
     return ~separated.any(axis=-1)
+
+
+def candidate_pairs(center_a: np.ndarray, radius_a: np.ndarray, center_b: np.ndarray,
+                    radius_b: np.ndarray) -> np.ndarray:
+    """Bounding-circle prefilter: where the circles (centre, radius) of a and b overlap (broadcast)."""
+    d = center_a - center_b
+    reach = radius_a + radius_b
+    return d[..., 0] ** 2 + d[..., 1] ** 2 <= reach * reach
 
 
 def relative_bearing_deg(origin_xy: np.ndarray, heading: np.ndarray, target_xy: np.ndarray) -> np.ndarray:

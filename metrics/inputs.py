@@ -153,16 +153,23 @@ class EgoStates:
     def as_array(self) -> np.ndarray:
         return np.stack([getattr(self, k) for k in self.ARRAYS], axis=-1)
 
+    def _derived(self, arrays) -> EgoStates:
+        """A new EgoStates from already validated arrays (no re-validation)."""
+        new = object.__new__(EgoStates)
+        for key, array in zip(self.ARRAYS, arrays, strict=True):
+            object.__setattr__(new, key, array)
+        for key in ("length", "width", "rear_axle_to_center", "name"):
+            object.__setattr__(new, key, getattr(self, key))
+        return new
+
     def slice(self, index: slice) -> EgoStates:
-        return EgoStates(*(getattr(self, k)[index] for k in self.ARRAYS), length=self.length,
-                         width=self.width, rear_axle_to_center=self.rear_axle_to_center, name=self.name)
+        """The states in ``index`` (a slice), same dimensions."""
+        return self._derived([getattr(self, k)[index] for k in self.ARRAYS])
 
     @staticmethod
     def concatenate(parts: Sequence[EgoStates]) -> EgoStates:
-        first = parts[0]
-        return EgoStates(*(np.concatenate([getattr(p, k) for p in parts]) for k in EgoStates.ARRAYS),
-                         length=first.length, width=first.width,
-                         rear_axle_to_center=first.rear_axle_to_center, name=first.name)
+        """States of ``parts`` one after the other (dimensions of the first part)."""
+        return parts[0]._derived([np.concatenate([getattr(p, k) for p in parts]) for k in EgoStates.ARRAYS])
 
     @property
     def speed(self) -> np.ndarray:

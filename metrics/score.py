@@ -50,10 +50,6 @@ class SubMetrics:
         return asdict(self)
 
     @property
-    def score(self) -> float:
-        return frame_score(self)
-
-    @property
     def multiplicative(self) -> float:
         return math.prod(getattr(self, name) for name in MULTIPLICATIVE_METRICS)
 

@@ -57,10 +57,9 @@ class EgoVehicle(IDMVehicle):
         if self.tracker is None:
             self.tracker = LQRTracker()
             self.state = self._state_from_highway_env()
-        reference = interpolate_plan(np.asarray(plan_poses, dtype=float), self.state[:3])
-        # Past the plan's end the reference holds its last pose: the tracker brings the car to a stop.
-        padding = np.repeat(reference[-1:], self.tracker.params.tracking_horizon + 1, axis=0)
-        self.reference = np.concatenate([reference, padding])
+        # Past the plan's end the tracker keeps to the last segment of the reference (it clamps the step).
+        self.reference = interpolate_plan(np.asarray(plan_poses, dtype=float), self.state[:3])
+        self.tracker.set_reference(self.reference)
         self.plan_step = 0
 
     def act(self, action=None) -> None:
@@ -78,8 +77,7 @@ class EgoVehicle(IDMVehicle):
         self.state = self._state_from_highway_env()
 
     def _step_tracked(self, dt: float) -> None:
-        step = min(self.plan_step, len(self.reference) - self.tracker.params.tracking_horizon - 1)
-        accel, steering_rate = self.tracker.command(self.state, self.reference, step)
+        accel, steering_rate = self.tracker.command(self.state, self.reference, self.plan_step)
         self.state = propagate(self.state, accel, steering_rate)
         self.plan_step += 1
         center, heading = frames.ego_pose_to_hw(self.state[:3])

@@ -17,11 +17,26 @@ MIN_SPAWN_DISTANCE = 8.0  # [m] between any two spawned vehicle centres
 EGO_CLEARANCE = 15.0  # [m] kept free around the ego at spawn
 
 
+# highway-env 1.12.1's IDM + MOBIL defaults (vehicle/behavior.py), pinned on every vehicle simdrive makes:
+# another env in the same process (intersection-v0) may have rewritten the class attributes.
+IDM_MOBIL_DEFAULTS = {
+    "ACC_MAX": 6.0, "COMFORT_ACC_MAX": 3.0, "COMFORT_ACC_MIN": -5.0, "DISTANCE_WANTED": 10.0, "TIME_WANTED": 1.5,
+    "DELTA": 4.0, "POLITENESS": 0.0, "LANE_CHANGE_MIN_ACC_GAIN": 0.2, "LANE_CHANGE_MAX_BRAKING_IMPOSED": 2.0,
+    "LANE_CHANGE_DELAY": 1.0,
+}
+
+
+def pin_defaults(vehicle: IDMVehicle) -> None:
+    for name, value in IDM_MOBIL_DEFAULTS.items():
+        setattr(vehicle, name, value)
+
+
 def draw(rng: np.random.Generator, value: Range) -> float:
     return float(value.low) if value.high == value.low else float(rng.uniform(value.low, value.high))
 
 
 def apply_driver(vehicle: IDMVehicle, traffic: TrafficParams, rng: np.random.Generator) -> None:
+    pin_defaults(vehicle)
     idm, mobil = traffic.idm, traffic.mobil
     vehicle.TIME_WANTED = draw(rng, idm.time_wanted)
     vehicle.DISTANCE_WANTED = draw(rng, idm.distance_wanted)

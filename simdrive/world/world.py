@@ -26,7 +26,7 @@ from simdrive.types import (
 from simdrive.world.ego import EgoVehicle
 from simdrive.world.geometry import build_map, build_route, lane_id
 from simdrive.world.roads import RoadLayout, build_layout, isolated_vehicle_classes
-from simdrive.world.traffic import draw, spawn_traffic
+from simdrive.world.traffic import draw, pin_defaults, spawn_traffic
 
 DEPARTED_MARGIN = 20.0  # [m] past the end of a dead-end lane, a vehicle has left the map
 COMMAND_LOOKAHEAD = 20.0  # [m] OpenScene's rule: the route point 20 m ahead ...
@@ -95,8 +95,7 @@ class World:
         self.ego = EgoVehicle(self.road, start_lane.position(s0, 0), start_lane.heading_at(s0), speed,
                               route=hw_route, route_lanes=route_lanes, lane_change=ego_spec.lane_change)
         self.ego.target_lane_index = start_index
-        for key, value in {"TIME_WANTED": 1.5, "DISTANCE_WANTED": 10.0}.items():
-            setattr(self.ego, key, value)
+        pin_defaults(self.ego)  # the human driver: highway-env's default IDM + MOBIL driver
         traffic = spawn_traffic(self.road, self.layout, spec.traffic, self.ego.position, self.ego.heading, rng)
         self.road.vehicles = [self.ego, *traffic]
         next_id = 1 + len(traffic)

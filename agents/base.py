@@ -1,0 +1,47 @@
+"""The agent interface.
+
+An agent gets `reset(scene)` once per scene, then `plan(observation)` every replanning interval and
+returns a `Trajectory`: 8 poses (x, y, heading) at 0.5 s in the current ego frame. The observation
+is the dict of `simdrive.observe.build_observation`, restricted to what the agent declares in
+`inputs`; an agent flagged `privileged` also finds the whole `Snapshot` under the key "snapshot"
+(the human driver, PDM-Closed). Agents never import highway-env.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from simdrive.types import Trajectory
+
+Observation = dict[str, Any]
+
+ALL_INPUTS = frozenset({"ego_history", "objects", "map", "command", "bev"})
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    """What an agent is told at reset: which scene it drives."""
+
+    token: str
+    family: str
+    seed: int
+
+
+class Agent:
+    """Base class of agents; subclasses set `name`, `inputs`, `privileged` and implement `plan`."""
+
+    name: ClassVar[str] = "agent"
+    inputs: ClassVar[frozenset[str]] = frozenset({"ego_history", "command"})
+    privileged: ClassVar[bool] = False
+
+    def reset(self, scene: SceneInfo) -> None:  # noqa: B027 - optional hook
+        """Called before the first plan of a scene."""
+
+    def plan(self, observation: Observation) -> Trajectory:
+        raise NotImplementedError
+
+    def plan_batch(self, observations: Sequence[Observation]) -> list[Trajectory]:
+        """Several independent frames at once; agents with batched inference override this."""
+        return [self.plan(observation) for observation in observations]

@@ -1,0 +1,58 @@
+"""Finding agents by name: built-ins, the `simdrive.agents` entry-point group, or `package.module:Class`."""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import entry_points
+
+from simdrive.agents.base import Agent
+
+BUILTIN = {
+    "constant_velocity": "simdrive.agents.constant_velocity:ConstantVelocityAgent",
+    "human": "simdrive.agents.human:HumanAgent",
+}
+ENTRY_POINT_GROUP = "simdrive.agents"
+
+
+class AgentNotFound(LookupError):
+    pass
+
+
+def available() -> dict[str, str]:
+    """Agent names with where they come from (built-ins first, then installed plugins)."""
+    found = dict(BUILTIN)
+    for entry in entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(entry.name, entry.value)
+    return found
+
+
+def _load_object(path: str):
+    module_name, _, attribute = path.partition(":")
+    if not attribute:
+        raise AgentNotFound(f"agent {path!r}: expected 'package.module:Class'")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise AgentNotFound(f"agent {path!r}: cannot import {module_name!r}: {error}") from None
+    try:
+        return getattr(module, attribute)
+    except AttributeError:
+        raise AgentNotFound(f"agent {path!r}: module {module_name!r} has no {attribute!r}") from None
+
+
+def agent_class(name: str) -> type[Agent]:
+    if ":" in name:
+        cls = _load_object(name)
+    else:
+        known = available()
+        if name not in known:
+            raise AgentNotFound(f"unknown agent {name!r}; known: {', '.join(sorted(known))}")
+        cls = _load_object(known[name])
+    for attribute in ("plan", "reset", "privileged", "inputs"):
+        if not hasattr(cls, attribute):
+            raise AgentNotFound(f"agent {name!r}: {cls!r} lacks {attribute!r} (see simdrive.agents.base.Agent)")
+    return cls
+
+
+def load_agent(name: str, **kwargs) -> Agent:
+    return agent_class(name)(**kwargs)

@@ -1,0 +1,111 @@
+"""The `simdrive` command: one thin function per subcommand (parse, call, print)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from simdrive.scenarios import ScenarioError
+
+
+def _cmd_scenarios_list(args) -> int:
+    from collections import Counter
+
+    from simdrive.scenarios import family_names, load_family, load_split, split_names, split_scenes
+
+    print("families:")
+    for name in family_names():
+        family = load_family(name)
+        print(f"  {name:<16} {family.road:<13} {family.description}")
+    print("splits:")
+    for name in split_names():
+        scenes = split_scenes(name)
+        per_family = Counter(scene.family for scene in scenes)
+        detail = ", ".join(f"{family} {count}" for family, count in sorted(per_family.items()))
+        print(f"  {name:<14} {len(scenes):>5} scenes  ({detail})  {load_split(name).description}")
+    return 0
+
+
+def _cmd_scenarios_show(args) -> int:
+    import json
+
+    from simdrive.scenarios import family_names, load_family, load_split, split_names, split_scenes
+
+    if args.name in family_names() or "families/" in args.name:
+        print(json.dumps(load_family(args.name).model_dump(mode="json"), indent=2))
+        return 0
+    if args.name not in split_names() and "splits/" not in args.name:
+        raise ScenarioError(f"no family or split named {args.name!r}; families: {', '.join(family_names())}; "
+                            f"splits: {', '.join(split_names())}")
+    split = load_split(args.name)
+    print(f"{split.name}: {split.description}")
+    for scene in split_scenes(args.name):
+        print(f"  {scene.token}")
+    return 0
+
+
+def _cmd_sim(args) -> int:
+    from simdrive.agents import load_agent
+    from simdrive.rollout import run_closed_loop
+    from simdrive.scenarios import scene
+
+    ref = scene(args.scenario)
+    agent = load_agent(args.agent)
+    result = run_closed_loop(ref, agent, replan_steps=args.replan_steps)
+    ego = result.ego
+    print(f"scene {result.token}  agent {result.agent}  {len(result.plans)} plans, {len(ego) - 1} steps "
+          f"({ego.time[-1]:.1f} s)")
+    print(f"  progress      {result.progress:8.1f} m of {result.route_length:.1f} m of route")
+    print(f"  speed         mean {ego.speed.mean():.1f} m/s, final {ego.speed[-1]:.1f} m/s")
+    def at(step):
+        return "no" if step is None else f"yes, at t = {step / 10:.1f} s"
+    print(f"  collision     {at(result.collision_step)}")
+    print(f"  off-road      {at(result.offroad_step)}")
+    return 0
+
+
+def _cmd_score(args) -> int:
+    from simdrive.metrics.scene_file import main as score_main
+
+    return score_main(args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="simdrive", description="Closed-loop, reactive driving benchmark "
+                                     "on highway-env, scored with NAVSIM v2's Extended PDM Score.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    scenarios = commands.add_parser("scenarios", help="list and show scenario families and splits")
+    scenario_commands = scenarios.add_subparsers(dest="scenarios_command", required=True)
+    scenario_commands.add_parser("list", help="families and splits with scene counts").set_defaults(
+        func=_cmd_scenarios_list)
+    show = scenario_commands.add_parser("show", help="a family's settings or a split's scene tokens")
+    show.add_argument("name", help="family or split name (or a path to its TOML file)")
+    show.set_defaults(func=_cmd_scenarios_show)
+
+    sim = commands.add_parser("sim", help="drive one scene closed loop with an agent and report what happened")
+    sim.add_argument("--scenario", required=True, help="scene token, e.g. highway_dense-001000")
+    sim.add_argument("--agent", default="constant_velocity", help="agent name or package.module:Class")
+    sim.add_argument("--replan-steps", type=int, default=5, help="10 Hz steps between plans (default 5)")
+    sim.set_defaults(func=_cmd_sim)
+
+    score = commands.add_parser("score", help="score a user-supplied scene file (see docs/metric-scene-format.md)",
+                                add_help=False)
+    score.add_argument("rest", nargs=argparse.REMAINDER)
+    score.set_defaults(func=_cmd_score)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from simdrive.agents import AgentNotFound
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ScenarioError, AgentNotFound) as error:
+        print(f"simdrive: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,369 @@
+"""Observations built from a `Snapshot`: fixed-shape numpy arrays in the current ego frame.
+
+Everything here is pure numpy + shapely + PIL (no highway-env): the observation is a function of the
+snapshot and an `ObservationConfig`, so agents, the gymnasium env and offline tools build the same thing.
+
+Ego frame (see `simdrive.frames`): origin at the ego's rear axle, x forward, y left, headings
+counter-clockwise relative to the ego's heading, SI units (m, s, rad). Keys (`observation_space`
+describes exactly these):
+
+- `ego_history` (HISTORY_STEPS + 1, 9) float32: [x, y, heading, vx, vy, ax, ay, yaw_rate, steering], oldest
+  first, last row the current state. Poses are in the current ego frame (so the last row's pose is
+  zero); velocity and acceleration are in each state's own body frame (longitudinal, lateral), as in
+  `EgoStates`.
+- `objects` (max_objects, 8) float32: [x, y, heading, length, width, vx, vy, is_static] of the objects
+  whose box centre lies within `object_radius` of the ego, nearest first (ties by id), zero-padded;
+  velocities are world velocities rotated into the ego frame (not relative to the ego's motion).
+- `objects_mask` (max_objects,) int8: 1 for a real row.
+- `map_polylines` (max_polylines, polyline_points, 2) float32: lane centerlines (in their driving
+  direction) cut to the disc of radius `map_radius` around the ego, each piece resampled to
+  `polyline_points` points evenly spaced along its arc length (a lane that leaves and re-enters the
+  disc gives one piece per visit). Order: on-route pieces first, then by distance of the piece to the
+  ego, then by lane id.
+- `map_features` (max_polylines, 3) float32: [on_route, in_intersection, speed_limit (m/s)].
+- `map_mask` (max_polylines,) int8.
+- `command` Discrete(4): `simdrive.types.Command` (left, straight, right, unknown), as np.int64.
+- `bev` (3, H, W) uint8 in {0, 1}, only when `config.bev`: channel 0 drivable area, 1 on-route lanes,
+  2 boxes of the other objects. Row 0 is the far front, column 0 the far left: the image looks along
+  +x with +y to the left, like a map seen from above with the ego driving up. The ego's rear axle sits
+  `bev_behind` metres above the bottom edge and centred across; see `BevFrame`.
+
+Continuous values are clipped to the (generous) bounds of the space so that `space.contains(obs)`
+always holds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from gymnasium import spaces
+from PIL import Image, ImageDraw
+
+from simdrive.frames import poses_to_local, to_local, wrap_angle
+from simdrive.types import HISTORY_STEPS, Command, ObjectType, Snapshot
+
+# Bounds of the continuous features (values are clipped to them; far beyond anything the sim produces).
+POSITION_BOUND = 500.0  # [m] ego-history poses
+SPEED_BOUND = 100.0  # [m/s]
+ACCEL_BOUND = 100.0  # [m/s^2]
+YAW_RATE_BOUND = 20.0  # [rad/s]
+STEERING_BOUND = np.pi / 2  # [rad]
+SIZE_BOUND = 100.0  # [m] object length / width
+SPEED_LIMIT_BOUND = 100.0  # [m/s]
+
+EGO_FEATURES = ("x", "y", "heading", "vx", "vy", "ax", "ay", "yaw_rate", "steering")
+OBJECT_FEATURES = ("x", "y", "heading", "length", "width", "vx", "vy", "is_static")
+MAP_FEATURES = ("on_route", "in_intersection", "speed_limit")
+BEV_CHANNELS = ("drivable", "route", "objects")
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """What the observation holds. Defaults live here only; variants are small overrides, e.g.
+    `ObservationConfig(bev=True)` or `ObservationConfig.from_dict({"max_objects": 16})`.
+
+    BEV raster: `bev_height` x `bev_width` pixels of `bev_resolution` metres; the ego's rear axle is
+    `bev_behind` metres from the bottom edge, so the default 128 x 128 at 0.5 m/px sees 48 m ahead,
+    16 m behind and 32 m to each side.
+    """
+
+    max_objects: int = 32
+    object_radius: float = 80.0  # [m]
+    max_polylines: int = 48
+    polyline_points: int = 20
+    map_radius: float = 60.0  # [m]
+    bev: bool = False
+    bev_height: int = 128  # [px] along x (forward is up)
+    bev_width: int = 128  # [px] along y (left is left)
+    bev_resolution: float = 0.5  # [m / px]
+    bev_behind: float = 16.0  # [m] seen behind the rear axle
+
+    def __post_init__(self):
+        positive = ("max_objects", "object_radius", "max_polylines", "map_radius", "bev_height", "bev_width",
+                    "bev_resolution")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ObservationConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if self.polyline_points < 2:
+            raise ValueError(f"ObservationConfig.polyline_points must be at least 2, got {self.polyline_points}")
+        if not 0 <= self.bev_behind < self.bev_height * self.bev_resolution:
+            raise ValueError(f"ObservationConfig.bev_behind must lie inside the raster, got {self.bev_behind}")
+
+    @classmethod
+    def default_config(cls) -> dict:
+        """The defaults as a plain dict (highway-env style)."""
+        return {f.name: f.default for f in dataclasses.fields(cls)}
+
+    @classmethod
+    def from_dict(cls, overrides: dict | None = None) -> ObservationConfig:
+        """The defaults with `overrides` applied; unknown keys are an error."""
+        overrides = dict(overrides or {})
+        unknown = sorted(set(overrides) - set(cls.default_config()))
+        if unknown:
+            raise ValueError(f"unknown ObservationConfig keys: {', '.join(unknown)}")
+        return cls(**{**cls.default_config(), **overrides})
+
+
+@dataclass(frozen=True)
+class BevFrame:
+    """Ego-frame metres <-> raster pixels. Pixel (row, col) covers the continuous square
+    [col, col + 1) x [row, row + 1) of `u = width / 2 - y / res`, `v = height - (x + behind) / res`."""
+
+    height: int
+    width: int
+    resolution: float
+    behind: float
+
+    @classmethod
+    def of(cls, config: ObservationConfig) -> BevFrame:
+        return cls(config.bev_height, config.bev_width, config.bev_resolution, config.bev_behind)
+
+    def to_pixels(self, xy_local) -> np.ndarray:
+        """Continuous (u, v) = (column, row) coordinates (..., 2) of ego-frame points (..., 2)."""
+        xy = np.asarray(xy_local, dtype=np.float64)
+        u = self.width / 2 - xy[..., 1] / self.resolution
+        v = self.height - (xy[..., 0] + self.behind) / self.resolution
+        return np.stack([u, v], axis=-1)
+
+    def pixel_of(self, xy_local) -> tuple[int, int]:
+        """(row, col) of the pixel holding one ego-frame point."""
+        u, v = self.to_pixels(xy_local)
+        return int(np.floor(v)), int(np.floor(u))
+
+    @property
+    def radius(self) -> float:
+        """[m] radius around the ego of a disc that holds the whole raster."""
+        ahead = self.height * self.resolution - self.behind
+        return float(np.hypot(max(ahead, self.behind), self.width * self.resolution / 2)) + self.resolution
+
+
+def observation_space(config: ObservationConfig | None = None) -> spaces.Dict:
+    config = config or ObservationConfig()
+    return spaces.Dict(_spaces(config))
+
+
+def _box(low, high, shape, dtype=np.float32) -> spaces.Box:
+    low = np.broadcast_to(np.asarray(low, dtype=np.float64), shape)
+    high = np.broadcast_to(np.asarray(high, dtype=np.float64), shape)
+    return spaces.Box(low=low.astype(dtype), high=high.astype(dtype), shape=shape, dtype=dtype)
+
+
+def _bounds(config: ObservationConfig) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    pi = np.pi
+    ego = np.array([POSITION_BOUND, POSITION_BOUND, pi, SPEED_BOUND, SPEED_BOUND, ACCEL_BOUND, ACCEL_BOUND,
+                    YAW_RATE_BOUND, STEERING_BOUND])
+    r = config.object_radius
+    objects_low = np.array([-r, -r, -pi, 0.0, 0.0, -SPEED_BOUND, -SPEED_BOUND, 0.0])
+    objects_high = np.array([r, r, pi, SIZE_BOUND, SIZE_BOUND, SPEED_BOUND, SPEED_BOUND, 1.0])
+    m = config.map_radius
+    return {
+        "ego_history": (-ego, ego),
+        "objects": (objects_low, objects_high),
+        "map_polylines": (np.array([-m, -m]), np.array([m, m])),
+        "map_features": (np.zeros(3), np.array([1.0, 1.0, SPEED_LIMIT_BOUND])),
+    }
+
+
+def _spaces(config: ObservationConfig) -> dict[str, spaces.Space]:
+    bounds = _bounds(config)
+    n, p = config.max_objects, config.max_polylines
+    result = {
+        "ego_history": _box(*bounds["ego_history"], (HISTORY_STEPS + 1, len(EGO_FEATURES))),
+        "objects": _box(*bounds["objects"], (n, len(OBJECT_FEATURES))),
+        "objects_mask": _box(0, 1, (n,), np.int8),
+        "map_polylines": _box(*bounds["map_polylines"], (p, config.polyline_points, 2)),
+        "map_features": _box(*bounds["map_features"], (p, len(MAP_FEATURES))),
+        "map_mask": _box(0, 1, (p,), np.int8),
+        "command": spaces.Discrete(len(Command)),
+    }
+    if config.bev:
+        result["bev"] = _box(0, 1, (len(BEV_CHANNELS), config.bev_height, config.bev_width), np.uint8)
+    return result
+
+
+def _clipped(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return np.clip(np.nan_to_num(values, nan=0.0), low, high).astype(np.float32)
+
+
+# -- parts ---------------------------------------------------------------------------------------
+def ego_history(snapshot: Snapshot) -> np.ndarray:
+    """(HISTORY_STEPS + 1, 9) float64; a shorter history is padded at the front with its oldest row."""
+    ego = snapshot.ego
+    rows = np.concatenate([
+        poses_to_local(ego.pose, ego.pose[-1]),
+        ego.velocity, ego.acceleration, ego.yaw_rate[:, None], ego.steering_angle[:, None],
+    ], axis=1)[-(HISTORY_STEPS + 1):]
+    rows[-1, :3] = 0.0  # exactly zero, whatever the rounding of the transform
+    if len(rows) < HISTORY_STEPS + 1:
+        rows = np.concatenate([np.repeat(rows[:1], HISTORY_STEPS + 1 - len(rows), axis=0), rows])
+    return rows
+
+
+def nearby_objects(snapshot: Snapshot, config: ObservationConfig) -> np.ndarray:
+    """(K, 8) float64 rows of the objects within `object_radius`, nearest first, K <= max_objects."""
+    objects, pose = snapshot.objects, snapshot.ego_pose
+    if len(objects) == 0:
+        return np.zeros((0, len(OBJECT_FEATURES)))
+    xy = to_local(objects.center, pose)
+    distance = np.hypot(xy[:, 0], xy[:, 1])
+    order = np.lexsort((objects.ids, distance))
+    order = order[distance[order] <= config.object_radius][: config.max_objects]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    v = objects.velocity[order]
+    velocity = np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], axis=-1)
+    return np.column_stack([
+        xy[order], wrap_angle(objects.heading[order] - pose[2]), objects.length[order], objects.width[order],
+        velocity, (objects.types[order] == ObjectType.STATIC).astype(np.float64),
+    ])
+
+
+def _disc_pieces(points: np.ndarray, radius: float) -> list[np.ndarray]:
+    """The runs of a polyline (P, 2) inside the disc |p| <= radius, each extended to the exact crossings.
+    (A segment whose both ends lie outside but that cuts the disc is missed: lanes are sampled at 1 m.)"""
+    inside = np.hypot(points[:, 0], points[:, 1]) <= radius
+    if not inside.any():
+        return []
+    edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # run = [start, stop)
+    pieces = []
+    for start, stop in zip(starts, stops, strict=True):
+        run = [points[start:stop]]
+        if start > 0:
+            run.insert(0, _crossing(points[start - 1], points[start], radius)[None])
+        if stop < len(points):
+            run.append(_crossing(points[stop], points[stop - 1], radius)[None])
+        piece = np.concatenate(run)
+        if len(piece) >= 2:
+            pieces.append(piece)
+    return pieces
+
+
+def _crossing(outside: np.ndarray, inside: np.ndarray, radius: float) -> np.ndarray:
+    """The point of segment outside -> inside on the circle |p| = radius."""
+    d = inside - outside
+    a, b, c = d @ d, 2 * outside @ d, outside @ outside - radius**2
+    if a <= 0:
+        return inside
+    t = (-b - np.sqrt(max(b * b - 4 * a * c, 0.0))) / (2 * a)
+    return outside + np.clip(t, 0.0, 1.0) * d
+
+
+def _resample(piece: np.ndarray, count: int) -> np.ndarray:
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(piece, axis=0).T))])
+    if arc[-1] <= 0:
+        return np.repeat(piece[:1], count, axis=0)
+    stations = np.linspace(0.0, arc[-1], count)
+    return np.stack([np.interp(stations, arc, piece[:, k]) for k in (0, 1)], axis=-1)
+
+
+def map_polylines(snapshot: Snapshot, config: ObservationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(K, polyline_points, 2) ego-frame centerline pieces and their (K, 3) features, K <= max_polylines."""
+    pose = snapshot.ego_pose
+    entries = []
+    for lane in snapshot.map.lanes:
+        local = to_local(lane.centerline, pose)
+        for index, piece in enumerate(_disc_pieces(local, config.map_radius)):
+            distance = float(np.min(np.hypot(piece[:, 0], piece[:, 1])))
+            entries.append(((not lane.on_route, distance, lane.id, index), piece, lane))
+    entries.sort(key=lambda entry: entry[0])
+    entries = entries[: config.max_polylines]
+    points = np.zeros((len(entries), config.polyline_points, 2))
+    features = np.zeros((len(entries), len(MAP_FEATURES)))
+    for row, (_, piece, lane) in enumerate(entries):
+        points[row] = _resample(piece, config.polyline_points)
+        features[row] = [float(lane.on_route), float(lane.in_intersection), lane.speed_limit]
+    return points, features
+
+
+# -- BEV -----------------------------------------------------------------------------------------
+def _polygons(geometry) -> list[shapely.Polygon]:
+    return [part for part in shapely.get_parts(geometry) if isinstance(part, shapely.Polygon) and not part.is_empty]
+
+
+def _fill(draw: ImageDraw.ImageDraw, frame: BevFrame, pose, ring_xy: np.ndarray, value: int) -> None:
+    pixels = frame.to_pixels(to_local(ring_xy, pose)) - 0.5  # PIL's integer coordinates are pixel centres
+    if len(pixels) >= 3:
+        draw.polygon([tuple(p) for p in pixels.tolist()], fill=value)
+
+
+def _fill_area(draw, frame, pose, geometry, window: tuple[float, float, float, float]) -> None:
+    clipped = shapely.clip_by_rect(geometry, *window)
+    for polygon in _polygons(clipped):
+        _fill(draw, frame, pose, shapely.get_coordinates(polygon.exterior), 1)
+        for hole in polygon.interiors:
+            _fill(draw, frame, pose, shapely.get_coordinates(hole), 0)
+
+
+def bev_raster(snapshot: Snapshot, config: ObservationConfig) -> np.ndarray:
+    """(3, H, W) uint8 in {0, 1}: drivable area, on-route lanes, object boxes."""
+    frame = BevFrame.of(config)
+    pose = snapshot.ego_pose
+    r = frame.radius
+    window = (pose[0] - r, pose[1] - r, pose[0] + r, pose[1] + r)
+    size = (config.bev_width, config.bev_height)
+    channels = []
+
+    image = Image.new("L", size, 0)
+    _fill_area(ImageDraw.Draw(image), frame, pose, snapshot.map.drivable_area, window)
+    channels.append(image)
+
+    image = Image.new("L", size, 0)
+    draw = ImageDraw.Draw(image)
+    box = shapely.box(*window)
+    for lane in snapshot.map.lanes:
+        if lane.on_route and shapely.intersects(lane.polygon, box):
+            _fill_area(draw, frame, pose, lane.polygon, window)
+    channels.append(image)
+
+    image = Image.new("L", size, 0)
+    draw = ImageDraw.Draw(image)
+    objects = snapshot.objects
+    if len(objects):
+        near = np.hypot(*(objects.center - pose[:2]).T) <= r + np.hypot(objects.length, objects.width) / 2
+        for corners in objects.corners()[near]:
+            _fill(draw, frame, pose, corners, 1)
+    channels.append(image)
+    return np.stack([np.asarray(channel, dtype=np.uint8) for channel in channels])
+
+
+# -- the observation -----------------------------------------------------------------------------
+def build_observation(snapshot: Snapshot, config: ObservationConfig | None = None) -> dict[str, np.ndarray]:
+    """The observation of `snapshot`: fresh arrays, keys in the order of `observation_space(config)`."""
+    config = config or ObservationConfig()
+    bounds = _bounds(config)
+
+    objects = np.zeros((config.max_objects, len(OBJECT_FEATURES)))
+    rows = nearby_objects(snapshot, config)
+    objects[: len(rows)] = rows
+    objects_mask = np.zeros(config.max_objects, np.int8)
+    objects_mask[: len(rows)] = 1
+
+    points = np.zeros((config.max_polylines, config.polyline_points, 2))
+    features = np.zeros((config.max_polylines, len(MAP_FEATURES)))
+    lane_points, lane_features = map_polylines(snapshot, config)
+    points[: len(lane_points)] = lane_points
+    features[: len(lane_features)] = lane_features
+    map_mask = np.zeros(config.max_polylines, np.int8)
+    map_mask[: len(lane_points)] = 1
+
+    observation = {
+        "ego_history": _clipped(ego_history(snapshot), *bounds["ego_history"]),
+        "objects": _clipped(objects, *bounds["objects"]),
+        "objects_mask": objects_mask,
+        "map_polylines": _clipped(points, *bounds["map_polylines"]),
+        "map_features": _clipped(features, *bounds["map_features"]),
+        "map_mask": map_mask,
+        "command": np.int64(int(snapshot.command)),
+    }
+    if config.bev:
+        observation["bev"] = bev_raster(snapshot, config)
+    return observation
+
+
+__all__ = [
+    "ObservationConfig", "BevFrame", "observation_space", "build_observation", "ego_history", "nearby_objects",
+    "map_polylines", "bev_raster", "EGO_FEATURES", "OBJECT_FEATURES", "MAP_FEATURES", "BEV_CHANNELS",
+]

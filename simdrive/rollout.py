@@ -1,0 +1,86 @@
+"""Closed-loop execution of an agent on one scene: plan every 0.5 s, track at 10 Hz, traffic reacts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import shapely
+
+from simdrive.agents.base import Agent, SceneInfo
+from simdrive.observe import ObservationConfig, build_observation
+from simdrive.scenarios import SceneRef
+from simdrive.types import STEPS_PER_PLAN_POSE, EgoStates, Snapshot, Trajectory
+from simdrive.world import World
+from simdrive.world.human import HumanLog, record_human
+
+# Which observation keys each declared agent input brings.
+INPUT_KEYS = {
+    "ego_history": ("ego_history",),
+    "objects": ("objects", "objects_mask"),
+    "map": ("map_polylines", "map_features", "map_mask"),
+    "command": ("command",),
+    "bev": ("bev",),
+}
+
+
+def agent_observation(snapshot: Snapshot, agent: Agent, config: ObservationConfig | None = None) -> dict:
+    config = config or ObservationConfig()
+    if "bev" in agent.inputs and not config.bev:
+        config = replace(config, bev=True)
+    full = build_observation(snapshot, config)
+    observation = {key: full[key] for name in agent.inputs for key in INPUT_KEYS[name]}
+    if agent.privileged:
+        observation["snapshot"] = snapshot
+    return observation
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    token: str
+    agent: str
+    ego: EgoStates  # from t = 0 to the last simulated step
+    plans: tuple[Trajectory, ...]
+    collision_step: int | None  # first step with a highway-env collision of the ego
+    offroad_step: int | None  # first step with an ego corner outside the drivable area
+    progress: float  # [m] along the route
+    route_length: float  # [m] from the start position to the route's end
+
+
+def run_closed_loop(scene: SceneRef, agent: Agent, replan_steps: int = STEPS_PER_PLAN_POSE,
+                    human_log: HumanLog | None = None, stop_on_collision: bool = False) -> ClosedLoopResult:
+    world = World.from_scene(scene)
+    if agent.privileged and human_log is None:
+        human_log = record_human(world)
+    agent.reset(SceneInfo(scene.token, scene.family, scene.seed))
+    start = float(world.route.project(world.ego.state[:2]))
+    plans, collision_step, offroad_step = [], None, None
+    first_step = world.step_count
+    while not world.done:
+        snapshot = world.snapshot(human_log.future(world.step_count) if human_log else None)
+        plan = agent.plan(agent_observation(snapshot, agent))
+        plans.append(plan)
+        world.set_plan(plan)
+        for _ in range(replan_steps):
+            world.step()
+            corners = world.history().corners()[-1]
+            if offroad_step is None and not shapely.contains_xy(world.map.drivable_area, corners).all():
+                offroad_step = world.step_count
+            if collision_step is None and world.crashed:
+                collision_step = world.step_count
+            if world.done:
+                break
+        if stop_on_collision and collision_step is not None:
+            break
+    progress = float(world.route.project(world.ego.state[:2])) - start
+    return ClosedLoopResult(
+        token=scene.token, agent=agent.name, ego=world.ego_record.states(first_step), plans=tuple(plans),
+        collision_step=collision_step, offroad_step=offroad_step, progress=progress,
+        route_length=float(world.route.arc_length[-1]) - start,
+    )
+
+
+def position_errors(tracked: EgoStates, reference: EgoStates) -> np.ndarray:
+    """Distances between rear-axle positions at equal steps."""
+    count = min(len(tracked), len(reference))
+    return np.linalg.norm(tracked.pose[:count, :2] - reference.pose[:count, :2], axis=1)

@@ -1,0 +1,50 @@
+"""The human reference driver's log: the ego driven by IDM + MOBIL along its route, recorded at 10 Hz.
+
+This is the "human log" of EPDMS (its filter and stage-two start points) and of training data. It is
+recorded on a copy of the world, so the world it came from is left at its own step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from simdrive import frames
+from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE, EgoStates, ObjectStates, Trajectory
+from simdrive.world.world import World
+
+HORIZON_STEPS = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps = 4 s
+
+
+@dataclass(frozen=True)
+class HumanLog:
+    token: str
+    ego: EgoStates  # from the earliest recorded history step to end_step + 4 s
+    objects: tuple[ObjectStates, ...]  # the other objects at each step from `first_step`
+    first_step: int  # the step of objects[0]
+
+    def index(self, step: int) -> int:
+        return int(np.searchsorted(np.round(self.ego.time * 10).astype(int), step))
+
+    def future(self, step: int) -> Trajectory:
+        """The human's next 4 s from `step` as a plan in the ego frame of that step."""
+        i = self.index(step)
+        rows = np.minimum(i + STEPS_PER_PLAN_POSE * np.arange(1, PLAN_POSES + 1), len(self.ego) - 1)
+        return Trajectory(frames.poses_to_local(self.ego.pose[rows], self.ego.pose[i]))
+
+    def states(self, start: int, stop: int) -> EgoStates:
+        return self.ego[self.index(start):self.index(stop)]
+
+
+def record_human(world: World, extra_steps: int = HORIZON_STEPS) -> HumanLog:
+    """Drive a copy of `world` as the human from its current step to its end plus `extra_steps`."""
+    log_world = world.copy()
+    if log_world.ego.tracking:
+        raise ValueError("the human log starts from a world whose ego is still the human driver")
+    first = log_world.step_count
+    objects = [log_world.objects()]
+    while log_world.step_count < log_world.end_step + extra_steps:
+        log_world.step()
+        objects.append(log_world.objects())
+    return HumanLog(token=world.token, ego=log_world.ego_record.states(), objects=tuple(objects), first_step=first)

@@ -1,0 +1,200 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import shapely
+from highway_env.envs import IntersectionEnv
+from highway_env.vehicle.behavior import IDMVehicle
+
+from simdrive.frames import wrap_angle
+from simdrive.scenarios import family_names
+from simdrive.types import HISTORY_STEPS, Command, ObjectType, Trajectory
+from simdrive.world import World
+from simdrive.world.geometry import lane_index
+from simdrive.world.roads import isolated_vehicle_classes
+
+
+@pytest.mark.parametrize("family", family_names())
+def test_every_family_builds_with_history_at_t0(family):
+    world = World.build(family, 7)
+    snapshot = world.snapshot()
+    assert snapshot.step == 0 and world.step_count == 0
+    assert len(snapshot.ego) == HISTORY_STEPS + 1
+    assert np.allclose(snapshot.ego.time, np.arange(-HISTORY_STEPS, 1) / 10)
+    assert len(snapshot.objects) > 0
+    assert len(set(snapshot.objects.ids.tolist())) == len(snapshot.objects)
+    assert 0 not in snapshot.objects.ids  # the ego's id
+    assert any(lane.on_route for lane in snapshot.map.lanes)
+    corners = snapshot.ego.corners()[-1]
+    assert shapely.contains_xy(snapshot.map.drivable_area, corners).all()
+
+
+def test_snapshot_is_immutable():
+    snapshot = World.build("highway_sparse", 1).snapshot()
+    with pytest.raises(ValueError):
+        snapshot.ego.pose[0, 0] = 1.0
+    with pytest.raises(AttributeError):
+        snapshot.step = 3
+
+
+def test_lane_geometry_in_simdrive_frame():
+    world = World.build("highway_sparse", 1)
+    lane = world.map.lane("0:1:0")
+    # lane 0 is the leftmost lane of highway-env's straight road (y_hw = 0): in simdrive, y = 0 with the
+    # others to the right (negative y); its left boundary lies to its left
+    assert np.allclose(lane.centerline[:, 1], 0.0)
+    assert np.allclose(world.map.lane("0:1:1").centerline[:, 1], -4.0)
+    assert np.allclose(lane.left_boundary[:, 1], 2.0) and np.allclose(lane.right_boundary[:, 1], -2.0)
+    # highway-env draws a shared line once, as the left line of the lane to the right
+    assert lane.left_line == "continuous_line" and lane.right_line == "none"
+    assert world.map.lane("0:1:1").left_line == "striped"
+    assert np.allclose(lane.direction, 0.0)
+
+
+def test_object_ids_are_stable_and_motion_is_consistent():
+    world = World.build("highway_dense", 3)
+    before = world.objects()
+    for _ in range(10):
+        world.step()
+    after = world.objects()
+    common, i, j = np.intersect1d(before.ids, after.ids, return_indices=True)
+    assert len(common) > 5
+    moved = after.center[j] - before.center[i]
+    predicted = (before.velocity[i] + after.velocity[j]) / 2 * 1.0
+    assert np.median(np.linalg.norm(moved - predicted, axis=1)) < 1.0
+    assert set(world.objects().types.tolist()) == {ObjectType.VEHICLE}
+    merge = World.build("merge", 3).objects()
+    assert ObjectType.STATIC in merge.types.tolist()  # the obstacle at the end of the merge lane
+
+
+def _rollout_digest(family, seed):
+    world = World.build(family, seed)
+    world.execute(Trajectory(np.c_[np.arange(1, 9) * 10.0, np.zeros(8), np.zeros(8)]), 20)
+    objects = world.objects()
+    return np.concatenate([world.ego.state, objects.center.ravel(), objects.velocity.ravel()])
+
+
+def test_same_seed_same_world_and_seeds_differ():
+    assert np.array_equal(_rollout_digest("roundabout", 5), _rollout_digest("roundabout", 5))
+    assert not np.array_equal(_rollout_digest("roundabout", 5)[:6], _rollout_digest("roundabout", 6)[:6])
+
+
+def test_identical_rollouts_across_processes_and_hash_seeds():
+    code = ("import numpy as np, hashlib; from tests.test_world import _rollout_digest as d; "
+            "print(hashlib.sha256(np.concatenate([d('intersection', 2), d('highway_dense', 2)]).tobytes()).hexdigest())")
+    outputs = []
+    for hash_seed in ("0", "12345"):
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                              env={"PYTHONHASHSEED": hash_seed, "PATH": "/usr/bin:/bin"}, cwd=_root())
+        outputs.append(done.stdout.strip())
+    assert outputs[0] == outputs[1] and len(outputs[0]) == 64
+
+
+def _root():
+    from pathlib import Path
+
+    return str(Path(__file__).resolve().parents[1])
+
+
+def test_no_class_attribute_leak_between_scenarios():
+    """Pitfall 2: intersection-v0 rewrites IDMVehicle's class attributes; our scenes must not."""
+    names = ["DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "TIME_WANTED", "DELTA", "POLITENESS"]
+    classes = {name: getattr(IDMVehicle, name) for name in names}
+    first = _rollout_digest("highway_dense", 11)
+    World.build("intersection", 1).execute(Trajectory(np.zeros((8, 3))), 10)
+    with isolated_vehicle_classes():
+        IntersectionEnv().reset(seed=0)  # stock highway-env leaks into the classes; the worlds must not care
+        assert IDMVehicle.DISTANCE_WANTED == 7
+        leaked = _rollout_digest("highway_dense", 11)
+    assert IDMVehicle.DISTANCE_WANTED == classes["DISTANCE_WANTED"]  # and the context restored them
+    after = _rollout_digest("highway_dense", 11)
+    assert np.array_equal(first, after) and np.array_equal(first, leaked)
+    for name in ("TIME_WANTED", "DELTA", "POLITENESS"):
+        assert getattr(IDMVehicle, name) == classes[name]
+
+
+def test_world_restores_class_attributes_changed_by_stock_envs():
+    saved = IDMVehicle.DISTANCE_WANTED
+    IntersectionEnv().reset(seed=0)  # leaves DISTANCE_WANTED 7, COMFORT_ACC_MAX 6, COMFORT_ACC_MIN -3
+    leaked = IDMVehicle.DISTANCE_WANTED
+    try:
+        world = World.build("highway_sparse", 1)
+        # every traffic vehicle carries the family's own drivers, whatever the classes say
+        for vehicle in world.road.vehicles[1:]:
+            assert 8.0 <= vehicle.DISTANCE_WANTED <= 12.0
+        assert world.ego.DISTANCE_WANTED == 10.0 and world.ego.COMFORT_ACC_MAX == 3.0
+    finally:
+        for name, value in {"DISTANCE_WANTED": saved, "COMFORT_ACC_MAX": 3.0, "COMFORT_ACC_MIN": -5.0}.items():
+            setattr(IDMVehicle, name, value)
+    assert leaked == 7  # what stock highway-env does (the reason for this test)
+
+
+def test_no_reversing_in_tracked_or_human_mode():
+    """Pitfall 4: highway-env lets vehicles reverse to -40 m/s; the ego never goes below zero."""
+    world = World.build("highway_sparse", 2)
+    backwards = Trajectory(np.c_[-np.arange(1, 9) * 5.0, np.zeros(8), np.zeros(8)])
+    speeds = []
+    for _ in range(8):
+        world.execute(backwards, 5)
+        speeds.append(world.ego.speed)
+    assert min(speeds) >= 0.0 and speeds[-1] < 0.5
+    assert np.all(world.ego_record.states().speed >= 0.0)
+    # human mode: a stopped car right ahead makes IDM brake hard, never into reverse
+    human = World.build("highway_sparse", 2)
+    leader = human.road.vehicles[1]
+    lane = human.road.network.get_lane(human.ego.lane_index)
+    s, _ = lane.local_coordinates(human.ego.position)
+    leader.position = lane.position(s + 12.0, 0)
+    leader.heading = lane.heading_at(s + 12.0)
+    leader.speed = 0.0
+    leader.enable_lane_change = False
+    leader.target_speed = 0.0
+    human.ego.enable_lane_change = False
+    for _ in range(40):
+        human.step()
+    assert np.all(human.ego_record.states().speed >= 0.0)
+
+
+def test_steps_are_integers_and_times_exact():
+    """Pitfall 5: env.time accumulates floats; simdrive counts steps."""
+    world = World.build("highway_sparse", 2)
+    for _ in range(123):
+        world.step()
+    assert world.step_count == 123 and isinstance(world.step_count, int)
+    assert world.snapshot().time == 123 * 0.1
+    assert world.snapshot().ego.time[-1] == 12.3
+
+
+def test_tracked_ego_follows_a_lane_keeping_plan():
+    world = World.build("highway_sparse", 4)
+    speed = world.ego.speed
+    plan = Trajectory(np.c_[np.arange(1, 9) * 0.5 * speed, np.zeros(8), np.zeros(8)])
+    start = world.ego.state.copy()
+    world.execute(plan, 40)
+    travelled = world.ego.state[:2] - start[:2]
+    assert abs(np.hypot(*travelled) - 4.0 * speed) < 0.5
+    assert abs(wrap_angle(world.ego.state[2] - start[2])) < 0.01
+
+
+@pytest.mark.parametrize("goal, command", [("o1", Command.LEFT), ("o2", Command.STRAIGHT), ("o3", Command.RIGHT)])
+def test_navigation_command_at_the_intersection(goal, command):
+    seed = next(s for s in range(50) if World.build("intersection", s).route.lane_ids[-1].split(":")[1] == goal)
+    world = World.build("intersection", seed)
+    seen = set()
+    for _ in range(120):
+        seen.add(world.command())
+        world.step()
+    assert command in seen
+    assert ({Command.LEFT, Command.RIGHT} - {command}).isdisjoint(seen)
+
+
+def test_highway_command_is_straight_even_while_changing_lanes():
+    world = World.build("highway_dense", 1000)
+    commands = set()
+    lanes = set()
+    while not world.done:
+        commands.add(world.command())
+        lanes.add(lane_index(world.current_lane_id())[2])
+        world.step()
+    assert commands <= {Command.STRAIGHT, Command.UNKNOWN} and Command.STRAIGHT in commands
