@@ -44,23 +44,56 @@ def _cmd_scenarios_show(args) -> int:
     return 0
 
 
+def _at(step) -> str:
+    return "no" if step is None else f"yes, at t = {step / 10:.1f} s"
+
+
 def _cmd_sim(args) -> int:
     from simdrive.agents import load_agent
     from simdrive.rollout import run_closed_loop
-    from simdrive.scenarios import scene
+    from simdrive.scenarios import scene, split_scenes
 
-    ref = scene(args.scenario)
+    if (args.scenario is None) == (args.split is None):
+        raise ScenarioError("give exactly one of --scenario TOKEN or --split NAME")
     agent = load_agent(args.agent)
-    result = run_closed_loop(ref, agent, replan_steps=args.replan_steps)
-    ego = result.ego
-    print(f"scene {result.token}  agent {result.agent}  {len(result.plans)} plans, {len(ego) - 1} steps "
-          f"({ego.time[-1]:.1f} s)")
-    print(f"  progress      {result.progress:8.1f} m of {result.route_length:.1f} m of route")
-    print(f"  speed         mean {ego.speed.mean():.1f} m/s, final {ego.speed[-1]:.1f} m/s")
-    def at(step):
-        return "no" if step is None else f"yes, at t = {step / 10:.1f} s"
-    print(f"  collision     {at(result.collision_step)}")
-    print(f"  off-road      {at(result.offroad_step)}")
+    if args.scenario:
+        result = run_closed_loop(scene(args.scenario), agent, replan_steps=args.replan_steps)
+        ego = result.ego
+        print(f"scene {result.token}  agent {result.agent}  {len(result.plans)} plans, {len(ego) - 1} steps "
+              f"({ego.time[-1]:.1f} s)")
+        print(f"  progress      {result.progress:8.1f} m of {result.route_length:.1f} m of route")
+        print(f"  speed         mean {ego.speed.mean():.1f} m/s, final {ego.speed[-1]:.1f} m/s")
+        print(f"  collision     {_at(result.collision_step)}")
+        print(f"  off-road      {_at(result.offroad_step)}")
+        return 0
+    return _sim_split(args, agent, split_scenes(args.split), run_closed_loop)
+
+
+def _sim_split(args, agent, scenes, run_closed_loop) -> int:
+    import csv
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    rows = []
+    for ref in tqdm(scenes, desc=f"{agent.name} on {args.split}", unit="scene"):
+        result = run_closed_loop(ref, agent, replan_steps=args.replan_steps)
+        rows.append({"token": ref.token, "family": ref.family, "seed": ref.seed, "agent": agent.name,
+                     "progress_m": f"{result.progress:.3f}", "collision": int(result.collision_step is not None),
+                     "offroad": int(result.offroad_step is not None),
+                     "mean_speed": f"{result.ego.speed.mean():.3f}"})
+    out = Path(args.out) / f"sim_{args.split}_{agent.name}.csv"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    count = len(rows)
+    collisions = sum(r["collision"] for r in rows)
+    offroad = sum(r["offroad"] for r in rows)
+    progress = sum(float(r["progress_m"]) for r in rows) / count
+    print(f"{agent.name} on {args.split}: {count} scenes, collisions {collisions} ({collisions / count:.0%}), "
+          f"off-road {offroad} ({offroad / count:.0%}), mean progress {progress:.1f} m  -> {out}")
     return 0
 
 
@@ -84,7 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     show.set_defaults(func=_cmd_scenarios_show)
 
     sim = commands.add_parser("sim", help="drive one scene closed loop with an agent and report what happened")
-    sim.add_argument("--scenario", required=True, help="scene token, e.g. highway_dense-001000")
+    sim.add_argument("--scenario", help="scene token, e.g. highway_dense-001000")
+    sim.add_argument("--split", help="drive every scene of a split (CSV per scene under --out)")
+    sim.add_argument("--out", default="runs", help="output folder for --split (default runs/)")
     sim.add_argument("--agent", default="constant_velocity", help="agent name or package.module:Class")
     sim.add_argument("--replan-steps", type=int, default=5, help="10 Hz steps between plans (default 5)")
     sim.set_defaults(func=_cmd_sim)

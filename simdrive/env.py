@@ -19,7 +19,8 @@ from PIL import Image, ImageDraw
 
 from simdrive.frames import to_local
 from simdrive.observe import BevFrame, ObservationConfig, build_observation, observation_space
-from simdrive.scenarios import SceneRef, scene as scene_ref, split_scenes
+from simdrive.scenarios import SceneRef, split_scenes
+from simdrive.scenarios import scene as scene_ref
 from simdrive.types import PLAN_DT, PLAN_POSES, SIM_DT, ObjectType, Snapshot, Trajectory
 from simdrive.world.world import World
 
@@ -73,7 +74,8 @@ class SimDriveEnv(gymnasium.Env):
                  progress_scale: float = PROGRESS_SCALE, collision_penalty: float = COLLISION_PENALTY,
                  offroad_penalty: float = OFFROAD_PENALTY, goal_tolerance: float = GOAL_TOLERANCE):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+            modes = self.metadata["render_modes"]
+            raise ValueError(f"render_mode must be one of {modes} or None, got {render_mode!r}")
         if int(replan_steps) < 1:
             raise ValueError(f"replan_steps must be at least 1, got {replan_steps!r}")
         if not progress_scale > 0:
@@ -88,6 +90,8 @@ class SimDriveEnv(gymnasium.Env):
             observation = ObservationConfig.from_dict(observation)
         self.observation_config = observation or ObservationConfig()
         self.render_mode = render_mode
+        # one rendered frame per env step
+        self.metadata = {**self.metadata, "render_fps": 1.0 / (self.replan_steps * SIM_DT)}
         self.progress_scale = float(progress_scale)
         self.collision_penalty = float(collision_penalty)
         self.offroad_penalty = float(offroad_penalty)
@@ -130,7 +134,8 @@ class SimDriveEnv(gymnasium.Env):
             raise RuntimeError("call reset() before step()")
         poses = np.asarray(action, dtype=np.float64)
         if poses.shape != (PLAN_POSES, 3):
-            raise ValueError(f"the action must be a ({PLAN_POSES}, 3) plan of ego-frame poses, got {poses.shape}")
+            raise ValueError(f"the action must be a ({PLAN_POSES}, 3) plan of ego-frame poses, "
+                             f"got {poses.shape}")
         self.world.execute(Trajectory(poses, dt=PLAN_DT), self.replan_steps)
         self._steps += 1
         before, self._route_position = self._route_position, self._project()
@@ -143,7 +148,8 @@ class SimDriveEnv(gymnasium.Env):
         terminated = bool(crashed or offroad or goal)
         truncated = bool(self.world.done and not terminated)
         info = self._info(progress=progress, offroad=offroad, goal=goal)
-        return build_observation(self._snapshot, self.observation_config), float(reward), terminated, truncated, info
+        obs = build_observation(self._snapshot, self.observation_config)
+        return obs, float(reward), terminated, truncated, info
 
     def render(self):
         if self.render_mode != "rgb_array" or self._snapshot is None:
@@ -177,7 +183,8 @@ class SimDriveEnv(gymnasium.Env):
 
     def _offroad(self) -> bool:
         corners = self._snapshot.ego.corners()[-1]
-        return not bool(np.all(shapely.contains_xy(self.world.map.drivable_area, corners[:, 0], corners[:, 1])))
+        inside = shapely.contains_xy(self.world.map.drivable_area, corners[:, 0], corners[:, 1])
+        return not bool(np.all(inside))
 
     def _info(self, progress: float, offroad: bool, goal: bool = False) -> dict[str, Any]:
         world = self.world
@@ -198,8 +205,8 @@ def render_frame(snapshot: Snapshot, size: int = RENDER_SIZE, resolution: float 
     image = Image.new("RGB", (size, size), _COLOURS["background"])
     draw = ImageDraw.Draw(image)
 
-    def pixels(xy) -> list[tuple[float, float]]:
-        return [tuple(p) for p in (frame.to_pixels(to_local(xy, pose)) - 0.5).tolist()]
+    def pixels(xy) -> list[float]:  # PIL's flat [x0, y0, x1, y1, ...]; its integers are pixel centres
+        return (frame.to_pixels(to_local(xy, pose)) - 0.5).ravel().tolist()
 
     r = frame.radius
     window = (pose[0] - r, pose[1] - r, pose[0] + r, pose[1] + r)
@@ -213,16 +220,34 @@ def render_frame(snapshot: Snapshot, size: int = RENDER_SIZE, resolution: float 
     lanes = [lane for lane in snapshot.map.lanes if shapely.intersects(lane.polygon, box)]
     for lane in lanes:
         if lane.on_route:
-            draw.polygon(pixels(shapely.get_coordinates(lane.polygon.exterior)), fill=_COLOURS["route"])
+            for polygon in shapely.get_parts(shapely.clip_by_rect(lane.polygon, *window)):
+                if isinstance(polygon, shapely.Polygon) and not polygon.is_empty:
+                    draw.polygon(pixels(shapely.get_coordinates(polygon.exterior)), fill=_COLOURS["route"])
+    def polyline(points, **style) -> None:
+        for piece in _window_runs(points, pose[:2], r):
+            draw.line(pixels(piece), **style)
+
     for lane in lanes:
-        draw.line(pixels(lane.centerline), fill=_COLOURS["centerline"], width=1)
+        polyline(lane.centerline, fill=_COLOURS["centerline"], width=1)
         for line, kind in ((lane.left_boundary, lane.left_line), (lane.right_boundary, lane.right_line)):
             if kind != "none":
-                draw.line(pixels(line), fill=_COLOURS["line"], width=2 if kind.startswith("continuous") else 1)
-    draw.line(pixels(snapshot.route.centerline), fill=_COLOURS["ego"], width=1)
+                polyline(line, fill=_COLOURS["line"], width=2 if kind.startswith("continuous") else 1)
+    polyline(snapshot.route.centerline, fill=_COLOURS["ego"], width=1)
     objects = snapshot.objects
     for corners, kind in zip(objects.corners(), objects.types, strict=True):
         colour = _COLOURS["static" if kind == ObjectType.STATIC else "vehicle"]
         draw.polygon(pixels(corners), fill=colour, outline=(20, 20, 20))
     draw.polygon(pixels(snapshot.ego.corners()[-1]), fill=_COLOURS["ego"], outline=(20, 20, 20))
     return np.asarray(image, dtype=np.uint8).copy()
+
+
+def _window_runs(points: np.ndarray, center: np.ndarray, radius: float) -> list[np.ndarray]:
+    """The runs of a polyline within the square of half-side `radius` around `center`, each with one
+    point beyond both ends (so lines leave the frame instead of stopping short)."""
+    near = np.all(np.abs(points - center) <= radius, axis=1)
+    inside = near.copy()
+    inside[:-1] |= near[1:]
+    inside[1:] |= near[:-1]
+    edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return [points[a:b] for a, b in zip(starts, stops, strict=True) if b - a >= 2]

@@ -88,9 +88,9 @@ class ObservationConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"ObservationConfig.{name} must be positive, got {getattr(self, name)!r}")
         if self.polyline_points < 2:
-            raise ValueError(f"ObservationConfig.polyline_points must be at least 2, got {self.polyline_points}")
+            raise ValueError(f"ObservationConfig.polyline_points must be >= 2, got {self.polyline_points}")
         if not 0 <= self.bev_behind < self.bev_height * self.bev_resolution:
-            raise ValueError(f"ObservationConfig.bev_behind must lie inside the raster, got {self.bev_behind}")
+            raise ValueError(f"ObservationConfig.bev_behind must lie in the raster, got {self.bev_behind}")
 
     @classmethod
     def default_config(cls) -> dict:
@@ -280,13 +280,14 @@ def map_polylines(snapshot: Snapshot, config: ObservationConfig) -> tuple[np.nda
 
 # -- BEV -----------------------------------------------------------------------------------------
 def _polygons(geometry) -> list[shapely.Polygon]:
-    return [part for part in shapely.get_parts(geometry) if isinstance(part, shapely.Polygon) and not part.is_empty]
+    parts = shapely.get_parts(geometry)
+    return [part for part in parts if isinstance(part, shapely.Polygon) and not part.is_empty]
 
 
 def _fill(draw: ImageDraw.ImageDraw, frame: BevFrame, pose, ring_xy: np.ndarray, value: int) -> None:
     pixels = frame.to_pixels(to_local(ring_xy, pose)) - 0.5  # PIL's integer coordinates are pixel centres
     if len(pixels) >= 3:
-        draw.polygon([tuple(p) for p in pixels.tolist()], fill=value)
+        draw.polygon(pixels.ravel().tolist(), fill=value)
 
 
 def _fill_area(draw, frame, pose, geometry, window: tuple[float, float, float, float]) -> None:
@@ -331,7 +332,7 @@ def bev_raster(snapshot: Snapshot, config: ObservationConfig) -> np.ndarray:
 
 # -- the observation -----------------------------------------------------------------------------
 def build_observation(snapshot: Snapshot, config: ObservationConfig | None = None) -> dict[str, np.ndarray]:
-    """The observation of `snapshot`: fresh arrays, keys in the order of `observation_space(config)`."""
+    """The observation of `snapshot`: fresh arrays, keys sorted as in `observation_space(config)`."""
     config = config or ObservationConfig()
     bounds = _bounds(config)
 
@@ -360,10 +361,11 @@ def build_observation(snapshot: Snapshot, config: ObservationConfig | None = Non
     }
     if config.bev:
         observation["bev"] = bev_raster(snapshot, config)
-    return observation
+    return dict(sorted(observation.items()))  # gymnasium's Dict space sorts its keys
 
 
 __all__ = [
-    "ObservationConfig", "BevFrame", "observation_space", "build_observation", "ego_history", "nearby_objects",
-    "map_polylines", "bev_raster", "EGO_FEATURES", "OBJECT_FEATURES", "MAP_FEATURES", "BEV_CHANNELS",
+    "ObservationConfig", "BevFrame", "observation_space", "build_observation", "ego_history",
+    "nearby_objects", "map_polylines", "bev_raster", "EGO_FEATURES", "OBJECT_FEATURES", "MAP_FEATURES",
+    "BEV_CHANNELS",
 ]

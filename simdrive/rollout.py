@@ -57,7 +57,8 @@ def run_closed_loop(scene: SceneRef, agent: Agent, replan_steps: int = STEPS_PER
     plans, collision_step, offroad_step = [], None, None
     first_step = world.step_count
     while not world.done:
-        snapshot = world.snapshot(human_log.future(world.step_count) if human_log else None)
+        future = human_log.future(world.step_count, world.ego.state[:3]) if human_log else None
+        snapshot = world.snapshot(future)
         plan = agent.plan(agent_observation(snapshot, agent))
         plans.append(plan)
         world.set_plan(plan)

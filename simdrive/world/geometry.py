@@ -16,7 +16,7 @@ from simdrive import frames
 from simdrive.types import Lane, MapGeometry, Route
 
 SAMPLE_SPACING = 1.0  # [m] along lanes
-JUNCTION_PATCH_LENGTH = 4.0  # [m] of each lane end joined into a junction patch
+JUNCTION_PATCH_LENGTH = 8.0  # [m] of each lane end joined into a junction patch (a flare, as real exits have)
 JUNCTION_MAX_GAP = 8.0  # [m] lane ends farther apart than this are not joined
 CLOSING_RADIUS = 0.25  # [m] closes slivers between adjacent lane polygons
 
@@ -53,18 +53,37 @@ def lane_polygon(lane, start: float = 0.0, end: float | None = None) -> shapely.
 
 
 def _junction_patches(network: RoadNetwork) -> list[shapely.Geometry]:
-    patches = []
+    """Convex hulls joining the lane ends that meet at each node: an incoming lane with an outgoing one
+    (closes merge/diverge gaps such as the roundabout's), and two outgoing or two incoming lanes (fills
+    the wedge where lanes split or join). Joints where one lane simply continues the other are skipped."""
+    ends: dict[str, list] = {}  # node -> [(lane, is_incoming)]
     for _from, tos in network.graph.items():
         for _to, lanes in tos.items():
-            for incoming in lanes:
-                tail = lane_polygon(incoming, max(0.0, incoming.length - JUNCTION_PATCH_LENGTH))
-                end_point = incoming.position(incoming.length, 0)
-                for _next, next_lanes in network.graph.get(_to, {}).items():
-                    for outgoing in next_lanes:
-                        if np.linalg.norm(outgoing.position(0, 0) - end_point) > JUNCTION_MAX_GAP:
-                            continue
-                        head = lane_polygon(outgoing, 0.0, min(outgoing.length, JUNCTION_PATCH_LENGTH))
-                        patches.append(shapely.convex_hull(shapely.union(tail, head)))
+            for lane in lanes:
+                ends.setdefault(_to, []).append((lane, True))
+                ends.setdefault(_from, []).append((lane, False))
+
+    def end_pose(lane, incoming):
+        s = lane.length if incoming else 0.0
+        return lane.position(s, 0), lane.heading_at(s)
+
+    def piece(lane, incoming):
+        if incoming:
+            return lane_polygon(lane, max(0.0, lane.length - JUNCTION_PATCH_LENGTH))
+        return lane_polygon(lane, 0.0, min(lane.length, JUNCTION_PATCH_LENGTH))
+
+    patches = []
+    for members in ends.values():
+        for i, (lane_a, in_a) in enumerate(members):
+            point_a, heading_a = end_pose(lane_a, in_a)
+            for lane_b, in_b in members[i + 1:]:
+                point_b, heading_b = end_pose(lane_b, in_b)
+                gap = np.linalg.norm(point_a - point_b)
+                if gap > JUNCTION_MAX_GAP:
+                    continue
+                continuous = in_a != in_b and gap < 0.05 and abs(frames.wrap_angle(heading_a - heading_b)) < 0.05
+                if not continuous:
+                    patches.append(shapely.convex_hull(shapely.union(piece(lane_a, in_a), piece(lane_b, in_b))))
     return patches
 
 

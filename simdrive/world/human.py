@@ -27,11 +27,14 @@ class HumanLog:
     def index(self, step: int) -> int:
         return int(np.searchsorted(np.round(self.ego.time * 10).astype(int), step))
 
-    def future(self, step: int) -> Trajectory:
-        """The human's next 4 s from `step` as a plan in the ego frame of that step."""
+    def future(self, step: int, ego_pose: np.ndarray | None = None) -> Trajectory:
+        """The human's logged poses of the next 4 s from `step`, as a plan in the frame of `ego_pose`
+        (default: the logged pose at `step`). Seen from an ego that drifted off the log, the plan leads
+        back to the logged positions, so replaying the log in closed loop does not accumulate error."""
         i = self.index(step)
         rows = np.minimum(i + STEPS_PER_PLAN_POSE * np.arange(1, PLAN_POSES + 1), len(self.ego) - 1)
-        return Trajectory(frames.poses_to_local(self.ego.pose[rows], self.ego.pose[i]))
+        origin = self.ego.pose[i] if ego_pose is None else ego_pose
+        return Trajectory(frames.poses_to_local(self.ego.pose[rows], origin))
 
     def states(self, start: int, stop: int) -> EgoStates:
         return self.ego[self.index(start):self.index(stop)]

@@ -1,0 +1,69 @@
+"""The human reference driver and the tracker against it."""
+
+import numpy as np
+import pytest
+import shapely
+
+from simdrive.rollout import position_errors
+from simdrive.scenarios import split_scenes
+from simdrive.world import World
+from simdrive.world.human import HORIZON_STEPS
+
+
+def _extra_scenes():
+    # beyond navtest-mini: two training seeds of every family, so that the check is not tuned to one split
+    return [scene for scene in split_scenes("navtrain") if scene.seed in (100000, 100001)]
+
+
+def test_human_corners_stay_in_the_drivable_area(human_logs):
+    """Every frame of every navtest-mini scene, warm-up to end: the drivable area is watertight."""
+    outside = []
+    for token, (world, log) in human_logs.items():
+        corners = log.ego.corners()
+        inside = shapely.contains_xy(world.map.drivable_area, corners.reshape(-1, 2)).reshape(-1, 4)
+        if not inside.all():
+            outside.append((token, float(log.ego.time[np.argmin(inside.all(axis=1))])))
+    assert not outside
+
+
+def test_human_stays_on_the_road_in_training_scenes():
+    for scene in _extra_scenes():
+        world = World.from_scene(scene)
+        while not world.done:
+            world.step()
+            assert shapely.contains_xy(world.map.drivable_area, world.history().corners()[-1]).all(), scene.token
+
+
+def test_human_log_covers_the_scene_and_future_is_consistent(human_logs):
+    world, log = human_logs["highway_dense-001000"]
+    assert log.ego.time[0] == -1.5 and np.isclose(log.ego.time[-1], world.end_step / 10 + 4.0)
+    future = log.future(0)
+    assert future.poses.shape == (8, 3)
+    # the plan's last pose is the logged pose 4 s later, seen from the ego at t = 0
+    end = log.ego.pose[log.index(HORIZON_STEPS)]
+    start = log.ego.pose[log.index(0)]
+    c, s = np.cos(start[2]), np.sin(start[2])
+    expected = np.array([[c, s], [-s, c]]) @ (end[:2] - start[:2])
+    assert np.allclose(future.poses[-1, :2], expected)
+    assert np.all(np.diff(future.poses[:, 0]) > 0)  # moving forward
+    assert len(log.objects) == len(log.states(0, 10**6))
+
+
+def test_tracker_follows_the_human_log(human_logs):
+    """Stated accuracy (closing note of the foundation issue): over navtest-mini, executing the human's 4 s
+    plan from t = 0 among reactive traffic stays within 0.25 m mean and 2.5 m max of the human's log (measured:
+    mean 0.13 m, max 1.9 m; the larger errors come from highway-env's abrupt lane changes)."""
+    errors = []
+    for world, log in human_logs.values():
+        tracked_world = world.copy()
+        tracked_world.execute(log.future(0), HORIZON_STEPS)
+        tracked = tracked_world.ego_record.states(0, HORIZON_STEPS + 1)
+        errors.append(position_errors(tracked, log.states(0, HORIZON_STEPS + 1)))
+    errors = np.concatenate(errors)
+    assert errors.mean() < 0.25 and errors.max() < 2.5
+
+
+@pytest.mark.parametrize("family", ["highway_sparse", "roundabout"])
+def test_the_world_is_left_where_it_was(human_logs, family):
+    world, _ = human_logs[f"{family}-001000"]
+    assert world.step_count == 0 and not world.ego.tracking
