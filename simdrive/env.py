@@ -27,6 +27,9 @@ from simdrive.world.world import World
 PROGRESS_SCALE = 10.0  # [m] route progress worth a reward of 1
 COLLISION_PENALTY = 10.0
 OFFROAD_PENALTY = 10.0
+# Plans are bounded so that gymnasium can sample and check them: 250 m covers 4 s at 60 m/s, and
+# headings are (x, y, heading) with |heading| <= 250 rad, far beyond any wrap convention.
+PLAN_BOUND = np.array([250.0, 250.0, 250.0], dtype=np.float32)
 GOAL_TOLERANCE = 5.0  # [m] of route arc length short of its end that counts as the goal reached
 
 # rgb_array frames: ego-centred, forward up, like the BEV observation but larger and in colour.
@@ -42,7 +45,7 @@ _COLOURS = {
 class SimDriveEnv(gymnasium.Env):
     """One simdrive scene as a gymnasium episode; the agent re-plans every `replan_steps` 10 Hz steps.
 
-    Action: a plan, `Box(-inf, inf, (8, 3), float32)`: 8 poses (x, y, heading) at 0.5 s, 1.0 s, ... 4.0 s
+    Action: a plan, `Box(-PLAN_BOUND, PLAN_BOUND, (8, 3), float32)`: 8 poses (x, y, heading) at 0.5 s, 1.0 s, ... 4.0 s
     in the ego frame at planning time (rear axle, x forward, y left). The ego's LQR tracker follows it
     for `replan_steps` steps (0.1 s each) while the traffic reacts.
 
@@ -97,7 +100,8 @@ class SimDriveEnv(gymnasium.Env):
         self.offroad_penalty = float(offroad_penalty)
         self.goal_tolerance = float(goal_tolerance)
         self.observation_space = observation_space(self.observation_config)
-        self.action_space = spaces.Box(-np.inf, np.inf, (PLAN_POSES, 3), np.float32)
+        bound = np.broadcast_to(PLAN_BOUND, (PLAN_POSES, 3))
+        self.action_space = spaces.Box(-bound, bound, dtype=np.float32)
         self.world: World | None = None
         self._snapshot: Snapshot | None = None
         self._route_position = 0.0

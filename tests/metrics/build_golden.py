@@ -69,6 +69,41 @@ def obj(ident, x, y, vx=0.0, vy=0.0, heading=0.0, kind="vehicle", length=4.5, wi
 SCENES: dict[str, dict] = {}
 
 
+# A direct statement of NAVSIM's comfort signal chain with scipy (used only to *place* the jerk scenes exactly
+# at their bound; scipy's even window 8 evaluates the fit half a sample off-centre in the interior but not at the
+# edges, so a ramp's jerk is not its slope there and the scale that meets the bound must be measured).
+def _sg(y, window, order, deriv=0):
+    from scipy.signal import savgol_filter
+
+    y = np.asarray(y, float)
+    return np.round(savgol_filter(y, window_length=min(window, len(y)), polyorder=order, deriv=deriv, delta=DT), 8)
+
+
+def oracle_hc(a_lon, a_lat=None, yaw_rate=None, yaw_acc=None, heading=None):
+    n = len(a_lon)
+    z = np.zeros(n)
+    a_lat = z if a_lat is None else np.asarray(a_lat, float)
+    yaw_rate = z if yaw_rate is None else np.asarray(yaw_rate, float)
+    yaw_acc = z if yaw_acc is None else np.asarray(yaw_acc, float)
+    heading = z if heading is None else np.asarray(heading, float)
+    lon = _sg(np.asarray(a_lon) + 1.5 * (yaw_rate**2 + yaw_acc), 8, 2)
+    lat = _sg(a_lat, 8, 2)
+    mag = _sg(np.hypot(a_lon, a_lat), 8, 2)
+    return {"lon_min": lon.min(), "lon_max": lon.max(), "lat": np.abs(lat).max(),
+            "jerk": np.abs(_sg(mag, 15, 2, 1)).max(), "lon_jerk": np.abs(_sg(lon, 15, 2, 1)).max(),
+            "yaw_rate": np.abs(_sg(heading, 5, 2, 1)).max(), "yaw_acc": np.abs(_sg(heading, 5, 3, 2)).max()}
+
+
+def oracle_ec_jerk_rms(a_later, a_earlier):
+    j1 = _sg(_sg(np.abs(a_later[:-5]), 8, 2), 15, 2, 1)
+    j2 = _sg(_sg(np.abs(a_earlier[5:]), 8, 2), 15, 2, 1)
+    a1, a2 = _sg(np.abs(a_later[:-5]), 8, 2), _sg(np.abs(a_earlier[5:]), 8, 2)
+    return float(np.sqrt(np.mean((j1 - j2) ** 2))), float(np.sqrt(np.mean((a1 - a2) ** 2)))
+
+
+MARGIN = 1e-6  # relative distance of the "just above" / "just below" jerk scenes from their bound
+
+
 def scene(name, description, expected, ego=None, objects=(), map_=None, history="default", **extra):
     ego = ego_const(10.0) if ego is None else ego
     data = {"format": "simdrive-metric-scene/1", "name": name, "description": description, "dt": DT,
@@ -292,16 +327,29 @@ for a, value in ((-4.05, 0.0), (-4.04, 1.0)):
 for a, value in ((4.89, 0.0), (4.88, 1.0)):
     hc_scene(f"hc_lat_accel_{a:.2f}".replace(".", "_"), f"Constant lateral acceleration {a} (bound |.| < 4.89).",
              value, a_lat=np.full(N_ALL, a))
-for slope, value in ((8.37, 0.0), (8.36, 1.0)):
-    a = 1.0 + slope * TAU
-    hc_scene(f"hc_jerk_{slope:.2f}".replace(".", "_"), f"Rear-axle acceleration ramps at {slope} m/s3 while "
-             "yaw_acc = -a_lon / 1.5 cancels it at the box centre (nuPlan's shift a_x += d (w^2 + yaw_acc)): "
-             "jerk magnitude = slope, longitudinal jerk 0.", value, a_lon=a, yaw_acc=-a / 1.5)
-for c, jerk, value in ((0.7375, 4.13, 0.0), (0.735, 4.116, 1.0)):
-    a = c * (TAU - 2.8) ** 2 - 3.9  # a parabola: every order-2 Savitzky-Golay step reproduces it exactly
-    hc_scene(f"hc_lon_jerk_{jerk:.3f}".replace(".", "_"), f"Longitudinal acceleration {c} (t - 2.8)^2 - 3.9 over "
-             f"the 5.4 s (within -3.9 .. 1.9): lon jerk 2 x {c} x (t - 2.8), largest |.| = {jerk} at t = 0.",
-             value, a_lon=a)
+BASE = 1.0 + TAU  # a positive unit ramp
+unit = oracle_hc(BASE, yaw_acc=-BASE / 1.5)["jerk"]
+for side, value in (("above", 0.0), ("below", 1.0)):
+    k = 8.37 / unit * (1 + MARGIN if value == 0.0 else 1 - MARGIN)
+    a = k * BASE
+    o = oracle_hc(a, yaw_acc=-a / 1.5)
+    assert (o["jerk"] >= 8.37) == (value == 0.0) and o["lon_jerk"] == 0.0 and o["lon_max"] < 2.4
+    hc_scene(f"hc_jerk_{side}", f"Rear-axle acceleration ramps ({k:.6f} (1 + t)), scaled so that the largest "
+             f"|jerk| of nuPlan's chain is 8.37 x (1 {'+' if value == 0 else '-'} 1e-6) ({o['jerk']:.8f}), just "
+             f"{'above' if value == 0 else 'below'} the bound; yaw_acc = -a_lon / 1.5 cancels the acceleration at "
+             "the box centre (nuPlan's shift a_x += d (w^2 + yaw_acc)), so the longitudinal signals stay 0.",
+             value, a_lon=a, yaw_acc=-a / 1.5)
+PARABOLA = (TAU - 2.8) ** 2
+unit = oracle_hc(PARABOLA)["lon_jerk"]
+for side, value in (("above", 0.0), ("below", 1.0)):
+    k = 4.13 / unit * (1 + MARGIN if value == 0.0 else 1 - MARGIN)
+    a = k * PARABOLA - 3.9
+    o = oracle_hc(a)
+    assert (o["lon_jerk"] >= 4.13) == (value == 0.0) and o["jerk"] < 8.37
+    assert -4.05 < o["lon_min"] and o["lon_max"] < 2.4
+    hc_scene(f"hc_lon_jerk_{side}", f"Longitudinal acceleration {k:.6f} (t - 2.8)^2 - 3.9 (within "
+             f"{o['lon_min']:.3f} .. {o['lon_max']:.3f}), scaled so that the largest |lon jerk| is 4.13 x "
+             f"(1 {'+' if value == 0 else '-'} 1e-6) ({o['lon_jerk']:.8f}).", value, a_lon=a)
 
 
 def heading_from_rate(knots, rates_at_knots, times):
@@ -349,12 +397,16 @@ for a, value in ((1.69, 1.0), (1.71, 0.0)):
     ec_scene(f"ec_acceleration_{a:.2f}".replace(".", "_"), f"Later plan a = 1.0, earlier a = {a} (constant): RMS "
              f"acceleration difference {a - 1.0:.2f} (bound <= 0.7).", value,
              straight(a_lon=np.full(T, 1.0)), straight(a_lon=np.full(T, a)))
-for slope, value in ((0.5, 1.0), (0.52, 0.0)):
-    k = np.arange(T)
-    ec_scene(f"ec_jerk_{slope:.2f}".replace(".", "_"), f"Later a = 5 + {slope} (t - 1.75) (jerk {slope}) over its "
-             f"first 36 states, earlier a = 5: RMS jerk difference {slope} (bound <= 0.5); acceleration RMS "
-             f"{slope * 1.039:.3f} < 0.7.", value,
-             straight(a_lon=5.0 + slope * DT * (k - 17.5)), straight(a_lon=np.full(T, 5.0)))
+k_ = np.arange(T)
+RAMP = DT * (k_ - 17.5)
+unit, _ = oracle_ec_jerk_rms(5.0 + RAMP, np.full(T, 5.0))
+for side, value in (("below", 1.0), ("above", 0.0)):
+    slope = 0.5 / unit * (1 - MARGIN if value == 1.0 else 1 + MARGIN)
+    jerk_rms, acc_rms = oracle_ec_jerk_rms(5.0 + slope * RAMP, np.full(T, 5.0))
+    assert (jerk_rms <= 0.5) == (value == 1.0) and acc_rms < 0.7
+    ec_scene(f"ec_jerk_{side}", f"Later a = 5 + {slope:.6f} (t - 1.75), earlier a = 5: RMS jerk difference "
+             f"0.5 x (1 {'-' if value == 1 else '+'} 1e-6) ({jerk_rms:.8f}, bound <= 0.5); acceleration RMS "
+             f"{acc_rms:.3f} < 0.7.", value, straight(a_lon=5.0 + slope * RAMP), straight(a_lon=np.full(T, 5.0)))
 for rate, value in ((0.09, 1.0), (0.11, 0.0)):
     ec_scene(f"ec_yaw_rate_{rate:.2f}".replace(".", "_"), f"Later heading turns at {rate} rad/s, earlier straight: "
              f"RMS yaw-rate difference {rate} (bound <= 0.1).", value,

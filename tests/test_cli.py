@@ -1,0 +1,46 @@
+import subprocess
+import sys
+
+import pytest
+
+from simdrive.cli import main
+
+
+def test_help_lists_the_commands(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    for command in ("scenarios", "sim", "score"):
+        assert command in out
+
+
+def test_console_script_is_installed():
+    done = subprocess.run([sys.executable.replace("python", "simdrive"), "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and "scenarios" in done.stdout
+
+
+def test_scenarios_list_counts(capsys):
+    assert main(["scenarios", "list"]) == 0
+    out = capsys.readouterr().out
+    assert "navtest-mini      32 scenes" in out and "navtrain        2100 scenes" in out
+    assert "roundabout" in out and "intersection" in out
+
+
+def test_scenarios_show_family_and_split(capsys):
+    assert main(["scenarios", "show", "merge"]) == 0
+    assert '"road": "merge"' in capsys.readouterr().out
+    assert main(["scenarios", "show", "navtest-mini"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 33 and lines[1].strip() == "highway_sparse-001000"
+    assert main(["scenarios", "show", "nothing"]) == 2
+    assert "no family or split named 'nothing'" in capsys.readouterr().err
+
+
+def test_sim_one_scene_reports_what_happened(capsys):
+    assert main(["sim", "--scenario", "highway_sparse-001001", "--agent", "constant_velocity"]) == 0
+    out = capsys.readouterr().out
+    assert "scene highway_sparse-001001  agent constant_velocity  24 plans, 120 steps (12.0 s)" in out
+    assert "collision     no" in out
+    assert main(["sim", "--scenario", "highway_sparse-001001", "--agent", "nobody"]) == 2
+    assert "unknown agent 'nobody'" in capsys.readouterr().err
