@@ -19,8 +19,10 @@ $(STAMP): pyproject.toml
 test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
+# Until the EPDMS runner lands: closed-loop drives of navtest-mini by the reference agents (CSV in runs/eval).
 eval: setup
-	$(VENV)/bin/simdrive eval-placeholder
+	$(VENV)/bin/simdrive sim --split navtest-mini --agent human --out runs/eval
+	$(VENV)/bin/simdrive sim --split navtest-mini --agent constant_velocity --out runs/eval
 
 bench: setup
 	$(PY) benchmarks/bench_env.py

@@ -51,7 +51,9 @@ def stage_two_weights(x_hat, starts, sigma2: float = SIGMA2) -> np.ndarray:
     return w / total
 
 
-def combined_score(s1_orig: float, now_scores, now_weights, s1_prev: float, prev_scores, prev_weights) -> float:
+def combined_score(
+    s1_orig: float, now_scores, now_weights, s1_prev: float, prev_scores, prev_weights
+) -> float:
     """S = 1/2 (S1(orig) sum w_i S2(now_i) + S1(prev) sum w'_i S2(prev_i))."""
     now = float(np.dot(np.asarray(now_weights, float), np.asarray(now_scores, float)))
     prev = float(np.dot(np.asarray(prev_weights, float), np.asarray(prev_scores, float)))
@@ -91,10 +93,16 @@ def _uniform_or(weights, n: int) -> np.ndarray:
     return weights
 
 
-def epdms_scene(token: str, orig: FrameScores | SubMetrics, prev: FrameScores | SubMetrics,
-                now_frames: Sequence[FrameScores | SubMetrics] = (),
-                prev_frames: Sequence[FrameScores | SubMetrics] = (),
-                now_weights=None, prev_weights=None, extra: Mapping[str, object] | None = None) -> SceneResult:
+def epdms_scene(
+    token: str,
+    orig: FrameScores | SubMetrics,
+    prev: FrameScores | SubMetrics,
+    now_frames: Sequence[FrameScores | SubMetrics] = (),
+    prev_frames: Sequence[FrameScores | SubMetrics] = (),
+    now_weights=None,
+    prev_weights=None,
+    extra: Mapping[str, object] | None = None,
+) -> SceneResult:
     """Aggregate one scene from its two stage-one frames and its stage-two frames.
 
     orig / prev: the stage-one frames (plan at t = 0 / t = -0.5 s), human filter applied.
@@ -110,30 +118,43 @@ def epdms_scene(token: str, orig: FrameScores | SubMetrics, prev: FrameScores | 
     s1_orig, s1_prev = _score(orig), _score(prev)
     stage_one_score = 0.5 * (s1_orig + s1_prev)
     if not now_frames:
-        return SceneResult(token, True, stage_one, dict.fromkeys(METRIC_NAMES, math.nan), stage_one_score,
-                           math.nan, stage_one_score, extra=dict(extra or {}))
+        return SceneResult(
+            token,
+            True,
+            stage_one,
+            dict.fromkeys(METRIC_NAMES, math.nan),
+            stage_one_score,
+            math.nan,
+            stage_one_score,
+            extra=dict(extra or {}),
+        )
     w_now = _uniform_or(now_weights, len(now_frames))
     w_prev = _uniform_or(prev_weights, len(prev_frames))
     now_values = [_values(f).as_dict() for f in now_frames]
     prev_values = [_values(f).as_dict() for f in prev_frames]
     stage_two = {
-        name: 0.5 * (float(np.dot(w_now, [v[name] for v in now_values]))
-                     + float(np.dot(w_prev, [v[name] for v in prev_values])))
+        name: 0.5
+        * (
+            float(np.dot(w_now, [v[name] for v in now_values]))
+            + float(np.dot(w_prev, [v[name] for v in prev_values]))
+        )
         for name in METRIC_NAMES
     }
     now_scores = [_score(f) for f in now_frames]
     prev_scores = [_score(f) for f in prev_frames]
     stage_two_score = 0.5 * (float(np.dot(w_now, now_scores)) + float(np.dot(w_prev, prev_scores)))
     score = combined_score(s1_orig, now_scores, w_now, s1_prev, prev_scores, w_prev)
-    return SceneResult(token, True, stage_one, stage_two, stage_one_score, stage_two_score, score,
-                       extra=dict(extra or {}))
+    return SceneResult(
+        token, True, stage_one, stage_two, stage_one_score, stage_two_score, score, extra=dict(extra or {})
+    )
 
 
 def invalid_scene(token: str, error: str, extra: Mapping[str, object] | None = None) -> SceneResult:
     """A scene that could not be scored (agent error, timeout, NaN): valid False, score 0."""
     nan = dict.fromkeys(METRIC_NAMES, math.nan)
-    return SceneResult(token, False, nan, dict(nan), 0.0, 0.0, 0.0, error=error or "error",
-                       extra=dict(extra or {}))
+    return SceneResult(
+        token, False, nan, dict(nan), 0.0, 0.0, 0.0, error=error or "error", extra=dict(extra or {})
+    )
 
 
 def _mean(values) -> float:
@@ -175,7 +196,11 @@ def report_rows(scenes: Sequence[SceneResult]) -> list[dict[str, object]]:
     stage_two = _mean([s.stage_two_score if s.valid else 0.0 for s in scenes])
     combined = _mean([s.score if s.valid else 0.0 for s in scenes])
     all_valid = bool(scenes) and all(s.valid for s in scenes)
-    for token, value in ((STAGE_ONE_TOKEN, stage_one), (STAGE_TWO_TOKEN, stage_two), (COMBINED_TOKEN, combined)):
+    for token, value in (
+        (STAGE_ONE_TOKEN, stage_one),
+        (STAGE_TWO_TOKEN, stage_two),
+        (COMBINED_TOKEN, combined),
+    ):
         row = {"token": token, "valid": all_valid, **means, "score": value}
         row.update(dict.fromkeys(extra_keys, ""))
         rows.append(row)

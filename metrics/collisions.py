@@ -60,7 +60,9 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
         ego_speed = ctx.ego_speed
         obj_speed = objects.speed
         rear_axle = np.stack([ego.x, ego.y], axis=-1)
-        bearing = relative_bearing_deg(rear_axle[steps], ego.heading[steps], ctx.object_center[steps, indices])
+        bearing = relative_bearing_deg(
+            rear_axle[steps], ego.heading[steps], ctx.object_center[steps, indices]
+        )
         corners = ctx.ego_corners[steps]
         bumper = np.stack([corners[:, 0], corners[:, 3], corners[:, 3], corners[:, 0]], axis=1)
         front = convex_intersect(bumper, ctx.object_corners[steps, indices])
@@ -110,12 +112,17 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     starts = np.arange(n_start)
     offsets = np.asarray(TTC_OFFSETS)
     direction = np.stack([np.cos(ego.heading), np.sin(ego.heading)], axis=-1)  # (T, 2)
-    shift = (speed[:n_start, None, None] * offsets[None, :, None] * ctx.inputs.dt) * direction[:n_start, None, :]
+    shift = (speed[:n_start, None, None] * offsets[None, :, None] * ctx.inputs.dt) * direction[
+        :n_start, None, :
+    ]
     target_steps = starts[:, None] + offsets[None, :]  # (S, O)
     moved_center = ctx.ego_center[:n_start, None] + shift  # (S, O, 2)
     candidates = objects.valid[target_steps] & candidate_pairs(
-        moved_center[:, :, None], 0.5 * np.hypot(ego.length, ego.width), ctx.object_center[target_steps],
-        ctx.object_radius[target_steps])  # (S, O, N)
+        moved_center[:, :, None],
+        0.5 * np.hypot(ego.length, ego.width),
+        ctx.object_center[target_steps],
+        ctx.object_radius[target_steps],
+    )  # (S, O, N)
     candidates &= (speed[:n_start] >= STOPPED_SPEED_TTC)[:, None, None]
     s_idx, o_idx, n_idx = np.nonzero(candidates)
     if len(s_idx) == 0:
@@ -128,8 +135,9 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     ignored_from = nc_details(ctx).ignored_from
     areas = ctx.areas
     rear_axle = np.stack([ego.x, ego.y], axis=-1)
-    bearing = relative_bearing_deg(rear_axle[s_idx], ego.heading[s_idx],
-                                   ctx.object_center[target_steps[s_idx, o_idx], n_idx])
+    bearing = relative_bearing_deg(
+        rear_axle[s_idx], ego.heading[s_idx], ctx.object_center[target_steps[s_idx, o_idx], n_idx]
+    )
     risky_area = areas.multiple_lanes | areas.non_drivable | areas.in_intersection
     passed: set[int] = set()
     for j, (t, o, n) in enumerate(zip(s_idx.tolist(), o_idx.tolist(), n_idx.tolist(), strict=True)):

@@ -122,7 +122,9 @@ def comfort_bounds(ego: EgoStates, dt: float) -> dict[str, bool]:
     """Which of the six nuPlan comfort bounds hold over the whole sequence (strict bounds)."""
     s = comfort_signals(ego, dt)
     return {
-        "lon_acceleration": bool(np.all((s["lon_acceleration"] > MIN_LON_ACCEL) & (s["lon_acceleration"] < MAX_LON_ACCEL))),
+        "lon_acceleration": bool(
+            np.all((s["lon_acceleration"] > MIN_LON_ACCEL) & (s["lon_acceleration"] < MAX_LON_ACCEL))
+        ),
         "lat_acceleration": bool(np.all(np.abs(s["lat_acceleration"]) < MAX_ABS_LAT_ACCEL)),
         "jerk": bool(np.all(np.abs(s["jerk"]) < MAX_ABS_MAG_JERK)),
         "lon_jerk": bool(np.all(np.abs(s["lon_jerk"]) < MAX_ABS_LON_JERK)),
@@ -152,8 +154,9 @@ def extended_comfort_features(ego: EgoStates, dt: float) -> dict[str, np.ndarray
     return {"acceleration": acc, "jerk": jerk, "yaw_rate": yaw_rate, "yaw_acceleration": yaw_accel}
 
 
-def extended_comfort_rms(later: EgoStates, earlier: EgoStates, dt: float,
-                         gap: int = EC_FRAME_GAP) -> dict[str, float]:
+def extended_comfort_rms(
+    later: EgoStates, earlier: EgoStates, dt: float, gap: int = EC_FRAME_GAP
+) -> dict[str, float]:
     """RMS over the overlap of each EC feature difference: later[:-gap] against earlier[gap:]."""
     if len(later) != len(earlier):
         raise ValueError(f"EC needs frames of equal length, got {len(later)} and {len(earlier)}")
@@ -166,8 +169,12 @@ def extended_comfort_rms(later: EgoStates, earlier: EgoStates, dt: float,
 
 def two_frame_extended_comfort_value(later: EgoStates, earlier: EgoStates, dt: float) -> float:
     rms = extended_comfort_rms(later, earlier, dt)
-    ok = (rms["acceleration"] <= EC_ACCELERATION and rms["jerk"] <= EC_JERK
-          and rms["yaw_rate"] <= EC_YAW_RATE and rms["yaw_acceleration"] <= EC_YAW_ACCEL)
+    ok = (
+        rms["acceleration"] <= EC_ACCELERATION
+        and rms["jerk"] <= EC_JERK
+        and rms["yaw_rate"] <= EC_YAW_RATE
+        and rms["yaw_acceleration"] <= EC_YAW_ACCEL
+    )
     return 1.0 if ok else 0.0
 
 

@@ -53,12 +53,24 @@ class EgoAreas:
 class FrameContext:
     """Lazily computed shared quantities of one frame (inputs, optional reference and partner)."""
 
-    def __init__(self, inputs: FrameInputs, reference: Reference | None = None,
-                 partner: EgoStates | None = None, partner_is_earlier: bool = True):
+    def __init__(
+        self,
+        inputs: FrameInputs,
+        reference: Reference | None = None,
+        partner: EgoStates | None = None,
+        partner_is_earlier: bool = True,
+    ):
         self.inputs = inputs
         self.reference = reference
         self.partner = partner
         self.partner_is_earlier = partner_is_earlier
+
+    def value(self, name: str) -> float:
+        """The registered metric ``name`` on this frame, computed once."""
+        memo = self.__dict__.setdefault("_values", {})
+        if name not in memo:
+            memo[name] = float(METRICS[name](self))
+        return memo[name]
 
     @property
     def ego(self) -> EgoStates:
@@ -94,7 +106,7 @@ class FrameContext:
         polygons = geometry["area_polygons"]
         inside = shapely.contains_xy(polygons[:, None], points[None, :, 0], points[None, :, 1])  # (P, 5T)
         corner_in = inside[:, : 4 * n_steps].reshape(len(polygons), n_steps, 4)
-        center_in = inside[:, 4 * n_steps:]
+        center_in = inside[:, 4 * n_steps :]
         n_lanes = geometry["n_lanes"]
         touched = corner_in.any(axis=-1).sum(axis=0) > 1
         none_holds_all = ~corner_in.all(axis=-1).any(axis=0)
@@ -116,12 +128,17 @@ class FrameContext:
             return np.zeros((len(self.ego_corners), 0), dtype=bool)
         ego = self.inputs.ego
         candidates = objects.valid & candidate_pairs(
-            self.ego_center[:, None], 0.5 * np.hypot(ego.length, ego.width), self.object_center,
-            self.object_radius)
+            self.ego_center[:, None],
+            0.5 * np.hypot(ego.length, ego.width),
+            self.object_center,
+            self.object_radius,
+        )
         steps, indices = np.nonzero(candidates)
         hits = np.zeros_like(candidates)
         if len(steps):
-            hits[steps, indices] = convex_intersect(self.ego_corners[steps], self.object_corners[steps, indices])
+            hits[steps, indices] = convex_intersect(
+                self.ego_corners[steps], self.object_corners[steps, indices]
+            )
         return hits
 
     @cached_property

@@ -22,8 +22,9 @@ def convex_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ~separated.any(axis=-1)
 
 
-def candidate_pairs(center_a: np.ndarray, radius_a: np.ndarray, center_b: np.ndarray,
-                    radius_b: np.ndarray) -> np.ndarray:
+def candidate_pairs(
+    center_a: np.ndarray, radius_a: np.ndarray, center_b: np.ndarray, radius_b: np.ndarray
+) -> np.ndarray:
     """Bounding-circle prefilter: where the circles (centre, radius) of a and b overlap (broadcast)."""
     d = center_a - center_b
     reach = radius_a + radius_b

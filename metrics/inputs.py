@@ -129,7 +129,9 @@ class EgoStates:
                 if n == 0:
                     raise InputError(f"{self.name}.{key}", "no states")
             elif len(array) != n:
-                raise InputError(f"{self.name}.{key}", f"length {len(array)} does not match {self.name}.x ({n})")
+                raise InputError(
+                    f"{self.name}.{key}", f"length {len(array)} does not match {self.name}.x ({n})"
+                )
             object.__setattr__(self, key, array)
         for key in ("length", "width", "rear_axle_to_center"):
             value = getattr(self, key)
@@ -183,19 +185,27 @@ class EgoStates:
 
     def corners(self) -> np.ndarray:
         """(T, 4, 2) box corners in the order front-left, rear-left, rear-right, front-right."""
-        return box_corners(self.center, self.heading, np.full(len(self), self.length),
-                           np.full(len(self), self.width))
+        return box_corners(
+            self.center, self.heading, np.full(len(self), self.length), np.full(len(self), self.width)
+        )
 
 
 def box_corners(center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
     """Corners (..., 4, 2) of oriented boxes: front-left, rear-left, rear-right, front-right."""
     c, s = np.cos(heading), np.sin(heading)
     hl, hw = 0.5 * length, 0.5 * width
-    lon = np.stack([hl, -hl, -hl, hl], axis=-1)
-    lat = np.stack([hw, hw, -hw, -hw], axis=-1)
-    x = center[..., 0, None] + lon * c[..., None] - lat * s[..., None]
-    y = center[..., 1, None] + lon * s[..., None] + lat * c[..., None]
-    return np.stack([x, y], axis=-1)
+    lon_c, lon_s, lat_c, lat_s = hl * c, hl * s, hw * c, hw * s
+    out = np.empty((*np.shape(heading), 4, 2))
+    cx, cy = center[..., 0], center[..., 1]
+    out[..., 0, 0] = cx + lon_c - lat_s
+    out[..., 0, 1] = cy + lon_s + lat_c
+    out[..., 1, 0] = cx - lon_c - lat_s
+    out[..., 1, 1] = cy - lon_s + lat_c
+    out[..., 2, 0] = cx - lon_c + lat_s
+    out[..., 2, 1] = cy - lon_s - lat_c
+    out[..., 3, 0] = cx + lon_c + lat_s
+    out[..., 3, 1] = cy + lon_s - lat_c
+    return out
 
 
 @dataclass(frozen=True)
@@ -244,7 +254,9 @@ class Objects:
             raise InputError("objects.types", f"{len(types)} types for {shape[1]} objects")
         for i, t in enumerate(types):
             if t not in OBJECT_TYPES:
-                raise InputError(f"objects.types[{i}]", f"unknown object type {t!r} (expected one of {OBJECT_TYPES})")
+                raise InputError(
+                    f"objects.types[{i}]", f"unknown object type {t!r} (expected one of {OBJECT_TYPES})"
+                )
         if np.any((self.length <= 0) | (self.width <= 0)):
             raise InputError("objects.length", "object dimensions must be positive")
         object.__setattr__(self, "ids", ids)
@@ -310,7 +322,9 @@ class MapGeometry:
         on_route = _bool_array("map.lane_on_route", self.lane_on_route, 1)
         if len(on_route) != len(lanes):
             raise InputError("map.lane_on_route", f"{len(on_route)} flags for {len(lanes)} lanes")
-        intersections = tuple(_polygon(f"map.intersections[{i}]", p) for i, p in enumerate(self.intersections))
+        intersections = tuple(
+            _polygon(f"map.intersections[{i}]", p) for i, p in enumerate(self.intersections)
+        )
         if self.drivable_area is None:
             drivable = shapely.union_all(lanes + intersections)
         else:
@@ -320,10 +334,17 @@ class MapGeometry:
             drivable = shapely.union_all(parts)
         route = _polyline("map.route_centerline", self.route_centerline)
         connectors = tuple(_polygon(f"map.connectors[{i}]", p) for i, p in enumerate(self.connectors))
-        connector_on_route = _bool_array("map.connector_on_route", np.asarray(self.connector_on_route, dtype=bool)
-                                         if len(self.connector_on_route) == 0 else self.connector_on_route, 1)
+        connector_on_route = _bool_array(
+            "map.connector_on_route",
+            np.asarray(self.connector_on_route, dtype=bool)
+            if len(self.connector_on_route) == 0
+            else self.connector_on_route,
+            1,
+        )
         if len(connector_on_route) != len(connectors):
-            raise InputError("map.connector_on_route", f"{len(connector_on_route)} flags for {len(connectors)} connectors")
+            raise InputError(
+                "map.connector_on_route", f"{len(connector_on_route)} flags for {len(connectors)} connectors"
+            )
 
         area_polygons = np.array(lanes + intersections, dtype=object)
         shapely.prepare(area_polygons)
@@ -410,8 +431,14 @@ class FrameInputs:
 
     def with_ego(self, ego: EgoStates, objects: Objects | None = None) -> FrameInputs:
         """The same world with another ego trajectory (e.g. the human's), optionally other objects."""
-        return FrameInputs(ego=ego, objects=self.objects if objects is None else objects, map=self.map,
-                           red=self.red, history=self.history, dt=self.dt)
+        return FrameInputs(
+            ego=ego,
+            objects=self.objects if objects is None else objects,
+            map=self.map,
+            red=self.red,
+            history=self.history,
+            dt=self.dt,
+        )
 
 
 @dataclass(frozen=True)

@@ -5,29 +5,36 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from .context import METRICS, FrameContext, register
+from .context import FrameContext, register
 from .inputs import Reference
 
 PROGRESS_THRESHOLD_M = 5.0
-MULTIPLICATIVE = ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
-                  "traffic_light_compliance")
+MULTIPLICATIVE = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "traffic_light_compliance",
+)
 
 
 def raw_progress(ctx: FrameContext) -> float:
     """Arc length along the route centerline of the end box centre minus the start one, >= 0 [m]."""
-    route = ctx.inputs.map.geometry["route"]
-    center = ctx.ego_center[[0, -1]]
-    s = shapely.line_locate_point(route, shapely.points(center))
-    return float(max(0.0, s[1] - s[0]))
+    cached = ctx.__dict__.get("_raw_progress")
+    if cached is None:
+        route = ctx.inputs.map.geometry["route"]
+        s = shapely.line_locate_point(route, shapely.points(ctx.ego_center[[0, -1]]))
+        cached = ctx.__dict__["_raw_progress"] = float(max(0.0, s[1] - s[0]))
+    return cached
 
 
 def multiplicative_product(ctx: FrameContext) -> float:
     """NC * DAC * DDC * TLC of this frame (unfiltered)."""
-    return float(np.prod([METRICS[name](ctx) for name in MULTIPLICATIVE]))
+    return float(np.prod([ctx.value(name) for name in MULTIPLICATIVE]))
 
 
-def ego_progress_value(agent_progress: float, agent_multiplicative: float,
-                       reference: Reference | None) -> float:
+def ego_progress_value(
+    agent_progress: float, agent_multiplicative: float, reference: Reference | None
+) -> float:
     """EP = clip(raw_agent / max(raw x multiplicative over {agent, reference}), 0, 1) if that max is
     above 5 m, else 1."""
     best = agent_progress * agent_multiplicative

@@ -49,8 +49,14 @@ class Scene:
 
     def score(self, human_filter: bool | None = None) -> FrameScores:
         use_filter = self.human_filter if human_filter is None else human_filter
-        return score_frame(self.inputs, reference=self.reference, human=self.human, partner=self.partner,
-                           partner_is_earlier=self.partner_is_earlier, human_filter_on=use_filter)
+        return score_frame(
+            self.inputs,
+            reference=self.reference,
+            human=self.human,
+            partner=self.partner,
+            partner_is_earlier=self.partner_is_earlier,
+            human_filter_on=use_filter,
+        )
 
 
 class _Reader:
@@ -106,8 +112,11 @@ class _Reader:
         if not isinstance(value, list) or len(value) < minimum:
             self.fail(field, f"expected a list of at least {minimum} [x, y] points")
         for i, p in enumerate(value):
-            if (not isinstance(p, list) or len(p) != 2
-                    or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in p)):
+            if (
+                not isinstance(p, list)
+                or len(p) != 2
+                or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in p)
+            ):
                 self.fail(f"{field}[{i}]", f"expected an [x, y] pair of numbers, got {json.dumps(p)}")
         array = np.asarray(value, dtype=np.float64)
         if not np.all(np.isfinite(array)):
@@ -155,7 +164,10 @@ class _Reader:
             ids.append(str(ident))
             kind = self.get(obj, "type", w)
             if kind not in OBJECT_TYPES:
-                self.fail(f"{w}.type", f"unknown object type {json.dumps(kind)} (expected one of {list(OBJECT_TYPES)})")
+                self.fail(
+                    f"{w}.type",
+                    f"unknown object type {json.dumps(kind)} (expected one of {list(OBJECT_TYPES)})",
+                )
             types.append(kind)
             for key in OBJECT_ARRAYS:
                 columns[key].append(self.numbers(self.get(obj, key, w), f"{w}.{key}", n_steps))
@@ -165,7 +177,9 @@ class _Reader:
                     self.fail(f"{w}.{key}", "must be positive")
                 columns[key].append(np.full(n_steps, size))
             valid = self.get(obj, "valid", w, required=False)
-            columns["valid"].append(np.ones(n_steps, bool) if valid is None else self.bools(valid, f"{w}.valid", n_steps))
+            columns["valid"].append(
+                np.ones(n_steps, bool) if valid is None else self.bools(valid, f"{w}.valid", n_steps)
+            )
         stacked = {key: np.stack(v, axis=1) for key, v in columns.items()}
         return Objects(**stacked, ids=tuple(ids), types=tuple(types))
 
@@ -195,9 +209,16 @@ class _Reader:
             connectors.append(self.points(self.get(conn, "polygon", w), f"{w}.polygon", 3))
             connector_on_route.append(self.flag(self.get(conn, "on_route", w), f"{w}.on_route"))
             red.append(self.bools(self.get(conn, "red", w), f"{w}.red", n_steps))
-        geometry = MapGeometry(lanes=lanes, centerlines=centerlines, lane_on_route=on_route,
-                               route_centerline=route, intersections=intersections, drivable_area=drivable,
-                               connectors=connectors, connector_on_route=connector_on_route)
+        geometry = MapGeometry(
+            lanes=lanes,
+            centerlines=centerlines,
+            lane_on_route=on_route,
+            route_centerline=route,
+            intersections=intersections,
+            drivable_area=drivable,
+            connectors=connectors,
+            connector_on_route=connector_on_route,
+        )
         red_array = np.stack(red, axis=1) if red else np.zeros((n_steps, 0), bool)
         return geometry, red_array
 
@@ -238,19 +259,26 @@ def load_scene(path: str | Path) -> Scene:
             if not isinstance(ref, dict):
                 reader.fail("reference", "expected an object")
             if "ego" in ref:
-                ref_objects = objects if ref.get("objects") is None else reader.objects(
-                    ref["objects"], "reference.objects", n_steps)
+                ref_objects = (
+                    objects
+                    if ref.get("objects") is None
+                    else reader.objects(ref["objects"], "reference.objects", n_steps)
+                )
                 reference = inputs.with_ego(reader.ego(ref["ego"], "reference.ego", n_steps), ref_objects)
             else:
-                reference = Reference(reader.scalar(reader.get(ref, "progress", "reference"), "reference.progress"),
-                                      reader.scalar(reader.get(ref, "multiplicative", "reference"),
-                                                    "reference.multiplicative"))
+                reference = Reference(
+                    reader.scalar(reader.get(ref, "progress", "reference"), "reference.progress"),
+                    reader.scalar(reader.get(ref, "multiplicative", "reference"), "reference.multiplicative"),
+                )
         human = None
         hum = data.get("human")
         if hum is not None:
             human_ego = reader.ego(reader.get(hum, "ego", "human"), "human.ego", n_steps)
-            human_objects = objects if hum.get("objects") is None else reader.objects(
-                hum["objects"], "human.objects", n_steps)
+            human_objects = (
+                objects
+                if hum.get("objects") is None
+                else reader.objects(hum["objects"], "human.objects", n_steps)
+            )
             human = inputs.with_ego(human_ego, human_objects)
         partner, earlier = None, True
         par = data.get("partner")
@@ -276,14 +304,19 @@ def scores_to_dict(scores: FrameScores) -> dict:
         "raw_score": scores.raw_score,
         "metrics": {k: clean(v) for k, v in scores.filtered.as_dict().items()},
         "raw_metrics": {k: clean(v) for k, v in scores.raw.as_dict().items()},
-        "human_metrics": None if scores.human is None else {k: clean(v) for k, v in scores.human.as_dict().items()},
+        "human_metrics": None
+        if scores.human is None
+        else {k: clean(v) for k, v in scores.human.as_dict().items()},
         "human_filter_applied": scores.human_filter_applied,
         "progress_m": scores.progress_m,
     }
 
 
 def _format_text(path: str, name: str, scores: FrameScores) -> str:
-    lines = [f"scene: {name} ({path})", f"score: {scores.score:.6f}  (before human filter: {scores.raw_score:.6f})"]
+    lines = [
+        f"scene: {name} ({path})",
+        f"score: {scores.score:.6f}  (before human filter: {scores.raw_score:.6f})",
+    ]
     header = f"{'metric':34s} {'value':>8s} {'raw':>8s}"
     if scores.human is not None:
         header += f" {'human':>8s}"

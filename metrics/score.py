@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 
 from . import areas, collisions, comfort, lanes, progress  # noqa: F401  (register the metrics)
-from .context import METRICS, FrameContext
+from .context import FrameContext
 from .inputs import EgoStates, FrameInputs, InputError, Reference
 
 METRIC_NAMES = (
@@ -47,7 +47,8 @@ class SubMetrics:
     two_frame_extended_comfort: float
 
     def as_dict(self) -> dict[str, float]:
-        return asdict(self)
+        """The nine values by NAVSIM name, in report order."""
+        return {name: getattr(self, name) for name in METRIC_NAMES}
 
     @property
     def multiplicative(self) -> float:
@@ -99,7 +100,7 @@ class FrameScores(SubMetrics):
 
 def evaluate(ctx: FrameContext) -> SubMetrics:
     """All registered sub-metrics on one context."""
-    return SubMetrics(**{name: float(METRICS[name](ctx)) for name in METRIC_NAMES})
+    return SubMetrics(**{name: ctx.value(name) for name in METRIC_NAMES})
 
 
 def _reference(reference) -> Reference | None:
@@ -110,9 +111,15 @@ def _reference(reference) -> Reference | None:
     raise InputError("reference", "expected Reference, FrameInputs or None")
 
 
-def score_frame(inputs: FrameInputs, reference: Reference | FrameInputs | None = None,
-                human: FrameInputs | SubMetrics | None = None, partner: EgoStates | None = None,
-                *, partner_is_earlier: bool = True, human_filter_on: bool = True) -> FrameScores:
+def score_frame(
+    inputs: FrameInputs,
+    reference: Reference | FrameInputs | None = None,
+    human: FrameInputs | SubMetrics | None = None,
+    partner: EgoStates | None = None,
+    *,
+    partner_is_earlier: bool = True,
+    human_filter_on: bool = True,
+) -> FrameScores:
     """Score one frame.
 
     reference: the PDM-Closed reference (a Reference, or its FrameInputs to be measured); None ->
@@ -134,5 +141,11 @@ def score_frame(inputs: FrameInputs, reference: Reference | FrameInputs | None =
         else:
             raise InputError("human", "expected FrameInputs, SubMetrics or None")
     filtered = raw if human_values is None else human_filter(raw, human_values)
-    return FrameScores(**raw.as_dict(), filtered=filtered, score=frame_score(filtered),
-                       raw_score=frame_score(raw), progress_m=progress.raw_progress(ctx), human=human_values)
+    return FrameScores(
+        **raw.as_dict(),
+        filtered=filtered,
+        score=frame_score(filtered),
+        raw_score=frame_score(raw),
+        progress_m=progress.raw_progress(ctx),
+        human=human_values,
+    )

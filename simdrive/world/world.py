@@ -57,6 +57,17 @@ class _EgoRecord:
                          steering_angle=rows[:, 8], time=time)
 
 
+_MAPS: dict[tuple, MapGeometry] = {}
+
+
+def _cached_map(spec: FamilySpec, route_edges: frozenset, layout: RoadLayout) -> MapGeometry:
+    """Maps are immutable and depend only on the road and the route's edges: build each once per process."""
+    key = (spec.road, spec.road_params, route_edges)
+    if key not in _MAPS:
+        _MAPS[key] = build_map(layout.network, set(route_edges), layout.connector_edges)
+    return _MAPS[key]
+
+
 class World:
     def __init__(self, family: FamilySpec, seed: int):
         self.family = family
@@ -104,8 +115,8 @@ class World:
             obstacle.simdrive_id = next_id + offset
             self.road.objects.append(obstacle)
 
-        route_edges = {(f, t) for f, t, _ in lane_path}
-        self.map: MapGeometry = build_map(network, route_edges, self.layout.connector_edges)
+        route_edges = frozenset((f, t) for f, t, _ in lane_path)
+        self.map: MapGeometry = _cached_map(spec, route_edges, self.layout)
         self.step_count = -steps_of(spec.warmup)
         self.end_step = steps_of(spec.duration)
         self.ego_record = _EgoRecord([self.step_count], [self.ego.record()])

@@ -19,10 +19,21 @@ DT = 0.1
 TIMES = np.arange(T) * DT
 HIST = np.arange(-14, 0) * DT
 
-LANE0 = {"polygon": [[-100, -2], [400, -2], [400, 2], [-100, 2]], "centerline": [[-100, 0], [400, 0]], "on_route": True}
-LANE1 = {"polygon": [[-100, 2], [400, 2], [400, 6], [-100, 6]], "centerline": [[-100, 4], [400, 4]], "on_route": True}
-LANE2 = {"polygon": [[-100, 6], [400, 6], [400, 10], [-100, 10]], "centerline": [[400, 8], [-100, 8]],
-         "on_route": False}  # oncoming lane
+LANE0 = {
+    "polygon": [[-100, -2], [400, -2], [400, 2], [-100, 2]],
+    "centerline": [[-100, 0], [400, 0]],
+    "on_route": True,
+}
+LANE1 = {
+    "polygon": [[-100, 2], [400, 2], [400, 6], [-100, 6]],
+    "centerline": [[-100, 4], [400, 4]],
+    "on_route": True,
+}
+LANE2 = {
+    "polygon": [[-100, 6], [400, 6], [400, 10], [-100, 10]],
+    "centerline": [[400, 8], [-100, 8]],
+    "on_route": False,
+}  # oncoming lane
 ROUTE = [[-100, 0], [400, 0]]
 
 
@@ -42,8 +53,12 @@ def L(a):
 
 def ego_track(x, y=None, heading=None, v_lon=None, **fields):
     n = len(x)
-    e = {"x": L(x), "y": L(np.zeros(n) if y is None else y), "heading": L(np.zeros(n) if heading is None else heading),
-         "v_lon": L(np.zeros(n) if v_lon is None else v_lon)}
+    e = {
+        "x": L(x),
+        "y": L(np.zeros(n) if y is None else y),
+        "heading": L(np.zeros(n) if heading is None else heading),
+        "v_lon": L(np.zeros(n) if v_lon is None else v_lon),
+    }
     for k, v in fields.items():
         e[k] = L(v)
     return e
@@ -58,9 +73,17 @@ def ego_const(v, x0=0.0, y0=0.0, heading=0.0, times=TIMES):
 
 def obj(ident, x, y, vx=0.0, vy=0.0, heading=0.0, kind="vehicle", length=4.5, width=1.8, valid=None):
     """Object moving at constant (vx, vy) from (x, y) at t = 0."""
-    o = {"id": ident, "type": kind, "length": length, "width": width,
-         "x": L(x + vx * TIMES), "y": L(y + vy * TIMES), "heading": L(np.full(T, heading)),
-         "vx": L(np.full(T, vx)), "vy": L(np.full(T, vy))}
+    o = {
+        "id": ident,
+        "type": kind,
+        "length": length,
+        "width": width,
+        "x": L(x + vx * TIMES),
+        "y": L(y + vy * TIMES),
+        "heading": L(np.full(T, heading)),
+        "vx": L(np.full(T, vx)),
+        "vy": L(np.full(T, vy)),
+    }
     if valid is not None:
         o["valid"] = [bool(v) for v in valid]
     return o
@@ -70,13 +93,16 @@ SCENES: dict[str, dict] = {}
 
 
 # A direct statement of NAVSIM's comfort signal chain with scipy (used only to *place* the jerk scenes exactly
-# at their bound; scipy's even window 8 evaluates the fit half a sample off-centre in the interior but not at the
+# at their bound; scipy's even window 8 evaluates the fit half a sample off-centre in the interior
+# but not at the
 # edges, so a ramp's jerk is not its slope there and the scale that meets the bound must be measured).
 def _sg(y, window, order, deriv=0):
     from scipy.signal import savgol_filter
 
     y = np.asarray(y, float)
-    return np.round(savgol_filter(y, window_length=min(window, len(y)), polyorder=order, deriv=deriv, delta=DT), 8)
+    return np.round(
+        savgol_filter(y, window_length=min(window, len(y)), polyorder=order, deriv=deriv, delta=DT), 8
+    )
 
 
 def oracle_hc(a_lon, a_lat=None, yaw_rate=None, yaw_acc=None, heading=None):
@@ -89,9 +115,15 @@ def oracle_hc(a_lon, a_lat=None, yaw_rate=None, yaw_acc=None, heading=None):
     lon = _sg(np.asarray(a_lon) + 1.5 * (yaw_rate**2 + yaw_acc), 8, 2)
     lat = _sg(a_lat, 8, 2)
     mag = _sg(np.hypot(a_lon, a_lat), 8, 2)
-    return {"lon_min": lon.min(), "lon_max": lon.max(), "lat": np.abs(lat).max(),
-            "jerk": np.abs(_sg(mag, 15, 2, 1)).max(), "lon_jerk": np.abs(_sg(lon, 15, 2, 1)).max(),
-            "yaw_rate": np.abs(_sg(heading, 5, 2, 1)).max(), "yaw_acc": np.abs(_sg(heading, 5, 3, 2)).max()}
+    return {
+        "lon_min": lon.min(),
+        "lon_max": lon.max(),
+        "lat": np.abs(lat).max(),
+        "jerk": np.abs(_sg(mag, 15, 2, 1)).max(),
+        "lon_jerk": np.abs(_sg(lon, 15, 2, 1)).max(),
+        "yaw_rate": np.abs(_sg(heading, 5, 2, 1)).max(),
+        "yaw_acc": np.abs(_sg(heading, 5, 3, 2)).max(),
+    }
 
 
 def oracle_ec_jerk_rms(a_later, a_earlier):
@@ -106,13 +138,25 @@ MARGIN = 1e-6  # relative distance of the "just above" / "just below" jerk scene
 
 def scene(name, description, expected, ego=None, objects=(), map_=None, history="default", **extra):
     ego = ego_const(10.0) if ego is None else ego
-    data = {"format": "simdrive-metric-scene/1", "name": name, "description": description, "dt": DT,
-            "ego": ego, "objects": list(objects), "map": base_map() if map_ is None else map_}
+    data = {
+        "format": "simdrive-metric-scene/1",
+        "name": name,
+        "description": description,
+        "dt": DT,
+        "ego": ego,
+        "objects": list(objects),
+        "map": base_map() if map_ is None else map_,
+    }
     if history == "default":
         v0 = ego["v_lon"][0]
         h0 = ego["heading"][0]
-        data["history"] = ego_const(v0, ego["x"][0] - math.cos(h0) * v0 * 1.4,
-                                    ego["y"][0] - math.sin(h0) * v0 * 1.4, h0, times=HIST + 1.4)
+        data["history"] = ego_const(
+            v0,
+            ego["x"][0] - math.cos(h0) * v0 * 1.4,
+            ego["y"][0] - math.sin(h0) * v0 * 1.4,
+            h0,
+            times=HIST + 1.4,
+        )
     elif history is not None:
         data["history"] = history
     data.update(extra)
@@ -122,45 +166,92 @@ def scene(name, description, expected, ego=None, objects=(), map_=None, history=
 
 # ---------------------------------------------------------------- NC
 # Ego box: rear axle at the origin, heading 0 -> x in [-1, 4], y in [-1, 1].
-scene("nc_ego_stopped", "Ego stands still; a car from behind at 5 m/s hits its rear (t ~ 1.35 s): ego "
-      "stopped, not at fault. TTC skips a stopped ego.",
-      {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 1.0},
-      ego=ego_const(0.0), objects=[obj("rear", -10.0, 0.0, vx=5.0)])
-scene("nc_ego_speed_0_05", "Ego creeps at exactly 0.05 m/s (<= threshold: stopped) into a stopped car that "
-      "touches its front at t = 0: ego stopped, not at fault.",
-      {"no_at_fault_collisions": 1.0}, ego=ego_const(0.05), objects=[obj("parked", 6.2, 0.0)])
-scene("nc_ego_speed_0_06", "Same as nc_ego_speed_0_05 at 0.06 m/s: ego moving, the car stopped -> at fault, 0.",
-      {"no_at_fault_collisions": 0.0}, ego=ego_const(0.06), objects=[obj("parked", 6.2, 0.0)])
-scene("nc_object_stopped", "Ego at 10 m/s drives into a stopped car 30 m ahead in its lane (t ~ 2.4 s): at fault.",
-      {"no_at_fault_collisions": 0.0, "time_to_collision_within_bound": 0.0},
-      objects=[obj("stopped", 30.0, 0.0)])
-scene("nc_static_object", "Ego at 10 m/s drives into a static obstacle 30 m ahead: at fault with a static "
-      "object -> 0.5.", {"no_at_fault_collisions": 0.5}, objects=[obj("cone", 30.0, 0.0, kind="static",
-                                                                      length=1.0, width=1.0)])
-scene("nc_object_speed_0_05", "Ego at 1 m/s; a car overlapping its rear at t = 0 (centre 3 m behind the rear "
-      "axle) moves at 0.05 m/s: that is a stopped object -> at fault, 0.",
-      {"no_at_fault_collisions": 0.0}, ego=ego_const(1.0), objects=[obj("slow", -3.0, 0.0, vx=0.05)])
-scene("nc_object_speed_0_06", "As nc_object_speed_0_05 with the car at 0.06 m/s: moving, bearing 180 deg "
-      "-> rear collision, not at fault.", {"no_at_fault_collisions": 1.0},
-      ego=ego_const(1.0), objects=[obj("slow", -3.0, 0.0, vx=0.06)])
-scene("nc_rear_ended", "Ego at 5 m/s is rear-ended by a car at 15 m/s from 10 m behind (contact at t = 1 s, "
-      "bearing 180 deg): not at fault. TTC still fails, as in NAVSIM: at step 1 the 0.9 s projection touches the "
-      "car whose centre at t + 0.9 s lies ahead of the ego's current rear axle (bearing 0 < 30 deg).",
-      {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 0.0},
-      ego=ego_const(5.0), objects=[obj("fast", -13.25, 0.0, vx=15.0)])
-scene("nc_front", "Ego at 15 m/s runs into a car at 5 m/s ahead in its lane: front bumper hits, at fault.",
-      {"no_at_fault_collisions": 0.0, "time_to_collision_within_bound": 0.0},
-      ego=ego_const(15.0), objects=[obj("slow", 20.0, 0.0, vx=5.0)])
-scene("nc_lateral_one_lane", "Ego at 10 m/s in lane 0 (all corners in one lane); a car alongside (same x speed, "
-      "centre 1.5 m ahead of the rear axle) drifts in from lane 1 at 1 m/s and touches its side at t ~ 0.7 s; "
-      "front bumper (x = 4) clear of the car (front at 3.75): lateral, not at fault. TTC fails: the 0.9 s "
-      "projection meets the car while its centre is < 30 deg off the ego heading.",
-      {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 0.0},
-      objects=[obj("merger", 1.5, 2.6, vx=10.0, vy=-1.0)])
-scene("nc_lateral_two_lanes", "As nc_lateral_one_lane but the ego straddles lanes 0 and 1 (rear axle y = 1.5, "
-      "box y in [0.5, 2.5]); the car drifts down from lane 1: lateral in two lanes -> at fault.",
-      {"no_at_fault_collisions": 0.0, "lane_keeping": 0.0},
-      ego=ego_const(10.0, y0=1.5), objects=[obj("merger", 1.5, 4.2, vx=10.0, vy=-1.0)])
+scene(
+    "nc_ego_stopped",
+    "Ego stands still; a car from behind at 5 m/s hits its rear (t ~ 1.35 s): ego "
+    "stopped, not at fault. TTC skips a stopped ego.",
+    {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 1.0},
+    ego=ego_const(0.0),
+    objects=[obj("rear", -10.0, 0.0, vx=5.0)],
+)
+scene(
+    "nc_ego_speed_0_05",
+    "Ego creeps at exactly 0.05 m/s (<= threshold: stopped) into a stopped car that "
+    "touches its front at t = 0: ego stopped, not at fault.",
+    {"no_at_fault_collisions": 1.0},
+    ego=ego_const(0.05),
+    objects=[obj("parked", 6.2, 0.0)],
+)
+scene(
+    "nc_ego_speed_0_06",
+    "Same as nc_ego_speed_0_05 at 0.06 m/s: ego moving, the car stopped -> at fault, 0.",
+    {"no_at_fault_collisions": 0.0},
+    ego=ego_const(0.06),
+    objects=[obj("parked", 6.2, 0.0)],
+)
+scene(
+    "nc_object_stopped",
+    "Ego at 10 m/s drives into a stopped car 30 m ahead in its lane (t ~ 2.4 s): at fault.",
+    {"no_at_fault_collisions": 0.0, "time_to_collision_within_bound": 0.0},
+    objects=[obj("stopped", 30.0, 0.0)],
+)
+scene(
+    "nc_static_object",
+    "Ego at 10 m/s drives into a static obstacle 30 m ahead: at fault with a static object -> 0.5.",
+    {"no_at_fault_collisions": 0.5},
+    objects=[obj("cone", 30.0, 0.0, kind="static", length=1.0, width=1.0)],
+)
+scene(
+    "nc_object_speed_0_05",
+    "Ego at 1 m/s; a car overlapping its rear at t = 0 (centre 3 m behind the rear "
+    "axle) moves at 0.05 m/s: that is a stopped object -> at fault, 0.",
+    {"no_at_fault_collisions": 0.0},
+    ego=ego_const(1.0),
+    objects=[obj("slow", -3.0, 0.0, vx=0.05)],
+)
+scene(
+    "nc_object_speed_0_06",
+    "As nc_object_speed_0_05 with the car at 0.06 m/s: moving, bearing 180 deg "
+    "-> rear collision, not at fault.",
+    {"no_at_fault_collisions": 1.0},
+    ego=ego_const(1.0),
+    objects=[obj("slow", -3.0, 0.0, vx=0.06)],
+)
+scene(
+    "nc_rear_ended",
+    "Ego at 5 m/s is rear-ended by a car at 15 m/s from 10 m behind (contact at t = 1 s, "
+    "bearing 180 deg): not at fault. TTC still fails, as in NAVSIM: at step 1 the 0.9 s projection "
+    "touches the "
+    "car whose centre at t + 0.9 s lies ahead of the ego's current rear axle (bearing 0 < 30 deg).",
+    {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 0.0},
+    ego=ego_const(5.0),
+    objects=[obj("fast", -13.25, 0.0, vx=15.0)],
+)
+scene(
+    "nc_front",
+    "Ego at 15 m/s runs into a car at 5 m/s ahead in its lane: front bumper hits, at fault.",
+    {"no_at_fault_collisions": 0.0, "time_to_collision_within_bound": 0.0},
+    ego=ego_const(15.0),
+    objects=[obj("slow", 20.0, 0.0, vx=5.0)],
+)
+scene(
+    "nc_lateral_one_lane",
+    "Ego at 10 m/s in lane 0 (all corners in one lane); a car alongside (same x speed, "
+    "centre 1.5 m ahead of the rear axle) drifts in from lane 1 at 1 m/s and touches its side at t ~ 0.7 s; "
+    "front bumper (x = 4) clear of the car (front at 3.75): lateral, not at fault. TTC fails: the 0.9 s "
+    "projection meets the car while its centre is < 30 deg off the ego heading.",
+    {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 0.0},
+    objects=[obj("merger", 1.5, 2.6, vx=10.0, vy=-1.0)],
+)
+scene(
+    "nc_lateral_two_lanes",
+    "As nc_lateral_one_lane but the ego straddles lanes 0 and 1 (rear axle y = 1.5, "
+    "box y in [0.5, 2.5]); the car drifts down from lane 1: lateral in two lanes -> at fault.",
+    {"no_at_fault_collisions": 0.0, "lane_keeping": 0.0},
+    ego=ego_const(10.0, y0=1.5),
+    objects=[obj("merger", 1.5, 4.2, vx=10.0, vy=-1.0)],
+)
+
 
 # ---------------------------------------------------------------- DAC
 def ego_corner_at(target_y, heading):
@@ -175,52 +266,112 @@ for label, corner_y, value in (("out", -2.05, 0.0), ("in", -1.95, 1.0)):
     y0 = ego_corner_at(corner_y, h)
     e = ego_const(10.0, y0=y0)
     e["heading"] = L(np.full(T, h))
-    scene(f"dac_corner_5cm_{label}", f"Ego heading -0.02 rad, rear axle at y = {y0:.4f}: only the front-right "
-          f"corner is near the road edge y = -2, at y = {corner_y} ({'5 cm outside' if value == 0 else '5 cm inside'}).",
-          {"drivable_area_compliance": value}, ego=e, history=None)
+    scene(
+        f"dac_corner_5cm_{label}",
+        f"Ego heading -0.02 rad, rear axle at y = {y0:.4f}: only the front-right "
+        f"corner is near the road edge y = -2, at y = {corner_y} "
+        f"({'5 cm outside' if value == 0 else '5 cm inside'}).",
+        {"drivable_area_compliance": value},
+        ego=e,
+        history=None,
+    )
 
 # ---------------------------------------------------------------- DDC
 for v, value in ((1.9, 1.0), (5.9, 0.5), (6.1, 0.0)):
-    scene(f"ddc_{str(v).replace('.', '_')}", f"Ego drives the wrong way in the oncoming lane (not on route) at {v} "
-          f"m/s for 4 s: {v} m of wrong-way travel in every 1 s window.",
-          {"driving_direction_compliance": value},
-          ego=ego_const(v, x0=50.0, y0=8.0, heading=math.pi), history=None)
-scene("ddc_in_intersection", "Wrong-way in the oncoming lane at 6.1 m/s, but all of it inside an intersection "
-      "area: not counted -> 1.", {"driving_direction_compliance": 1.0},
-      ego=ego_const(6.1, x0=50.0, y0=8.0, heading=math.pi), history=None,
-      map_=base_map(intersections=[rect(0, 60, -2, 10)]))
+    scene(
+        f"ddc_{str(v).replace('.', '_')}",
+        f"Ego drives the wrong way in the oncoming lane (not on route) at {v} "
+        f"m/s for 4 s: {v} m of wrong-way travel in every 1 s window.",
+        {"driving_direction_compliance": value},
+        ego=ego_const(v, x0=50.0, y0=8.0, heading=math.pi),
+        history=None,
+    )
+scene(
+    "ddc_in_intersection",
+    "Wrong-way in the oncoming lane at 6.1 m/s, but all of it inside an intersection area: not counted -> 1.",
+    {"driving_direction_compliance": 1.0},
+    ego=ego_const(6.1, x0=50.0, y0=8.0, heading=math.pi),
+    history=None,
+    map_=base_map(intersections=[rect(0, 60, -2, 10)]),
+)
 
 # ---------------------------------------------------------------- TLC
 CONNECTOR = rect(30, 40, -2, 2)
-for name, on_route, red, value in (("tlc_red", True, True, 0.0), ("tlc_green", True, False, 1.0),
-                                   ("tlc_red_off_route", False, True, 1.0)):
-    scene(name, f"Ego at 10 m/s crosses a connector (x 30..40) that is {'red' if red else 'green'} at every step "
-          f"and {'on' if on_route else 'off'} the route.", {"traffic_light_compliance": value},
-          map_=base_map(intersections=[rect(28, 42, -2, 10)],
-                        connectors=[{"polygon": CONNECTOR, "on_route": on_route, "red": [red] * T}]))
+for name, on_route, red, value in (
+    ("tlc_red", True, True, 0.0),
+    ("tlc_green", True, False, 1.0),
+    ("tlc_red_off_route", False, True, 1.0),
+):
+    scene(
+        name,
+        f"Ego at 10 m/s crosses a connector (x 30..40) that is {'red' if red else 'green'} at every step "
+        f"and {'on' if on_route else 'off'} the route.",
+        {"traffic_light_compliance": value},
+        map_=base_map(
+            intersections=[rect(28, 42, -2, 10)],
+            connectors=[{"polygon": CONNECTOR, "on_route": on_route, "red": [red] * T}],
+        ),
+    )
 red_late = [False] * 20 + [True] * 21
-scene("tlc_red_after_crossing", "The connector (x 0..5) turns red at step 20, when the ego (10 m/s) is long past "
-      "it (box x >= 19 from step 20): 1.", {"traffic_light_compliance": 1.0},
-      map_=base_map(connectors=[{"polygon": rect(0, 5, -2, 2), "on_route": True, "red": red_late}]))
+scene(
+    "tlc_red_after_crossing",
+    "The connector (x 0..5) turns red at step 20, when the ego (10 m/s) is long past "
+    "it (box x >= 19 from step 20): 1.",
+    {"traffic_light_compliance": 1.0},
+    map_=base_map(connectors=[{"polygon": rect(0, 5, -2, 2), "on_route": True, "red": red_late}]),
+)
 
 # ---------------------------------------------------------------- EP
-scene("ep_threshold_5_0", "Agent progresses 2.0 m (0.5 m/s); PDM-Closed reference 5.0 m x 1: max 5.0 is not > "
-      "5 m -> EP 1.", {"ego_progress": 1.0}, ego=ego_const(0.5), reference={"progress": 5.0, "multiplicative": 1.0})
-scene("ep_threshold_5_1", "Agent 2.0 m; reference 5.1 m x 1 -> EP = 2.0 / 5.1.", {"ego_progress": 2.0 / 5.1},
-      ego=ego_const(0.5), reference={"progress": 5.1, "multiplicative": 1.0})
-scene("ep_reference_multiplicative", "Agent 2.0 m; reference 10.2 m with multiplicative 0.5 -> 5.1 -> EP = 2/5.1.",
-      {"ego_progress": 2.0 / 5.1}, ego=ego_const(0.5), reference={"progress": 10.2, "multiplicative": 0.5})
-scene("ep_half", "Agent 20 m (5 m/s); reference 40 m x 1 -> EP 0.5.", {"ego_progress": 0.5},
-      ego=ego_const(5.0), reference={"progress": 40.0, "multiplicative": 1.0})
-scene("ep_clipped", "Agent runs a red light (TLC 0, so raw x multiplicative = 0) after 40 m; the reference "
-      "stopped at 30 m: EP = 40 / 30 clipped to 1.", {"ego_progress": 1.0, "traffic_light_compliance": 0.0},
-      reference={"progress": 30.0, "multiplicative": 1.0},
-      map_=base_map(connectors=[{"polygon": CONNECTOR, "on_route": True, "red": [True] * T}]))
-scene("ep_agent_only", "No reference, agent 40 m with all multiplicative metrics 1: max over the agent alone -> 1.",
-      {"ego_progress": 1.0})
-scene("ep_backwards", "Agent reverses 8 m (negative progress clipped to 0); reference 20 m -> EP 0.",
-      {"ego_progress": 0.0}, ego=ego_track(-2.0 * TIMES, v_lon=np.full(T, -2.0)), history=None,
-      reference={"progress": 20.0, "multiplicative": 1.0})
+scene(
+    "ep_threshold_5_0",
+    "Agent progresses 2.0 m (0.5 m/s); PDM-Closed reference 5.0 m x 1: max 5.0 is not > 5 m -> EP 1.",
+    {"ego_progress": 1.0},
+    ego=ego_const(0.5),
+    reference={"progress": 5.0, "multiplicative": 1.0},
+)
+scene(
+    "ep_threshold_5_1",
+    "Agent 2.0 m; reference 5.1 m x 1 -> EP = 2.0 / 5.1.",
+    {"ego_progress": 2.0 / 5.1},
+    ego=ego_const(0.5),
+    reference={"progress": 5.1, "multiplicative": 1.0},
+)
+scene(
+    "ep_reference_multiplicative",
+    "Agent 2.0 m; reference 10.2 m with multiplicative 0.5 -> 5.1 -> EP = 2/5.1.",
+    {"ego_progress": 2.0 / 5.1},
+    ego=ego_const(0.5),
+    reference={"progress": 10.2, "multiplicative": 0.5},
+)
+scene(
+    "ep_half",
+    "Agent 20 m (5 m/s); reference 40 m x 1 -> EP 0.5.",
+    {"ego_progress": 0.5},
+    ego=ego_const(5.0),
+    reference={"progress": 40.0, "multiplicative": 1.0},
+)
+scene(
+    "ep_clipped",
+    "Agent runs a red light (TLC 0, so raw x multiplicative = 0) after 40 m; the reference "
+    "stopped at 30 m: EP = 40 / 30 clipped to 1.",
+    {"ego_progress": 1.0, "traffic_light_compliance": 0.0},
+    reference={"progress": 30.0, "multiplicative": 1.0},
+    map_=base_map(connectors=[{"polygon": CONNECTOR, "on_route": True, "red": [True] * T}]),
+)
+scene(
+    "ep_agent_only",
+    "No reference, agent 40 m with all multiplicative metrics 1: max over the agent alone -> 1.",
+    {"ego_progress": 1.0},
+)
+scene(
+    "ep_backwards",
+    "Agent reverses 8 m (negative progress clipped to 0); reference 20 m -> EP 0.",
+    {"ego_progress": 0.0},
+    ego=ego_track(-2.0 * TIMES, v_lon=np.full(T, -2.0)),
+    history=None,
+    reference={"progress": 20.0, "multiplicative": 1.0},
+)
+
 
 # ---------------------------------------------------------------- TTC
 def decel_track(v0, decel):
@@ -240,41 +391,80 @@ def ego_piecewise(v0, decel, v1):
     return ego_track(x, v_lon=v, a_lon=np.where(TIMES < tb, -decel, 0.0))
 
 
-scene("ttc_ahead", "Ego at 10 m/s brakes at 4 m/s2 to 8 m/s behind a car at 8 m/s whose rear is 1 m ahead of "
-      "the ego front: the real gap shrinks to 0.5 m (no collision) but the constant-velocity projection at t = 0 "
-      "over 0.9 s closes 1.8 m: object ahead -> TTC 0.",
-      {"time_to_collision_within_bound": 0.0, "no_at_fault_collisions": 1.0},
-      ego=ego_piecewise(10.0, 4.0, 8.0), objects=[obj("lead", 7.25, 0.0, vx=8.0)], history=None)
-scene("ttc_clear", "As ttc_ahead with the car 3 m ahead: projection closes 1.8 m -> never meets it; TTC 1.",
-      {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
-      ego=ego_piecewise(10.0, 4.0, 8.0), objects=[obj("lead", 9.25, 0.0, vx=8.0)], history=None)
+scene(
+    "ttc_ahead",
+    "Ego at 10 m/s brakes at 4 m/s2 to 8 m/s behind a car at 8 m/s whose rear is 1 m ahead of "
+    "the ego front: the real gap shrinks to 0.5 m (no collision) but the constant-velocity "
+    "projection at t = 0 "
+    "over 0.9 s closes 1.8 m: object ahead -> TTC 0.",
+    {"time_to_collision_within_bound": 0.0, "no_at_fault_collisions": 1.0},
+    ego=ego_piecewise(10.0, 4.0, 8.0),
+    objects=[obj("lead", 7.25, 0.0, vx=8.0)],
+    history=None,
+)
+scene(
+    "ttc_clear",
+    "As ttc_ahead with the car 3 m ahead: projection closes 1.8 m -> never meets it; TTC 1.",
+    {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
+    ego=ego_piecewise(10.0, 4.0, 8.0),
+    objects=[obj("lead", 9.25, 0.0, vx=8.0)],
+    history=None,
+)
 INTERSECTION = rect(-20, 20, -2, 10)
-scene("ttc_behind_in_intersection", "Ego at 5 m/s inside an intersection is caught by a car at 15 m/s whose front "
-      "is 2 m behind its rear: the projected box meets it while its centre is behind the rear axle (> 150 deg), "
-      "which never fails TTC even in an intersection; the collision itself is a rear one.",
-      {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
-      ego=ego_const(5.0), objects=[obj("fast", -5.25, 0.0, vx=15.0)],
-      map_=base_map(intersections=[INTERSECTION]))
+scene(
+    "ttc_behind_in_intersection",
+    "Ego at 5 m/s inside an intersection is caught by a car at 15 m/s whose front "
+    "is 2 m behind its rear: the projected box meets it while its centre is behind the rear axle "
+    "(> 150 deg), "
+    "which never fails TTC even in an intersection; the collision itself is a rear one.",
+    {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
+    ego=ego_const(5.0),
+    objects=[obj("fast", -5.25, 0.0, vx=15.0)],
+    map_=base_map(intersections=[INTERSECTION]),
+)
 SIDE_CAR = obj("side", 5.0, 3.0, heading=math.pi / 2)  # stopped, across, front-left (bearing ~31 deg)
-scene("ttc_lateral_in_intersection", "Ego at 1 m/s brakes at 8 m/s2 (stops after 6.25 cm, front at 4.06) "
-      "inside an intersection; a stopped car across its path front-left (centre (5, 3), box x 4.1..5.9, y 0.75..5.25) "
-      "is met by the 0.3 s projection (front 4.3) at a bearing of 31 deg: not ahead, not behind, in an "
-      "intersection -> TTC 0; no real contact.",
-      {"time_to_collision_within_bound": 0.0, "no_at_fault_collisions": 1.0},
-      ego=decel_track(1.0, 8.0), objects=[SIDE_CAR], map_=base_map(intersections=[INTERSECTION]), history=None)
-scene("ttc_lateral_in_lane", "As ttc_lateral_in_intersection without the intersection (ego in one lane, "
-      "inside the drivable area): a 31 deg object does not fail TTC -> 1.",
-      {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
-      ego=decel_track(1.0, 8.0), objects=[SIDE_CAR], history=None)
+scene(
+    "ttc_lateral_in_intersection",
+    "Ego at 1 m/s brakes at 8 m/s2 (stops after 6.25 cm, front at 4.06) "
+    "inside an intersection; a stopped car across its path front-left (centre (5, 3), box x "
+    "4.1..5.9, y 0.75..5.25) "
+    "is met by the 0.3 s projection (front 4.3) at a bearing of 31 deg: not ahead, not behind, in an "
+    "intersection -> TTC 0; no real contact.",
+    {"time_to_collision_within_bound": 0.0, "no_at_fault_collisions": 1.0},
+    ego=decel_track(1.0, 8.0),
+    objects=[SIDE_CAR],
+    map_=base_map(intersections=[INTERSECTION]),
+    history=None,
+)
+scene(
+    "ttc_lateral_in_lane",
+    "As ttc_lateral_in_intersection without the intersection (ego in one lane, "
+    "inside the drivable area): a 31 deg object does not fail TTC -> 1.",
+    {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
+    ego=decel_track(1.0, 8.0),
+    objects=[SIDE_CAR],
+    history=None,
+)
 ONCOMING = obj("oncoming", 20.0, 0.0, vx=-5.0, heading=math.pi)
-scene("ttc_ego_stopped", "Ego at 0.004 m/s (< 5e-3: TTC skips it); a car comes at it head-on at 5 m/s and hits "
-      "the (stopped) ego at t ~ 2.75 s: TTC 1, NC 1.",
-      {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
-      ego=ego_const(0.004), objects=[ONCOMING], history=None)
-scene("ttc_ego_speed_0_005", "As ttc_ego_stopped at 0.005 m/s (not below 5e-3): the 0.9 s look-ahead meets the "
-      "oncoming car ahead before the contact -> TTC 0; NC 1 (ego stopped for NC, <= 0.05 m/s).",
-      {"time_to_collision_within_bound": 0.0, "no_at_fault_collisions": 1.0},
-      ego=ego_const(0.005), objects=[ONCOMING], history=None)
+scene(
+    "ttc_ego_stopped",
+    "Ego at 0.004 m/s (< 5e-3: TTC skips it); a car comes at it head-on at 5 m/s and hits "
+    "the (stopped) ego at t ~ 2.75 s: TTC 1, NC 1.",
+    {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
+    ego=ego_const(0.004),
+    objects=[ONCOMING],
+    history=None,
+)
+scene(
+    "ttc_ego_speed_0_005",
+    "As ttc_ego_stopped at 0.005 m/s (not below 5e-3): the 0.9 s look-ahead meets the "
+    "oncoming car ahead before the contact -> TTC 0; NC 1 (ego stopped for NC, <= 0.05 m/s).",
+    {"time_to_collision_within_bound": 0.0, "no_at_fault_collisions": 1.0},
+    ego=ego_const(0.005),
+    objects=[ONCOMING],
+    history=None,
+)
+
 
 # ---------------------------------------------------------------- LK
 def lk_ego(offset_steps, offset=0.6):
@@ -285,22 +475,53 @@ def lk_ego(offset_steps, offset=0.6):
     return e
 
 
-scene("lk_19_steps", "Ego centre 0.6 m off the lane centre for steps 5..23 (19 consecutive): LK 1.",
-      {"lane_keeping": 1.0}, ego=lk_ego(range(5, 24)))
-scene("lk_20_steps", "Ego centre 0.6 m off for steps 5..24 (20 consecutive): LK 0.", {"lane_keeping": 0.0},
-      ego=lk_ego(range(5, 25)))
-scene("lk_deviation_0_5", "Ego centre exactly 0.5 m off for the whole frame: not more than 0.5 m -> 1.",
-      {"lane_keeping": 1.0}, ego=lk_ego(range(T), 0.5))
-scene("lk_deviation_0_51", "Ego centre 0.51 m off for the whole frame -> 0.", {"lane_keeping": 0.0},
-      ego=lk_ego(range(T), 0.51))
+scene(
+    "lk_19_steps",
+    "Ego centre 0.6 m off the lane centre for steps 5..23 (19 consecutive): LK 1.",
+    {"lane_keeping": 1.0},
+    ego=lk_ego(range(5, 24)),
+)
+scene(
+    "lk_20_steps",
+    "Ego centre 0.6 m off for steps 5..24 (20 consecutive): LK 0.",
+    {"lane_keeping": 0.0},
+    ego=lk_ego(range(5, 25)),
+)
+scene(
+    "lk_deviation_0_5",
+    "Ego centre exactly 0.5 m off for the whole frame: not more than 0.5 m -> 1.",
+    {"lane_keeping": 1.0},
+    ego=lk_ego(range(T), 0.5),
+)
+scene(
+    "lk_deviation_0_51",
+    "Ego centre 0.51 m off for the whole frame -> 0.",
+    {"lane_keeping": 0.0},
+    ego=lk_ego(range(T), 0.51),
+)
 LK_INTERSECTION = base_map(intersections=[rect(11.0, 16.0, -2, 2)])  # holds the centre at steps 10..14
-scene("lk_intersection_between", "0.6 m off for steps 0..24; steps 10..14 in an intersection are skipped "
-      "without reset: 10 + 10 = 20 counted -> 0.", {"lane_keeping": 0.0}, ego=lk_ego(range(0, 25)),
-      map_=LK_INTERSECTION)
-scene("lk_intersection_between_19", "0.6 m off for steps 0..23; intersection steps 10..14 skipped: 10 + 9 = 19 "
-      "-> 1.", {"lane_keeping": 1.0}, ego=lk_ego(range(0, 24)), map_=LK_INTERSECTION)
-scene("lk_reset", "0.6 m off for steps 0..14 and 16..30, on the centre at step 15 (no intersection): the run "
-      "resets, 15 and 15 -> 1.", {"lane_keeping": 1.0}, ego=lk_ego([*range(0, 15), *range(16, 31)]))
+scene(
+    "lk_intersection_between",
+    "0.6 m off for steps 0..24; steps 10..14 in an intersection are skipped "
+    "without reset: 10 + 10 = 20 counted -> 0.",
+    {"lane_keeping": 0.0},
+    ego=lk_ego(range(0, 25)),
+    map_=LK_INTERSECTION,
+)
+scene(
+    "lk_intersection_between_19",
+    "0.6 m off for steps 0..23; intersection steps 10..14 skipped: 10 + 9 = 19 -> 1.",
+    {"lane_keeping": 1.0},
+    ego=lk_ego(range(0, 24)),
+    map_=LK_INTERSECTION,
+)
+scene(
+    "lk_reset",
+    "0.6 m off for steps 0..14 and 16..30, on the centre at step 15 (no intersection): the run "
+    "resets, 15 and 15 -> 1.",
+    {"lane_keeping": 1.0},
+    ego=lk_ego([*range(0, 15), *range(16, 31)]),
+)
 
 # ---------------------------------------------------------------- HC
 N_ALL = 14 + T
@@ -319,14 +540,26 @@ def hc_scene(name, description, value, **signals):
 
 
 for a, value in ((2.40, 0.0), (2.39, 1.0)):
-    hc_scene(f"hc_lon_accel_{a:.2f}".replace(".", "_"), f"Constant longitudinal acceleration {a} (bound < 2.40).",
-             value, a_lon=np.full(N_ALL, a))
+    hc_scene(
+        f"hc_lon_accel_{a:.2f}".replace(".", "_"),
+        f"Constant longitudinal acceleration {a} (bound < 2.40).",
+        value,
+        a_lon=np.full(N_ALL, a),
+    )
 for a, value in ((-4.05, 0.0), (-4.04, 1.0)):
-    hc_scene(f"hc_lon_decel_{-a:.2f}".replace(".", "_"), f"Constant longitudinal acceleration {a} (bound > -4.05).",
-             value, a_lon=np.full(N_ALL, a))
+    hc_scene(
+        f"hc_lon_decel_{-a:.2f}".replace(".", "_"),
+        f"Constant longitudinal acceleration {a} (bound > -4.05).",
+        value,
+        a_lon=np.full(N_ALL, a),
+    )
 for a, value in ((4.89, 0.0), (4.88, 1.0)):
-    hc_scene(f"hc_lat_accel_{a:.2f}".replace(".", "_"), f"Constant lateral acceleration {a} (bound |.| < 4.89).",
-             value, a_lat=np.full(N_ALL, a))
+    hc_scene(
+        f"hc_lat_accel_{a:.2f}".replace(".", "_"),
+        f"Constant lateral acceleration {a} (bound |.| < 4.89).",
+        value,
+        a_lat=np.full(N_ALL, a),
+    )
 BASE = 1.0 + TAU  # a positive unit ramp
 unit = oracle_hc(BASE, yaw_acc=-BASE / 1.5)["jerk"]
 for side, value in (("above", 0.0), ("below", 1.0)):
@@ -334,11 +567,16 @@ for side, value in (("above", 0.0), ("below", 1.0)):
     a = k * BASE
     o = oracle_hc(a, yaw_acc=-a / 1.5)
     assert (o["jerk"] >= 8.37) == (value == 0.0) and o["lon_jerk"] == 0.0 and o["lon_max"] < 2.4
-    hc_scene(f"hc_jerk_{side}", f"Rear-axle acceleration ramps ({k:.6f} (1 + t)), scaled so that the largest "
-             f"|jerk| of nuPlan's chain is 8.37 x (1 {'+' if value == 0 else '-'} 1e-6) ({o['jerk']:.8f}), just "
-             f"{'above' if value == 0 else 'below'} the bound; yaw_acc = -a_lon / 1.5 cancels the acceleration at "
-             "the box centre (nuPlan's shift a_x += d (w^2 + yaw_acc)), so the longitudinal signals stay 0.",
-             value, a_lon=a, yaw_acc=-a / 1.5)
+    hc_scene(
+        f"hc_jerk_{side}",
+        f"Rear-axle acceleration ramps ({k:.6f} (1 + t)), scaled so that the largest "
+        f"|jerk| of nuPlan's chain is 8.37 x (1 {'+' if value == 0 else '-'} 1e-6) ({o['jerk']:.8f}), just "
+        f"{'above' if value == 0 else 'below'} the bound; yaw_acc = -a_lon / 1.5 cancels the acceleration at "
+        "the box centre (nuPlan's shift a_x += d (w^2 + yaw_acc)), so the longitudinal signals stay 0.",
+        value,
+        a_lon=a,
+        yaw_acc=-a / 1.5,
+    )
 PARABOLA = (TAU - 2.8) ** 2
 unit = oracle_hc(PARABOLA)["lon_jerk"]
 for side, value in (("above", 0.0), ("below", 1.0)):
@@ -347,9 +585,14 @@ for side, value in (("above", 0.0), ("below", 1.0)):
     o = oracle_hc(a)
     assert (o["lon_jerk"] >= 4.13) == (value == 0.0) and o["jerk"] < 8.37
     assert -4.05 < o["lon_min"] and o["lon_max"] < 2.4
-    hc_scene(f"hc_lon_jerk_{side}", f"Longitudinal acceleration {k:.6f} (t - 2.8)^2 - 3.9 (within "
-             f"{o['lon_min']:.3f} .. {o['lon_max']:.3f}), scaled so that the largest |lon jerk| is 4.13 x "
-             f"(1 {'+' if value == 0 else '-'} 1e-6) ({o['lon_jerk']:.8f}).", value, a_lon=a)
+    hc_scene(
+        f"hc_lon_jerk_{side}",
+        f"Longitudinal acceleration {k:.6f} (t - 2.8)^2 - 3.9 (within "
+        f"{o['lon_min']:.3f} .. {o['lon_max']:.3f}), scaled so that the largest |lon jerk| is 4.13 x "
+        f"(1 {'+' if value == 0 else '-'} 1e-6) ({o['lon_jerk']:.8f}).",
+        value,
+        a_lon=a,
+    )
 
 
 def heading_from_rate(knots, rates_at_knots, times):
@@ -372,18 +615,33 @@ def heading_from_rate(knots, rates_at_knots, times):
 for alpha, value in ((1.93, 0.0), (1.92, 1.0)):
     ramp = 1.8 / alpha  # yaw rate -0.9 -> +0.9
     heading = heading_from_rate([0.0, 1.5, 1.5 + ramp, 10.0], [-0.9, -0.9, 0.9, 0.9], TAU)
-    hc_scene(f"hc_yaw_accel_{alpha:.2f}".replace(".", "_"), f"Yaw rate -0.9 rad/s, then rising at {alpha} rad/s2 "
-             "to +0.9 (heading piecewise quadratic, C1): the window-5 second derivative is a convex combination "
-             f"of second differences, = {alpha} inside the ramp; |yaw rate| <= 0.9.", value, heading=heading)
+    hc_scene(
+        f"hc_yaw_accel_{alpha:.2f}".replace(".", "_"),
+        f"Yaw rate -0.9 rad/s, then rising at {alpha} rad/s2 "
+        "to +0.9 (heading piecewise quadratic, C1): the window-5 second derivative is a convex combination "
+        f"of second differences, = {alpha} inside the ramp; |yaw rate| <= 0.9.",
+        value,
+        heading=heading,
+    )
 for rate, value in ((0.95, 0.0), (0.94, 1.0)):
-    hc_scene(f"hc_yaw_rate_{rate:.2f}".replace(".", "_"), f"Constant yaw rate {rate} rad/s (heading linear).",
-             value, heading=rate * TAU)
+    hc_scene(
+        f"hc_yaw_rate_{rate:.2f}".replace(".", "_"),
+        f"Constant yaw rate {rate} rad/s (heading linear).",
+        value,
+        heading=rate * TAU,
+    )
 
 
 # ---------------------------------------------------------------- EC
 def ec_scene(name, description, value, later, earlier):
-    scene(name, description, {"two_frame_extended_comfort": value}, ego=later, history=None,
-          partner={"ego": earlier, "earlier": True})
+    scene(
+        name,
+        description,
+        {"two_frame_extended_comfort": value},
+        ego=later,
+        history=None,
+        partner={"ego": earlier, "earlier": True},
+    )
 
 
 def straight(**fields):
@@ -394,9 +652,14 @@ def straight(**fields):
 
 
 for a, value in ((1.69, 1.0), (1.71, 0.0)):
-    ec_scene(f"ec_acceleration_{a:.2f}".replace(".", "_"), f"Later plan a = 1.0, earlier a = {a} (constant): RMS "
-             f"acceleration difference {a - 1.0:.2f} (bound <= 0.7).", value,
-             straight(a_lon=np.full(T, 1.0)), straight(a_lon=np.full(T, a)))
+    ec_scene(
+        f"ec_acceleration_{a:.2f}".replace(".", "_"),
+        f"Later plan a = 1.0, earlier a = {a} (constant): RMS "
+        f"acceleration difference {a - 1.0:.2f} (bound <= 0.7).",
+        value,
+        straight(a_lon=np.full(T, 1.0)),
+        straight(a_lon=np.full(T, a)),
+    )
 k_ = np.arange(T)
 RAMP = DT * (k_ - 17.5)
 unit, _ = oracle_ec_jerk_rms(5.0 + RAMP, np.full(T, 5.0))
@@ -404,30 +667,57 @@ for side, value in (("below", 1.0), ("above", 0.0)):
     slope = 0.5 / unit * (1 - MARGIN if value == 1.0 else 1 + MARGIN)
     jerk_rms, acc_rms = oracle_ec_jerk_rms(5.0 + slope * RAMP, np.full(T, 5.0))
     assert (jerk_rms <= 0.5) == (value == 1.0) and acc_rms < 0.7
-    ec_scene(f"ec_jerk_{side}", f"Later a = 5 + {slope:.6f} (t - 1.75), earlier a = 5: RMS jerk difference "
-             f"0.5 x (1 {'-' if value == 1 else '+'} 1e-6) ({jerk_rms:.8f}, bound <= 0.5); acceleration RMS "
-             f"{acc_rms:.3f} < 0.7.", value, straight(a_lon=5.0 + slope * RAMP), straight(a_lon=np.full(T, 5.0)))
+    ec_scene(
+        f"ec_jerk_{side}",
+        f"Later a = 5 + {slope:.6f} (t - 1.75), earlier a = 5: RMS jerk difference "
+        f"0.5 x (1 {'-' if value == 1 else '+'} 1e-6) ({jerk_rms:.8f}, bound <= 0.5); acceleration RMS "
+        f"{acc_rms:.3f} < 0.7.",
+        value,
+        straight(a_lon=5.0 + slope * RAMP),
+        straight(a_lon=np.full(T, 5.0)),
+    )
 for rate, value in ((0.09, 1.0), (0.11, 0.0)):
-    ec_scene(f"ec_yaw_rate_{rate:.2f}".replace(".", "_"), f"Later heading turns at {rate} rad/s, earlier straight: "
-             f"RMS yaw-rate difference {rate} (bound <= 0.1).", value,
-             straight(heading=rate * TIMES), straight())
+    ec_scene(
+        f"ec_yaw_rate_{rate:.2f}".replace(".", "_"),
+        f"Later heading turns at {rate} rad/s, earlier straight: "
+        f"RMS yaw-rate difference {rate} (bound <= 0.1).",
+        value,
+        straight(heading=rate * TIMES),
+        straight(),
+    )
 for alpha, value in ((0.09, 1.0), (0.14, 0.0)):
     a = alpha
-    heading = heading_from_rate([0.0, 0.75, 1.75, 2.75, 3.75, 4.0],
-                                [-0.25 * a, 0.5 * a, -0.5 * a, 0.5 * a, -0.5 * a, -0.25 * a], TIMES)
-    ec_scene(f"ec_yaw_accel_{alpha:.2f}".replace(".", "_"), f"Later yaw rate is a triangle wave (slope +-{alpha} "
-             "rad/s2, amplitude alpha/2), earlier straight. Every window-5 yaw-acceleration estimate is a convex "
-             f"combination of second differences (|.| <= {alpha}) and >= 6 of every 10 equal {alpha}: RMS in "
-             f"[{alpha * 0.775:.3f}, {alpha}] against the bound 0.1; yaw-rate RMS <= {alpha / 2}.", value,
-             straight(heading=heading), straight())
-scene("ec_no_partner", "A clean frame with EP 0.5 and no partner frame: EC is dropped with its weight, "
-      "score = (5 x 0.5 + 5 + 2 + 2) / 14.", {"two_frame_extended_comfort": None, "ego_progress": 0.5,
-                                              "score": (5 * 0.5 + 5 + 2 + 2) / 14},
-      ego=ego_const(5.0), reference={"progress": 40.0, "multiplicative": 1.0})
-scene("ec_with_partner", "As ec_no_partner with an identical partner frame (EC 1): "
-      "score = (5 x 0.5 + 5 + 2 + 2 + 2) / 16.", {"two_frame_extended_comfort": 1.0, "score": 13.5 / 16},
-      ego=ego_const(5.0), reference={"progress": 40.0, "multiplicative": 1.0},
-      partner={"ego": ego_const(5.0), "earlier": True})
+    heading = heading_from_rate(
+        [0.0, 0.75, 1.75, 2.75, 3.75, 4.0],
+        [-0.25 * a, 0.5 * a, -0.5 * a, 0.5 * a, -0.5 * a, -0.25 * a],
+        TIMES,
+    )
+    ec_scene(
+        f"ec_yaw_accel_{alpha:.2f}".replace(".", "_"),
+        f"Later yaw rate is a triangle wave (slope +-{alpha} "
+        "rad/s2, amplitude alpha/2), earlier straight. Every window-5 yaw-acceleration estimate is a convex "
+        f"combination of second differences (|.| <= {alpha}) and >= 6 of every 10 equal {alpha}: RMS in "
+        f"[{alpha * 0.775:.3f}, {alpha}] against the bound 0.1; yaw-rate RMS <= {alpha / 2}.",
+        value,
+        straight(heading=heading),
+        straight(),
+    )
+scene(
+    "ec_no_partner",
+    "A clean frame with EP 0.5 and no partner frame: EC is dropped with its weight, "
+    "score = (5 x 0.5 + 5 + 2 + 2) / 14.",
+    {"two_frame_extended_comfort": None, "ego_progress": 0.5, "score": (5 * 0.5 + 5 + 2 + 2) / 14},
+    ego=ego_const(5.0),
+    reference={"progress": 40.0, "multiplicative": 1.0},
+)
+scene(
+    "ec_with_partner",
+    "As ec_no_partner with an identical partner frame (EC 1): score = (5 x 0.5 + 5 + 2 + 2 + 2) / 16.",
+    {"two_frame_extended_comfort": 1.0, "score": 13.5 / 16},
+    ego=ego_const(5.0),
+    reference={"progress": 40.0, "multiplicative": 1.0},
+    partner={"ego": ego_const(5.0), "earlier": True},
+)
 
 
 # ---------------------------------------------------------------- human filter
@@ -439,46 +729,119 @@ def hf_scene(name, description, raw, filtered, score=None, human=None, **kw):
     scene(name, description, expected, ego=ego, human={"ego": ego if human is None else human}, **kw)
 
 
-hf_scene("hf_nc", "Human = agent, both hit a stopped car: human NC 0 -> agent NC set to 1.",
-         {"no_at_fault_collisions": 0.0}, {"no_at_fault_collisions": 1.0}, objects=[obj("stopped", 30.0, 0.0)])
-hf_scene("hf_nc_static", "Human = agent, both hit a static obstacle: human NC 0.5 is not 0 -> agent keeps 0.5.",
-         {"no_at_fault_collisions": 0.5}, {"no_at_fault_collisions": 0.5},
-         objects=[obj("cone", 30.0, 0.0, kind="static", length=1.0, width=1.0)])
-hf_scene("hf_nc_agent_only", "Human drives in lane 1 (clear), the agent hits a stopped car in lane 0: "
-         "human NC 1 -> agent keeps 0; score 0.", {"no_at_fault_collisions": 0.0}, {"no_at_fault_collisions": 0.0},
-         score=0.0, objects=[obj("stopped", 30.0, 0.0)], human=ego_const(10.0, y0=4.0))
+hf_scene(
+    "hf_nc",
+    "Human = agent, both hit a stopped car: human NC 0 -> agent NC set to 1.",
+    {"no_at_fault_collisions": 0.0},
+    {"no_at_fault_collisions": 1.0},
+    objects=[obj("stopped", 30.0, 0.0)],
+)
+hf_scene(
+    "hf_nc_static",
+    "Human = agent, both hit a static obstacle: human NC 0.5 is not 0 -> agent keeps 0.5.",
+    {"no_at_fault_collisions": 0.5},
+    {"no_at_fault_collisions": 0.5},
+    objects=[obj("cone", 30.0, 0.0, kind="static", length=1.0, width=1.0)],
+)
+hf_scene(
+    "hf_nc_agent_only",
+    "Human drives in lane 1 (clear), the agent hits a stopped car in lane 0: "
+    "human NC 1 -> agent keeps 0; score 0.",
+    {"no_at_fault_collisions": 0.0},
+    {"no_at_fault_collisions": 0.0},
+    score=0.0,
+    objects=[obj("stopped", 30.0, 0.0)],
+    human=ego_const(10.0, y0=4.0),
+)
 e = ego_const(10.0, y0=ego_corner_at(-2.05, -0.02))
 e["heading"] = L(np.full(T, -0.02))
-hf_scene("hf_dac", "Human = agent with a corner 5 cm off the road: DAC 0 filtered to 1.",
-         {"drivable_area_compliance": 0.0}, {"drivable_area_compliance": 1.0}, ego=e, history=None)
-hf_scene("hf_ddc", "Human = agent driving 6.1 m/s the wrong way: DDC 0 filtered to 1.",
-         {"driving_direction_compliance": 0.0}, {"driving_direction_compliance": 1.0},
-         ego=ego_const(6.1, x0=50.0, y0=8.0, heading=math.pi), history=None)
-hf_scene("hf_ddc_half", "Human = agent driving 5.9 m/s the wrong way: DDC 0.5 is not 0 -> kept.",
-         {"driving_direction_compliance": 0.5}, {"driving_direction_compliance": 0.5},
-         ego=ego_const(5.9, x0=50.0, y0=8.0, heading=math.pi), history=None)
-hf_scene("hf_tlc", "Human = agent running a red connector: TLC 0 filtered to 1; score then counts fully.",
-         {"traffic_light_compliance": 0.0}, {"traffic_light_compliance": 1.0}, score=1.0,
-         map_=base_map(intersections=[rect(28, 42, -2, 10)],
-                       connectors=[{"polygon": CONNECTOR, "on_route": True, "red": [True] * T}]))
-hf_scene("hf_ep", "Reference progresses 20 m; human stands still (EP 0), agent creeps 2 m (EP 0.1): agent EP set "
-         "to 1.", {"ego_progress": 0.1}, {"ego_progress": 1.0}, ego=ego_const(0.5), human=ego_const(0.0),
-         reference={"progress": 20.0, "multiplicative": 1.0})
-hf_scene("hf_ttc", "Human = agent braking behind a close car (ttc_ahead): TTC 0 filtered to 1.",
-         {"time_to_collision_within_bound": 0.0}, {"time_to_collision_within_bound": 1.0},
-         ego=ego_piecewise(10.0, 4.0, 8.0), objects=[obj("lead", 7.25, 0.0, vx=8.0)], history=None)
-hf_scene("hf_lk", "Human = agent 0.6 m off centre for the whole frame: LK 0 filtered to 1.",
-         {"lane_keeping": 0.0}, {"lane_keeping": 1.0}, ego=lk_ego(range(T)))
+hf_scene(
+    "hf_dac",
+    "Human = agent with a corner 5 cm off the road: DAC 0 filtered to 1.",
+    {"drivable_area_compliance": 0.0},
+    {"drivable_area_compliance": 1.0},
+    ego=e,
+    history=None,
+)
+hf_scene(
+    "hf_ddc",
+    "Human = agent driving 6.1 m/s the wrong way: DDC 0 filtered to 1.",
+    {"driving_direction_compliance": 0.0},
+    {"driving_direction_compliance": 1.0},
+    ego=ego_const(6.1, x0=50.0, y0=8.0, heading=math.pi),
+    history=None,
+)
+hf_scene(
+    "hf_ddc_half",
+    "Human = agent driving 5.9 m/s the wrong way: DDC 0.5 is not 0 -> kept.",
+    {"driving_direction_compliance": 0.5},
+    {"driving_direction_compliance": 0.5},
+    ego=ego_const(5.9, x0=50.0, y0=8.0, heading=math.pi),
+    history=None,
+)
+hf_scene(
+    "hf_tlc",
+    "Human = agent running a red connector: TLC 0 filtered to 1; score then counts fully.",
+    {"traffic_light_compliance": 0.0},
+    {"traffic_light_compliance": 1.0},
+    score=1.0,
+    map_=base_map(
+        intersections=[rect(28, 42, -2, 10)],
+        connectors=[{"polygon": CONNECTOR, "on_route": True, "red": [True] * T}],
+    ),
+)
+hf_scene(
+    "hf_ep",
+    "Reference progresses 20 m; human stands still (EP 0), agent creeps 2 m (EP 0.1): agent EP set to 1.",
+    {"ego_progress": 0.1},
+    {"ego_progress": 1.0},
+    ego=ego_const(0.5),
+    human=ego_const(0.0),
+    reference={"progress": 20.0, "multiplicative": 1.0},
+)
+hf_scene(
+    "hf_ttc",
+    "Human = agent braking behind a close car (ttc_ahead): TTC 0 filtered to 1.",
+    {"time_to_collision_within_bound": 0.0},
+    {"time_to_collision_within_bound": 1.0},
+    ego=ego_piecewise(10.0, 4.0, 8.0),
+    objects=[obj("lead", 7.25, 0.0, vx=8.0)],
+    history=None,
+)
+hf_scene(
+    "hf_lk",
+    "Human = agent 0.6 m off centre for the whole frame: LK 0 filtered to 1.",
+    {"lane_keeping": 0.0},
+    {"lane_keeping": 1.0},
+    ego=lk_ego(range(T)),
+)
 e = straight(a_lon=np.full(T, 2.5))
-hf_scene("hf_hc", "Human = agent with longitudinal acceleration 2.5: HC 0 filtered to 1.",
-         {"history_comfort": 0.0}, {"history_comfort": 1.0}, ego=e, history=None)
-hf_scene("hf_ec_never", "Human = agent whose plan differs from its partner (acceleration RMS 1.0): EC 0 is never "
-         "filtered.", {"two_frame_extended_comfort": 0.0}, {"two_frame_extended_comfort": 0.0},
-         ego=straight(a_lon=np.full(T, 1.0)), history=None,
-         partner={"ego": straight(a_lon=np.full(T, 2.0)), "earlier": True})
-hf_scene("hf_off", "As hf_nc with the human filter switched off: NC stays 0, score 0.",
-         {"no_at_fault_collisions": 0.0}, {"no_at_fault_collisions": 0.0}, score=0.0,
-         objects=[obj("stopped", 30.0, 0.0)], human_filter=False)
+hf_scene(
+    "hf_hc",
+    "Human = agent with longitudinal acceleration 2.5: HC 0 filtered to 1.",
+    {"history_comfort": 0.0},
+    {"history_comfort": 1.0},
+    ego=e,
+    history=None,
+)
+hf_scene(
+    "hf_ec_never",
+    "Human = agent whose plan differs from its partner (acceleration RMS 1.0): EC 0 is never filtered.",
+    {"two_frame_extended_comfort": 0.0},
+    {"two_frame_extended_comfort": 0.0},
+    ego=straight(a_lon=np.full(T, 1.0)),
+    history=None,
+    partner={"ego": straight(a_lon=np.full(T, 2.0)), "earlier": True},
+)
+hf_scene(
+    "hf_off",
+    "As hf_nc with the human filter switched off: NC stays 0, score 0.",
+    {"no_at_fault_collisions": 0.0},
+    {"no_at_fault_collisions": 0.0},
+    score=0.0,
+    objects=[obj("stopped", 30.0, 0.0)],
+    human_filter=False,
+)
 
 
 # ---------------------------------------------------------------- aggregation (two stages)
@@ -486,20 +849,33 @@ AGG: dict[str, dict] = {}
 w_near = [1.0, math.exp(-0.25 / 0.2)]
 AGG["agg_weights_within_reach"] = {
     "description": "x_hat on start 0, start 1 0.5 m away: w ~ [1, exp(-0.25 / 0.2)] normalised.",
-    "x_hat": [10.0, 2.0, 0.0], "starts": [[10.0, 2.0, 0.0], [10.0, 2.5, 0.0]],
-    "expected_weights": [w / sum(w_near) for w in w_near]}
+    "x_hat": [10.0, 2.0, 0.0],
+    "starts": [[10.0, 2.0, 0.0], [10.0, 2.5, 0.0]],
+    "expected_weights": [w / sum(w_near) for w in w_near],
+}
 AGG["agg_weights_far"] = {
     "description": "All starts 30 m or more from x_hat: every weight underflows (sum ~ 0) -> uniform.",
-    "x_hat": [0.0, 0.0, 0.0], "starts": [[30.0, 0.0, 0.0], [35.0, 0.0, 0.0], [40.0, 0.0, 0.0], [30.0, 2.0, 0.0]],
-    "expected_weights": [0.25] * 4}
+    "x_hat": [0.0, 0.0, 0.0],
+    "starts": [[30.0, 0.0, 0.0], [35.0, 0.0, 0.0], [40.0, 0.0, 0.0], [30.0, 2.0, 0.0]],
+    "expected_weights": [0.25] * 4,
+}
 AGG["agg_weights_one_close"] = {
     "description": "One start at x_hat, the others 5 m and more away: weight ~ 1 on it.",
-    "x_hat": [5.0, 0.0], "starts": [[5.0, 0.0], [10.0, 0.0], [15.0, 0.0], [5.0, 5.0], [0.0, 0.0]],
-    "expected_weights": [1.0, 0.0, 0.0, 0.0, 0.0]}
+    "x_hat": [5.0, 0.0],
+    "starts": [[5.0, 0.0], [10.0, 0.0], [15.0, 0.0], [5.0, 5.0], [0.0, 0.0]],
+    "expected_weights": [1.0, 0.0, 0.0, 0.0, 0.0],
+}
 AGG["agg_combined"] = {
-    "description": "S = 1/2 (S1(orig) sum w S2(now) + S1(prev) sum w' S2(prev)) = 1/2 (0.8 x 0.875 + 0.6 x 0.6).",
-    "s1_orig": 0.8, "s1_prev": 0.6, "now_scores": [1.0, 0.5], "now_weights": [0.75, 0.25],
-    "prev_scores": [0.2, 1.0], "prev_weights": [0.5, 0.5], "expected_score": 0.5 * (0.8 * 0.875 + 0.6 * 0.6)}
+    "description": "S = 1/2 (S1(orig) sum w S2(now) + S1(prev) sum w' S2(prev)) = 1/2 "
+        "(0.8 x 0.875 + 0.6 x 0.6).",
+    "s1_orig": 0.8,
+    "s1_prev": 0.6,
+    "now_scores": [1.0, 0.5],
+    "now_weights": [0.75, 0.25],
+    "prev_scores": [0.2, 1.0],
+    "prev_weights": [0.5, 0.5],
+    "expected_score": 0.5 * (0.8 * 0.875 + 0.6 * 0.6),
+}
 
 
 def main():
@@ -509,7 +885,9 @@ def main():
     for name, data in SCENES.items():
         (OUT / f"{name}.json").write_text(json.dumps(data, indent=1) + "\n")
     for name, data in AGG.items():
-        (OUT / f"{name}.json").write_text(json.dumps({"kind": "aggregation", "name": name, **data}, indent=1) + "\n")
+        (OUT / f"{name}.json").write_text(
+            json.dumps({"kind": "aggregation", "name": name, **data}, indent=1) + "\n"
+        )
     print(f"wrote {len(SCENES) + len(AGG)} golden files to {OUT}")
 
 

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 from conftest import golden_files, same
-
 from simdrive.metrics import combined_score, stage_two_weights
 from simdrive.metrics.scene_file import load_scene
 
@@ -40,13 +39,19 @@ def test_golden_scene(path, which, metric, value):
     assert same(got, value), f"{metric}: got {got}, expected {value} ({path.name})"
 
 
-@pytest.mark.parametrize("path", [p for p in golden_files("scene")
-                                  if "raw" not in json.loads(p.read_text())["expected"]], ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path",
+    [p for p in golden_files("scene") if "raw" not in json.loads(p.read_text())["expected"]],
+    ids=lambda p: p.stem,
+)
 def test_golden_without_human_raw_equals_filtered(path):
     scores = _scores(path)
     assert scores.human is None
-    assert np.array_equal(np.array(list(scores.raw.as_dict().values())),
-                          np.array(list(scores.filtered.as_dict().values())), equal_nan=True)
+    assert np.array_equal(
+        np.array(list(scores.raw.as_dict().values())),
+        np.array(list(scores.filtered.as_dict().values())),
+        equal_nan=True,
+    )
 
 
 def test_enough_golden_files():
@@ -61,6 +66,12 @@ def test_golden_aggregation(path):
         assert np.allclose(w, data["expected_weights"], rtol=0, atol=1e-12)
         assert abs(w.sum() - 1.0) < 1e-12
     if "expected_score" in data:
-        s = combined_score(data["s1_orig"], data["now_scores"], data["now_weights"], data["s1_prev"],
-                           data["prev_scores"], data["prev_weights"])
+        s = combined_score(
+            data["s1_orig"],
+            data["now_scores"],
+            data["now_weights"],
+            data["s1_prev"],
+            data["prev_scores"],
+            data["prev_weights"],
+        )
         assert same(s, data["expected_score"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import T, const_ego, objects_from, straight_map
-
 from simdrive.metrics import EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
 
 
@@ -39,7 +38,9 @@ def test_ego_defaults_and_geometry():
 
 
 def test_ego_dimensions_are_parameters():
-    e = EgoStates(x=[0.0], y=[0.0], heading=[0.0], v_lon=[0.0], length=4.0, width=1.8, rear_axle_to_center=1.2)
+    e = EgoStates(
+        x=[0.0], y=[0.0], heading=[0.0], v_lon=[0.0], length=4.0, width=1.8, rear_axle_to_center=1.2
+    )
     assert np.allclose(e.corners()[0][0], [3.2, 0.9])
 
 
@@ -71,8 +72,12 @@ def test_frame_refuses_red_shape():
 
 def test_map_refuses_centerline_count():
     with pytest.raises(InputError) as info:
-        MapGeometry(lanes=[[[0, 0], [1, 0], [1, 1]]], centerlines=[], lane_on_route=[True],
-                    route_centerline=[[0, 0], [1, 0]])
+        MapGeometry(
+            lanes=[[[0, 0], [1, 0], [1, 1]]],
+            centerlines=[],
+            lane_on_route=[True],
+            route_centerline=[[0, 0], [1, 0]],
+        )
     assert info.value.field == "map.centerlines"
 
 

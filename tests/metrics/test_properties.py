@@ -9,7 +9,6 @@ import shapely
 from conftest import DT, T
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from simdrive.metrics import EgoStates, FrameInputs, MapGeometry, Objects, Reference, score_frame
 from simdrive.metrics.comfort import _filter
 from simdrive.metrics.geometry import convex_intersect
@@ -40,8 +39,15 @@ def scenes(draw):
     y = y0 + np.cumsum(speed * np.sin(heading)) * DT
     x -= x[n_hist]
     a_lon = np.gradient(speed, DT)
-    full = EgoStates(x=x, y=y, heading=heading, v_lon=speed, a_lon=a_lon, a_lat=speed * yaw_rate,
-                     yaw_rate=np.full(n, yaw_rate))
+    full = EgoStates(
+        x=x,
+        y=y,
+        heading=heading,
+        v_lon=speed,
+        a_lon=a_lon,
+        a_lat=speed * yaw_rate,
+        yaw_rate=np.full(n, yaw_rate),
+    )
     ego, hist = full.slice(slice(n_hist, None)), full.slice(slice(None, n_hist))
     n_obj = draw(st.integers(0, 6))
     tt = np.arange(T) * DT
@@ -67,10 +73,16 @@ def scenes(draw):
     else:
         objects = Objects.empty(T)
     red = np.zeros((T, 1), bool)
-    red[rng.integers(0, T):] = draw(st.booleans())
-    map_ = dict(lanes=LANES, centerlines=CENTERLINES, lane_on_route=[True, True, False],
-                route_centerline=[[-200, 0], [400, 0]], intersections=[INTERSECTION] if draw(st.booleans()) else [],
-                connectors=[CONNECTOR], connector_on_route=[True])
+    red[rng.integers(0, T) :] = draw(st.booleans())
+    map_ = dict(
+        lanes=LANES,
+        centerlines=CENTERLINES,
+        lane_on_route=[True, True, False],
+        route_centerline=[[-200, 0], [400, 0]],
+        intersections=[INTERSECTION] if draw(st.booleans()) else [],
+        connectors=[CONNECTOR],
+        connector_on_route=[True],
+    )
     partner = ego if draw(st.booleans()) else None
     reference = Reference(draw(st.floats(0.0, 80.0)), draw(st.sampled_from([0.0, 0.5, 1.0])))
     return ego, hist, objects, map_, red, partner, reference
@@ -84,8 +96,17 @@ def _rotate(xy, theta, tx, ty):
 
 def _move_ego(e: EgoStates, theta, tx, ty) -> EgoStates:
     xy = _rotate(np.stack([e.x, e.y], axis=-1), theta, tx, ty)
-    return EgoStates(x=xy[:, 0], y=xy[:, 1], heading=e.heading + theta, v_lon=e.v_lon, v_lat=e.v_lat,
-                     a_lon=e.a_lon, a_lat=e.a_lat, yaw_rate=e.yaw_rate, yaw_acc=e.yaw_acc)
+    return EgoStates(
+        x=xy[:, 0],
+        y=xy[:, 1],
+        heading=e.heading + theta,
+        v_lon=e.v_lon,
+        v_lat=e.v_lat,
+        a_lon=e.a_lon,
+        a_lat=e.a_lat,
+        yaw_rate=e.yaw_rate,
+        yaw_acc=e.yaw_acc,
+    )
 
 
 def _build(scene, theta=0.0, tx=0.0, ty=0.0):
@@ -95,11 +116,28 @@ def _build(scene, theta=0.0, tx=0.0, ty=0.0):
     if len(objects):
         xy = _rotate(np.stack([objects.x, objects.y], axis=-1), theta, tx, ty)
         v = _rotate(np.stack([objects.vx, objects.vy], axis=-1), theta, 0.0, 0.0)
-        objects = Objects(x=xy[..., 0], y=xy[..., 1], heading=objects.heading + theta, length=objects.length,
-                          width=objects.width, vx=v[..., 0], vy=v[..., 1], valid=objects.valid, ids=objects.ids,
-                          types=objects.types)
-    moved = {k: ([_rotate(p, theta, tx, ty) for p in v] if k in ("lanes", "centerlines", "intersections", "connectors")
-                 else _rotate(v, theta, tx, ty) if k == "route_centerline" else v) for k, v in map_.items()}
+        objects = Objects(
+            x=xy[..., 0],
+            y=xy[..., 1],
+            heading=objects.heading + theta,
+            length=objects.length,
+            width=objects.width,
+            vx=v[..., 0],
+            vy=v[..., 1],
+            valid=objects.valid,
+            ids=objects.ids,
+            types=objects.types,
+        )
+    moved = {
+        k: (
+            [_rotate(p, theta, tx, ty) for p in v]
+            if k in ("lanes", "centerlines", "intersections", "connectors")
+            else _rotate(v, theta, tx, ty)
+            if k == "route_centerline"
+            else v
+        )
+        for k, v in map_.items()
+    }
     inputs = FrameInputs(ego=ego, objects=objects, map=MapGeometry(**moved), red=red, history=hist)
     return inputs, partner, reference
 

@@ -6,7 +6,6 @@ import math
 
 import pytest
 from conftest import T, const_ego, objects_from, straight_map
-
 from simdrive.metrics import (
     METRIC_NAMES,
     METRICS,
@@ -38,7 +37,9 @@ def test_frame_score_weights():
 
 
 def test_frame_score_multiplicative():
-    assert frame_score(sub(driving_direction_compliance=0.5, no_at_fault_collisions=0.5)) == pytest.approx(0.25)
+    assert frame_score(sub(driving_direction_compliance=0.5, no_at_fault_collisions=0.5)) == pytest.approx(
+        0.25
+    )
     assert frame_score(sub(traffic_light_compliance=0.0)) == 0.0
 
 
@@ -48,8 +49,12 @@ def test_frame_score_without_ec_drops_its_weight():
 
 
 def test_human_filter_sets_failed_metrics_to_one_but_never_ec():
-    agent = sub(no_at_fault_collisions=0.0, ego_progress=0.3, lane_keeping=0.0, two_frame_extended_comfort=0.0)
-    human = sub(no_at_fault_collisions=0.0, ego_progress=0.0, lane_keeping=1.0, two_frame_extended_comfort=0.0)
+    agent = sub(
+        no_at_fault_collisions=0.0, ego_progress=0.3, lane_keeping=0.0, two_frame_extended_comfort=0.0
+    )
+    human = sub(
+        no_at_fault_collisions=0.0, ego_progress=0.0, lane_keeping=1.0, two_frame_extended_comfort=0.0
+    )
     f = human_filter(agent, human)
     assert f.no_at_fault_collisions == 1.0 and f.ego_progress == 1.0
     assert f.lane_keeping == 0.0  # the human kept its lane: no filtering
@@ -57,8 +62,10 @@ def test_human_filter_sets_failed_metrics_to_one_but_never_ec():
 
 
 def test_human_filter_only_exact_zero():
-    f = human_filter(sub(no_at_fault_collisions=0.5, driving_direction_compliance=0.5),
-                     sub(no_at_fault_collisions=0.5, driving_direction_compliance=0.5))
+    f = human_filter(
+        sub(no_at_fault_collisions=0.5, driving_direction_compliance=0.5),
+        sub(no_at_fault_collisions=0.5, driving_direction_compliance=0.5),
+    )
     assert f.no_at_fault_collisions == 0.5 and f.driving_direction_compliance == 0.5
 
 
@@ -91,7 +98,6 @@ def test_ep_reference_with_failed_multiplicative_is_ignored():
 
 def test_partner_order_matters_for_ec():
     import numpy as np
-
     from simdrive.metrics import EgoStates
 
     later = const_ego(10.0)
