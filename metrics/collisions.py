@@ -44,51 +44,62 @@ class CollisionResult:
 
 
 def nc_details(ctx: FrameContext) -> CollisionResult:
-    """Classify every collision of the frame in time order (cached on the context)."""
+    """Classify every collision of the frame in time order (cached on the context).
+
+    Hits are (step, object) pairs where the boxes intersect. Each is classified (vectorised) in
+    NAVSIM's order: ego stopped -> not at fault; object stopped or static -> at fault; object behind
+    (> 150 deg) -> not at fault; front bumper on the object -> at fault; else lateral, at fault only in
+    several lanes or off the drivable area. From an object's first not-at-fault hit on, NC ignores it
+    for the rest of the frame (at-fault hits do not start the ignoring, as in NAVSIM).
+    """
     cached = ctx.__dict__.get("_nc_details")
     if cached is not None:
         return cached
-    hits = ctx.collision_hits
     objects = ctx.inputs.objects
+    steps, indices = np.nonzero(ctx.collision_hits)  # row-major: time order, then object order
     value = 1.0
-    collisions: list[Collision] = []
+    collisions: tuple[Collision, ...] = ()
     ignored: dict[int, int] = {}
-    steps, indices = np.nonzero(hits)  # row-major: time order, then object order
     if len(steps):
         ego = ctx.ego
         areas = ctx.areas
-        ego_speed = ctx.ego_speed
-        obj_speed = objects.speed
+        static = objects.is_static[indices]
+        ego_stopped = ctx.ego_speed[steps] <= STOPPED_SPEED_NC
+        object_stopped = static | (objects.speed[steps, indices] <= STOPPED_SPEED_NC)
         rear_axle = np.stack([ego.x, ego.y], axis=-1)
         bearing = relative_bearing_deg(
             rear_axle[steps], ego.heading[steps], ctx.object_center[steps, indices]
         )
+        rear = bearing > BEHIND_DEG
         corners = ctx.ego_corners[steps]
         bumper = np.stack([corners[:, 0], corners[:, 3], corners[:, 3], corners[:, 0]], axis=1)
         front = convex_intersect(bumper, ctx.object_corners[steps, indices])
-        for j, (t, n) in enumerate(zip(steps.tolist(), indices.tolist(), strict=True)):
-            if n in ignored:
-                continue
-            static = bool(objects.is_static[n])
-            if ego_speed[t] <= STOPPED_SPEED_NC:
-                kind, at_fault = EGO_STOPPED, False
-            elif static or obj_speed[t, n] <= STOPPED_SPEED_NC:
-                kind, at_fault = OBJECT_STOPPED, True
-            elif bearing[j] > BEHIND_DEG:
-                kind, at_fault = REAR, False
-            elif front[j]:
-                kind, at_fault = FRONT, True
-            else:
-                kind = LATERAL
-                at_fault = bool(areas.multiple_lanes[t] or areas.non_drivable[t])
-            if at_fault:
-                v = 0.5 if static else 0.0
-                value = min(value, v)
-            else:
-                v = 1.0
-                ignored[n] = t
-            collisions.append(Collision(t, n, objects.ids[n], kind, at_fault, v))
-    result = CollisionResult(value, tuple(collisions), ignored)
+        risky = (areas.multiple_lanes | areas.non_drivable)[steps]
+        at_fault = ~ego_stopped & (object_stopped | (~rear & (front | risky)))
+        # first not-at-fault hit of each object: from then on it is ignored
+        first_objects, first_rows = np.unique(indices[~at_fault], return_index=True)
+        ignore_step = np.full(len(objects), np.iinfo(np.int64).max)
+        ignore_step[first_objects] = steps[~at_fault][first_rows]
+        effective = steps <= ignore_step[indices]  # the first not-at-fault hit itself is kept as a record
+        fault_values = np.where(static, 0.5, 0.0)[effective & at_fault]
+        if len(fault_values):
+            value = float(fault_values.min())
+        ignored = {int(n): int(t) for n, t in zip(first_objects, ignore_step[first_objects], strict=True)}
+        kinds = np.select(
+            [ego_stopped, object_stopped, rear, front], [EGO_STOPPED, OBJECT_STOPPED, REAR, FRONT], LATERAL
+        )
+        collisions = tuple(
+            Collision(int(t), int(n), objects.ids[n], str(k), bool(f), (0.5 if st else 0.0) if f else 1.0)
+            for t, n, k, f, st in zip(
+                steps[effective],
+                indices[effective],
+                kinds[effective],
+                at_fault[effective],
+                static[effective],
+                strict=True,
+            )
+        )
+    result = CollisionResult(value, collisions, ignored)
     ctx.__dict__["_nc_details"] = result
     return result
 
@@ -132,23 +143,29 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     s_idx, o_idx, n_idx = s_idx[keep], o_idx[keep], n_idx[keep]
     if len(s_idx) == 0:  # (s, o, n) stay in time order, then offset, then object
         return 1.0, ()
+    # NAVSIM walks the hits in this order and, for each object, only its first hit not yet ignored by NC
+    # decides: a failing one ends TTC at 0, a passing one makes TTC skip the object from then on.
     ignored_from = nc_details(ctx).ignored_from
+    ignore_step = np.full(len(objects), np.iinfo(np.int64).max)
+    for n, t in ignored_from.items():
+        ignore_step[n] = t
+    live = s_idx < ignore_step[n_idx]  # NC ignores the object from its not-at-fault collision step on
+    s_idx, o_idx, n_idx = s_idx[live], o_idx[live], n_idx[live]
+    if len(s_idx) == 0:
+        return 1.0, ()
+    _, first = np.unique(n_idx, return_index=True)
+    s_idx, o_idx, n_idx = s_idx[first], o_idx[first], n_idx[first]
     areas = ctx.areas
     rear_axle = np.stack([ego.x, ego.y], axis=-1)
     bearing = relative_bearing_deg(
         rear_axle[s_idx], ego.heading[s_idx], ctx.object_center[target_steps[s_idx, o_idx], n_idx]
     )
-    risky_area = areas.multiple_lanes | areas.non_drivable | areas.in_intersection
-    passed: set[int] = set()
-    for j, (t, o, n) in enumerate(zip(s_idx.tolist(), o_idx.tolist(), n_idx.tolist(), strict=True)):
-        if n in passed or (n in ignored_from and ignored_from[n] <= t):
-            continue
-        ahead = bearing[j] < AHEAD_DEG
-        behind = bearing[j] > BEHIND_DEG
-        if ahead or (risky_area[t] and not behind):
-            return 0.0, ((t, int(offsets[o]), n),)
-        passed.add(n)
-    return 1.0, ()
+    risky_area = (areas.multiple_lanes | areas.non_drivable | areas.in_intersection)[s_idx]
+    fail = (bearing < AHEAD_DEG) | (risky_area & ~(bearing > BEHIND_DEG))
+    if not fail.any():
+        return 1.0, ()
+    j = int(np.flatnonzero(fail)[np.argmin(first[fail])])
+    return 0.0, ((int(s_idx[j]), int(offsets[o_idx[j]]), int(n_idx[j])),)
 
 
 @register("time_to_collision_within_bound")

@@ -79,8 +79,9 @@ class SimDriveEnv(gymnasium.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             modes = self.metadata["render_modes"]
             raise ValueError(f"render_mode must be one of {modes} or None, got {render_mode!r}")
-        if int(replan_steps) < 1:
-            raise ValueError(f"replan_steps must be at least 1, got {replan_steps!r}")
+        # Plans change only on whole 10 Hz steps (a fractional interval would drift, as highway-env's does).
+        if isinstance(replan_steps, bool) or int(replan_steps) != replan_steps or replan_steps < 1:
+            raise ValueError(f"replan_steps must be a whole number of 0.1 s steps >= 1, got {replan_steps!r}")
         if not progress_scale > 0:
             raise ValueError(f"progress_scale must be positive, got {progress_scale!r}")
         self.split = split

@@ -198,3 +198,55 @@ def test_highway_command_is_straight_even_while_changing_lanes():
         lanes.add(lane_index(world.current_lane_id())[2])
         world.step()
     assert commands <= {Command.STRAIGHT, Command.UNKNOWN} and Command.STRAIGHT in commands
+
+
+@pytest.mark.parametrize("family", ["merge", "roundabout"])
+def test_continuous_plans_work_on_merge_and_roundabout(family):
+    """Pitfall 1: highway-env's merge and roundabout envs raise with continuous actions (their rewards
+    compare an array with a list); simdrive never uses their rewards."""
+    world = World.build(family, 3)
+    speed = world.ego.speed
+    world.execute(Trajectory(np.c_[np.arange(1, 9) * 0.5 * speed, np.zeros(8), np.zeros(8)]), 10)
+    assert world.step_count == 10 and world.ego.tracking
+
+
+@pytest.mark.parametrize("steps", [0, 2.5, True])
+def test_replanning_interval_is_a_whole_number_of_steps(steps):
+    """Pitfall 7: simulated time must not drift; the env refuses fractional intervals."""
+    from simdrive.env import SimDriveEnv
+
+    with pytest.raises(ValueError, match="whole number"):
+        SimDriveEnv(scene="highway_sparse-001000", replan_steps=steps)
+
+
+def _place_on(world, lane_index_hw, s, speed=8.0):
+    vehicle = world.road.vehicles[1]
+    lane = world.road.network.get_lane(lane_index_hw)
+    vehicle.position = lane.position(s, 0)
+    vehicle.heading = lane.heading_at(s)
+    vehicle.speed = vehicle.target_speed = speed
+    vehicle.lane_index = vehicle.target_lane_index = lane_index_hw
+    vehicle.route = [lane_index_hw]
+    return vehicle
+
+
+def test_traffic_leaves_at_intersection_exits_instead_of_turning_back():
+    """Pitfall 9: intersection exit nodes double as entry nodes, so highway-env turns vehicles back."""
+    world = World.build("intersection", 1)
+    exit_lane = ("il1", "o1", 0)
+    vehicle = _place_on(world, exit_lane, world.road.network.get_lane(exit_lane).length - 10.0)
+    for _ in range(15):
+        world.step()
+        assert vehicle not in world.road.vehicles or vehicle.lane_index[:2] == exit_lane[:2]
+    assert vehicle not in world.road.vehicles
+
+
+def test_traffic_leaves_at_roundabout_exits():
+    """Pitfall 9: roundabout-v0 never removes vehicles that drive off the end of exit lanes."""
+    world = World.build("roundabout", 1)
+    exit_lane = ("nxs", "nxr", 0)
+    vehicle = _place_on(world, exit_lane, world.road.network.get_lane(exit_lane).length - 3.0, speed=10.0)
+    for _ in range(40):
+        world.step()
+    assert vehicle not in world.road.vehicles
+    assert world.ego in world.road.vehicles

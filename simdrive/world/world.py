@@ -29,6 +29,7 @@ from simdrive.world.roads import RoadLayout, build_layout, isolated_vehicle_clas
 from simdrive.world.traffic import draw, pin_defaults, spawn_traffic
 
 DEPARTED_MARGIN = 20.0  # [m] past the end of a dead-end lane, a vehicle has left the map
+SINK_MARGIN = 5.0  # [m] before the end of a lane into an exit node (highway-env switches lanes 2.5 m before)
 COMMAND_LOOKAHEAD = 20.0  # [m] OpenScene's rule: the route point 20 m ahead ...
 COMMAND_LATERAL = 2.0  # [m] ... more than 2 m to the side means a turn
 
@@ -158,13 +159,17 @@ class World:
         self.ego_record.rows.append(self.ego.record())
 
     def _remove_departed(self) -> None:
-        network = self.road.network
+        """Traffic leaves the map at dead ends and at exit nodes (highway-env would drive it on: off the end
+        of roundabout exits, or in a U-turn at intersection exits, whose nodes double as entries)."""
+        network, sinks = self.road.network, self.layout.exit_nodes
         kept = []
         for vehicle in self.road.vehicles:
             if vehicle is not self.ego:
                 lane = network.get_lane(vehicle.lane_index)
-                at_end = not network.graph.get(vehicle.lane_index[1])
-                if at_end and lane.local_coordinates(vehicle.position)[0] > lane.length + DEPARTED_MARGIN:
+                s = lane.local_coordinates(vehicle.position)[0]
+                if vehicle.lane_index[1] in sinks and s > lane.length - SINK_MARGIN:
+                    continue
+                if not network.graph.get(vehicle.lane_index[1]) and s > lane.length + DEPARTED_MARGIN:
                     continue
             kept.append(vehicle)
         self.road.vehicles = kept
