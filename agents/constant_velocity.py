@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
 from simdrive.agents.base import Agent, Observation
+
 from simdrive.types import PLAN_DT, PLAN_POSES, Trajectory
 
 SPEED_COLUMN = 3  # ego_history column of the longitudinal speed

@@ -7,6 +7,7 @@ human agent returns the log the same way).
 from __future__ import annotations
 
 from simdrive.agents.base import Agent, Observation
+
 from simdrive.types import Trajectory
 
 

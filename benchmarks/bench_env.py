@@ -104,7 +104,8 @@ def main(argv=None):
     print(f"{'scene':<24}{'lanes':>6}{'veh':>5}{'simdrive':>10}{'stock':>10}{'ratio':>8}{'reset ms':>18}")
     for r in rows:
         print(f"{r['scene']:<24}{r['lanes']:>6}{r['vehicles']:>5}{r['simdrive_steps_per_s']:>10.1f}"
-              f"{r['stock_steps_per_s']:>10.1f}{r['ratio']:>8.2f}{r['simdrive_reset_ms']:>9.0f} /{r['stock_reset_ms']:>6.0f}")
+              f"{r['stock_steps_per_s']:>10.1f}{r['ratio']:>8.2f}"
+              f"{r['simdrive_reset_ms']:>9.0f} /{r['stock_reset_ms']:>6.0f}")
     print(f"LQR tracker command + bicycle step: {result['tracker_step_us']:.1f} us")
 
 

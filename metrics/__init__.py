@@ -16,6 +16,7 @@ from .aggregate import (
     invalid_scene,
     report_rows,
     stage_two_weights,
+    weight_anchor,
 )
 from .comfort import comfort_bounds, extended_comfort_rms
 from .context import METRICS, FrameContext, register
@@ -53,4 +54,5 @@ __all__ = [
     "report_rows",
     "score_frame",
     "stage_two_weights",
+    "weight_anchor",
 ]

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .inputs import FrameInputs
 from .score import METRIC_NAMES, FrameScores, SubMetrics, frame_score
 
 SIGMA2 = 0.1
@@ -49,6 +50,20 @@ def stage_two_weights(x_hat, starts, sigma2: float = SIGMA2) -> np.ndarray:
     if np.isnan(total) or np.isclose(total, 0.0, atol=1e-8):
         return np.full(n, 1.0 / n)
     return w / total
+
+
+def weight_anchor(inputs: FrameInputs, use: str = "planned") -> np.ndarray:
+    """x_hat for the stage-two weights of a stage-one frame: the agent's planned final pose (NAVSIM's
+    code, the default; ``inputs.planned_final_pose``) or the simulated final pose (the paper's wording,
+    ``use="simulated"``), as (x, y, heading) in the world frame."""
+    if use == "planned":
+        if inputs.planned_final_pose is None:
+            raise ValueError("the frame has no planned_final_pose; pass it or use='simulated'")
+        return np.asarray(inputs.planned_final_pose, dtype=np.float64)
+    if use == "simulated":
+        ego = inputs.ego
+        return np.array([ego.x[-1], ego.y[-1], ego.heading[-1]])
+    raise ValueError(f"use must be 'planned' or 'simulated', got {use!r}")
 
 
 def combined_score(
@@ -106,8 +121,9 @@ def epdms_scene(
     """Aggregate one scene from its two stage-one frames and its stage-two frames.
 
     orig / prev: the stage-one frames (plan at t = 0 / t = -0.5 s), human filter applied.
-    now_frames / prev_frames: stage-two frames started around the human at 4 s / 3.5 s, with their
-    weights (None -> uniform; see ``stage_two_weights``). The closed-loop protocol passes one frame
+    now_frames / prev_frames: stage-two frames started around the human at 4 s / 3.5 s (scored
+    without the human filter and without a partner), with their weights (None -> uniform; see
+    ``stage_two_weights`` and ``weight_anchor``). The closed-loop protocol passes one frame
     each with weight 1. **simdrive:** a scene whose stage two was dropped (fewer than 5 start points:
     both lists empty) scores S = mean of its stage-one scores, with NaN stage-two columns.
     """

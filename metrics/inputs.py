@@ -59,6 +59,11 @@ def _bool_array(name: str, value, ndim: int) -> np.ndarray:
 
 
 def _polygon(name: str, coords) -> shapely.Polygon:
+    if isinstance(coords, (shapely.Polygon, shapely.MultiPolygon)):
+        polygon = coords if coords.is_valid else shapely.make_valid(coords)
+        if polygon.is_empty or polygon.area <= 0.0:
+            raise InputError(name, "polygon has zero area")
+        return polygon
     array = _float_array(name, coords, 2)
     if array.shape[1] != 2 or array.shape[0] < 3:
         raise InputError(name, f"a polygon needs at least 3 (x, y) points, got shape {array.shape}")
@@ -71,6 +76,8 @@ def _polygon(name: str, coords) -> shapely.Polygon:
 
 
 def _polyline(name: str, coords) -> shapely.LineString:
+    if isinstance(coords, shapely.LineString):
+        coords = shapely.get_coordinates(coords)
     array = _float_array(name, coords, 2)
     if array.shape[1] != 2 or array.shape[0] < 2:
         raise InputError(name, f"a polyline needs at least 2 (x, y) points, got shape {array.shape}")
@@ -294,7 +301,7 @@ class Objects:
 class MapGeometry:
     """Static map geometry, as coordinate arrays (converted once to shapely, then cached).
 
-    lanes: L polygons, each (P, 2); centerlines: L polylines (P, 2) in driving direction;
+    lanes: L polygons, each (P, 2) or shapely; centerlines: L polylines (P, 2) in driving direction;
     lane_on_route: (L,) bool, lanes of the road segments on the ego's route.
     intersections: I polygons (P, 2).
     drivable_area: polygons (P, 2) whose union is the drivable area; None -> union of lanes and

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -209,10 +210,15 @@ class Route(_ArrayRecord):
     arc_length: np.ndarray
     _dtypes = {"centerline": np.float64, "arc_length": np.float64}
 
+    @cached_property
+    def line(self) -> shapely.LineString:
+        line = shapely.LineString(self.centerline)
+        shapely.prepare(line)
+        return line
+
     def project(self, xy) -> np.ndarray:
         """Arc length along the route of the closest centerline point to each of the points (..., 2)."""
-        line = shapely.LineString(self.centerline)
-        return shapely.line_locate_point(line, shapely.points(np.asarray(xy, dtype=np.float64)))
+        return shapely.line_locate_point(self.line, shapely.points(np.asarray(xy, dtype=np.float64)))
 
 
 @dataclass(frozen=True)

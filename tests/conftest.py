@@ -1,6 +1,6 @@
 import pytest
-
 from simdrive.scenarios import split_scenes
+
 from simdrive.world import World
 from simdrive.world.human import record_human
 

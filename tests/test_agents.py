@@ -2,10 +2,10 @@ from importlib.metadata import EntryPoint
 
 import numpy as np
 import pytest
-
 from simdrive.agents import Agent, AgentNotFound, SceneInfo, agent_class, available, load_agent, registry
-from simdrive.rollout import agent_observation, position_errors, run_closed_loop
 from simdrive.scenarios import scene
+
+from simdrive.rollout import agent_observation, position_errors, run_closed_loop
 from simdrive.types import Trajectory
 from simdrive.world.human import HORIZON_STEPS
 

@@ -19,7 +19,6 @@ from simdrive.observe import ObservationConfig, observation_space
 from simdrive.types import Snapshot
 
 
-
 def _straight(speed: float) -> np.ndarray:
     """Keep the lane (x forward) at a constant speed."""
     t = 0.5 * np.arange(1, 9)

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 import shapely
+from simdrive.scenarios import split_scenes
 
 from simdrive.rollout import position_errors
-from simdrive.scenarios import split_scenes
 from simdrive.world import World
 from simdrive.world.human import HORIZON_STEPS
 

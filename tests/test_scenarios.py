@@ -4,9 +4,15 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
 from simdrive.scenarios import (
-    ScenarioError, family_names, load_family, load_split, make_token, parse_token, scene, split_names,
+    ScenarioError,
+    family_names,
+    load_family,
+    load_split,
+    make_token,
+    parse_token,
+    scene,
+    split_names,
     split_scenes,
 )
 

@@ -6,9 +6,9 @@ import pytest
 import shapely
 from highway_env.envs import IntersectionEnv
 from highway_env.vehicle.behavior import IDMVehicle
+from simdrive.scenarios import family_names
 
 from simdrive.frames import wrap_angle
-from simdrive.scenarios import family_names
 from simdrive.types import HISTORY_STEPS, Command, ObjectType, Trajectory
 from simdrive.world import World
 from simdrive.world.geometry import lane_index
@@ -82,7 +82,8 @@ def test_same_seed_same_world_and_seeds_differ():
 
 def test_identical_rollouts_across_processes_and_hash_seeds():
     code = ("import numpy as np, hashlib; from tests.test_world import _rollout_digest as d; "
-            "print(hashlib.sha256(np.concatenate([d('intersection', 2), d('highway_dense', 2)]).tobytes()).hexdigest())")
+            "digest = np.concatenate([d('intersection', 2), d('highway_dense', 2)]); "
+            "print(hashlib.sha256(digest.tobytes()).hexdigest())")
     outputs = []
     for hash_seed in ("0", "12345"):
         done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,

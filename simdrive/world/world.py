@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import zlib
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,8 +19,17 @@ from simdrive import frames
 from simdrive.scenarios import SceneRef, load_family, make_token
 from simdrive.scenarios.schema import FamilySpec
 from simdrive.types import (
-    HISTORY_STEPS, SIM_DT, STEPS_PER_PLAN_POSE, Command, EgoStates, MapGeometry, ObjectStates, ObjectType,
-    Route, Snapshot, Trajectory,
+    HISTORY_STEPS,
+    SIM_DT,
+    STEPS_PER_PLAN_POSE,
+    Command,
+    EgoStates,
+    MapGeometry,
+    ObjectStates,
+    ObjectType,
+    Route,
+    Snapshot,
+    Trajectory,
 )
 from simdrive.world.ego import EgoVehicle
 from simdrive.world.geometry import build_map, build_route, lane_id

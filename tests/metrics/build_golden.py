@@ -867,7 +867,7 @@ AGG["agg_weights_one_close"] = {
 }
 AGG["agg_combined"] = {
     "description": "S = 1/2 (S1(orig) sum w S2(now) + S1(prev) sum w' S2(prev)) = 1/2 "
-        "(0.8 x 0.875 + 0.6 x 0.6).",
+    "(0.8 x 0.875 + 0.6 x 0.6).",
     "s1_orig": 0.8,
     "s1_prev": 0.6,
     "now_scores": [1.0, 0.5],

@@ -123,3 +123,16 @@ def test_stage_two_needs_both_halves():
 def test_closed_loop_weight_one():
     scene = epdms_scene("x", sub(), sub(), [stage_two(ego_progress=0.5)], [stage_two()], [1.0], [1.0])
     assert scene.score == pytest.approx(0.5 * ((2.5 + 9) / 14 + 1.0))
+
+
+def test_weight_anchor_planned_or_simulated():
+    from conftest import T, const_ego, straight_map
+    from simdrive.metrics import FrameInputs, Objects, weight_anchor
+
+    frame = FrameInputs(
+        ego=const_ego(10.0), objects=Objects.empty(T), map=straight_map(), planned_final_pose=[39.0, 0.5, 0.0]
+    )
+    assert weight_anchor(frame).tolist() == [39.0, 0.5, 0.0]
+    assert np.allclose(weight_anchor(frame, "simulated"), [40.0, 0.0, 0.0])
+    with pytest.raises(ValueError):
+        weight_anchor(frame.with_ego(frame.ego))  # no planned pose
