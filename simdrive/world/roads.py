@@ -36,9 +36,10 @@ class RoadLayout:
     connector_edges: frozenset[tuple[str, str]] = frozenset()  # edges that cross an intersection area
     exit_nodes: tuple[str, ...] = ()  # where traffic may be routed to (empty: follow the road)
 
-    def make_road(self, np_random) -> Road:
-        road_class = RegulatedRoad if self.regulated else Road
-        return road_class(network=self.network, np_random=np_random, record_history=False)
+    def make_road(self, np_random, road_class: type[Road] = Road,
+                  regulated_road_class: type[RegulatedRoad] = RegulatedRoad) -> Road:
+        chosen = regulated_road_class if self.regulated else road_class
+        return chosen(network=self.network, np_random=np_random, record_history=False)
 
 
 _BEHAVIOUR_CLASSES = (Vehicle, ControlledVehicle, IDMVehicle)

@@ -7,6 +7,9 @@ cannot leak into each other through class attributes.
 from __future__ import annotations
 
 import numpy as np
+from dataclasses import dataclass
+
+from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
@@ -15,6 +18,26 @@ from simdrive.world.roads import RoadLayout
 
 MIN_SPAWN_DISTANCE = 8.0  # [m] between any two spawned vehicle centres
 EGO_CLEARANCE = 15.0  # [m] kept free around the ego at spawn
+
+
+@dataclass(frozen=True)
+class TrafficEngine:
+    """The classes that simulate traffic: a road (plain and with intersection regulation) and a vehicle."""
+
+    name: str
+    road_class: type[Road]
+    regulated_road_class: type[RegulatedRoad]
+    vehicle_class: type[IDMVehicle]
+
+
+ENGINES: dict[str, TrafficEngine] = {"stock": TrafficEngine("stock", Road, RegulatedRoad, IDMVehicle)}
+DEFAULT_ENGINE = "stock"
+
+
+def traffic_engine(name: str) -> TrafficEngine:
+    if name not in ENGINES:
+        raise ValueError(f"unknown traffic engine {name!r}; known: {', '.join(sorted(ENGINES))}")
+    return ENGINES[name]
 
 
 # highway-env 1.12.1's IDM + MOBIL defaults (vehicle/behavior.py), pinned on every vehicle simdrive makes:
@@ -49,7 +72,8 @@ def apply_driver(vehicle: IDMVehicle, traffic: TrafficParams, rng: np.random.Gen
 
 
 def spawn_traffic(road: Road, layout: RoadLayout, traffic: TrafficParams, ego_position_hw: np.ndarray,
-                  ego_heading_hw: float, rng: np.random.Generator, first_id: int = 1) -> list[IDMVehicle]:
+                  ego_heading_hw: float, rng: np.random.Generator, first_id: int = 1,
+                  vehicle_class: type[IDMVehicle] = IDMVehicle) -> list[IDMVehicle]:
     """Place vehicles along every lane (connectors excepted) around the ego, as a gap process.
 
     Gaps are exponential with mean 1000 / density metres plus a speed-dependent minimum, so that both
@@ -75,7 +99,7 @@ def spawn_traffic(road: Road, layout: RoadLayout, traffic: TrafficParams, ego_po
                 clearance = EGO_CLEARANCE if np.linalg.norm(offset) > 1e-9 else 0.0
                 if (-traffic.spawn_behind <= along <= traffic.spawn_ahead and np.linalg.norm(offset) <= reach
                         and free >= MIN_SPAWN_DISTANCE and np.linalg.norm(offset) >= clearance):
-                    vehicle = IDMVehicle(road, position, heading=lane.heading_at(s), speed=speed,
+                    vehicle = vehicle_class(road, position, heading=lane.heading_at(s), speed=speed,
                                          target_lane_index=(_from, _to, lane_id), target_speed=speed)
                     apply_driver(vehicle, traffic, rng)
                     if layout.exit_nodes:

@@ -34,7 +34,7 @@ from simdrive.types import (
 from simdrive.world.ego import EgoVehicle
 from simdrive.world.geometry import build_map, build_route, lane_id
 from simdrive.world.roads import RoadLayout, build_layout, isolated_vehicle_classes
-from simdrive.world.traffic import draw, pin_defaults, spawn_traffic
+from simdrive.world.traffic import DEFAULT_ENGINE, draw, pin_defaults, spawn_traffic, traffic_engine
 
 DEPARTED_MARGIN = 20.0  # [m] past the end of a dead-end lane, a vehicle has left the map
 SINK_MARGIN = 5.0  # [m] before the end of a lane into an exit node (highway-env switches lanes 2.5 m before)
@@ -78,29 +78,32 @@ def _cached_map(spec: FamilySpec, route_edges: frozenset, layout: RoadLayout) ->
 
 
 class World:
-    def __init__(self, family: FamilySpec, seed: int):
+    def __init__(self, family: FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE):
         self.family = family
         self.seed = seed
+        self.engine = traffic_engine(traffic)
         self.token = make_token(family.name, seed)
         self.rng = scene_rng(family.name, seed)
         with isolated_vehicle_classes():
             self._build()
 
     @classmethod
-    def build(cls, family: str | FamilySpec, seed: int) -> World:
+    def build(cls, family: str | FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE) -> World:
+        """`traffic` names the engine that simulates the other vehicles (`traffic.ENGINES`)."""
         spec = load_family(family) if isinstance(family, str) else family
-        return cls(spec, seed)
+        return cls(spec, seed, traffic)
 
     @classmethod
-    def from_scene(cls, scene: SceneRef) -> World:
-        return cls.build(scene.family, scene.seed)
+    def from_scene(cls, scene: SceneRef, traffic: str = DEFAULT_ENGINE) -> World:
+        return cls.build(scene.family, scene.seed, traffic)
 
     # -- construction ----------------------------------------------------------------------------
     def _build(self) -> None:
         spec, rng = self.family, self.rng
         self.layout: RoadLayout = build_layout(spec.road, spec.road_params)
         network = self.layout.network
-        self.road = self.layout.make_road(np.random.default_rng(rng.integers(2**63)))
+        self.road = self.layout.make_road(np.random.default_rng(rng.integers(2**63)), self.engine.road_class,
+                                          self.engine.regulated_road_class)
 
         ego_spec = spec.ego
         goal = str(rng.choice(ego_spec.goals))
@@ -116,7 +119,8 @@ class World:
                               route=hw_route, route_lanes=route_lanes, lane_change=ego_spec.lane_change)
         self.ego.target_lane_index = start_index
         pin_defaults(self.ego)  # the human driver: highway-env's default IDM + MOBIL driver
-        traffic = spawn_traffic(self.road, self.layout, spec.traffic, self.ego.position, self.ego.heading, rng)
+        traffic = spawn_traffic(self.road, self.layout, spec.traffic, self.ego.position, self.ego.heading, rng,
+                                vehicle_class=self.engine.vehicle_class)
         self.road.vehicles = [self.ego, *traffic]
         next_id = 1 + len(traffic)
         for offset, position in enumerate(self.layout.obstacles):
