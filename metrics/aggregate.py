@@ -66,9 +66,7 @@ def weight_anchor(inputs: FrameInputs, use: str = "planned") -> np.ndarray:
     raise ValueError(f"use must be 'planned' or 'simulated', got {use!r}")
 
 
-def combined_score(
-    s1_orig: float, now_scores, now_weights, s1_prev: float, prev_scores, prev_weights
-) -> float:
+def combined_score(s1_orig: float, now_scores, now_weights, s1_prev: float, prev_scores, prev_weights) -> float:
     """S = 1/2 (S1(orig) sum w_i S2(now_i) + S1(prev) sum w'_i S2(prev_i))."""
     now = float(np.dot(np.asarray(now_weights, float), np.asarray(now_scores, float)))
     prev = float(np.dot(np.asarray(prev_weights, float), np.asarray(prev_scores, float)))
@@ -150,10 +148,7 @@ def epdms_scene(
     prev_values = [_values(f).as_dict() for f in prev_frames]
     stage_two = {
         name: 0.5
-        * (
-            float(np.dot(w_now, [v[name] for v in now_values]))
-            + float(np.dot(w_prev, [v[name] for v in prev_values]))
-        )
+        * (float(np.dot(w_now, [v[name] for v in now_values])) + float(np.dot(w_prev, [v[name] for v in prev_values])))
         for name in METRIC_NAMES
     }
     now_scores = [_score(f) for f in now_frames]
@@ -168,9 +163,7 @@ def epdms_scene(
 def invalid_scene(token: str, error: str, extra: Mapping[str, object] | None = None) -> SceneResult:
     """A scene that could not be scored (agent error, timeout, NaN): valid False, score 0."""
     nan = dict.fromkeys(METRIC_NAMES, math.nan)
-    return SceneResult(
-        token, False, nan, dict(nan), 0.0, 0.0, 0.0, error=error or "error", extra=dict(extra or {})
-    )
+    return SceneResult(token, False, nan, dict(nan), 0.0, 0.0, 0.0, error=error or "error", extra=dict(extra or {}))
 
 
 def _mean(values) -> float:

@@ -18,6 +18,9 @@ STOPPED_SPEED_TTC = 5e-3  # m/s, NAVSIM's stopped_speed_threshold for TTC
 BEHIND_DEG = 150.0
 AHEAD_DEG = 30.0
 TTC_OFFSETS = (0, 3, 6, 9)  # look-ahead steps (0 .. 0.9 s)
+# NAVSIM's TTC starts from the observation's collided ids (objects overlapping the ego at t = 0), not
+# from NC's in-frame not-at-fault list; True would also skip those from the step NC flags them.
+TTC_SKIPS_NC_NOT_AT_FAULT = False
 
 EGO_STOPPED = "ego_stopped"
 OBJECT_STOPPED = "object_stopped"
@@ -41,6 +44,7 @@ class CollisionResult:
     value: float
     collisions: tuple[Collision, ...]
     ignored_from: dict  # object index -> step from which NC ignores it (not-at-fault collision)
+    initial: tuple[int, ...] = ()  # objects overlapping the ego at t = 0: ignored by NC and TTC
 
 
 def nc_details(ctx: FrameContext) -> CollisionResult:
@@ -56,7 +60,11 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
     if cached is not None:
         return cached
     objects = ctx.inputs.objects
-    steps, indices = np.nonzero(ctx.collision_hits)  # row-major: time order, then object order
+    hits = ctx.collision_hits
+    initial = np.flatnonzero(hits[0]) if len(hits) else np.zeros(0, int)
+    hits = hits.copy()
+    hits[:, initial] = False  # NAVSIM: objects overlapping the ego at t = 0 are ignored all frame
+    steps, indices = np.nonzero(hits)  # row-major: time order, then object order
     value = 1.0
     collisions: tuple[Collision, ...] = ()
     ignored: dict[int, int] = {}
@@ -67,9 +75,7 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
         ego_stopped = ctx.ego_speed[steps] <= STOPPED_SPEED_NC
         object_stopped = static | (objects.speed[steps, indices] <= STOPPED_SPEED_NC)
         rear_axle = np.stack([ego.x, ego.y], axis=-1)
-        bearing = relative_bearing_deg(
-            rear_axle[steps], ego.heading[steps], ctx.object_center[steps, indices]
-        )
+        bearing = relative_bearing_deg(rear_axle[steps], ego.heading[steps], ctx.object_center[steps, indices])
         rear = bearing > BEHIND_DEG
         corners = ctx.ego_corners[steps]
         bumper = np.stack([corners[:, 0], corners[:, 3], corners[:, 3], corners[:, 0]], axis=1)
@@ -99,7 +105,7 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
                 strict=True,
             )
         )
-    result = CollisionResult(value, collisions, ignored)
+    result = CollisionResult(value, collisions, ignored, tuple(int(n) for n in initial))
     ctx.__dict__["_nc_details"] = result
     return result
 
@@ -123,9 +129,7 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     starts = np.arange(n_start)
     offsets = np.asarray(TTC_OFFSETS)
     direction = np.stack([np.cos(ego.heading), np.sin(ego.heading)], axis=-1)  # (T, 2)
-    shift = (speed[:n_start, None, None] * offsets[None, :, None] * ctx.inputs.dt) * direction[
-        :n_start, None, :
-    ]
+    shift = (speed[:n_start, None, None] * offsets[None, :, None] * ctx.inputs.dt) * direction[:n_start, None, :]
     target_steps = starts[:, None] + offsets[None, :]  # (S, O)
     moved_center = ctx.ego_center[:n_start, None] + shift  # (S, O, 2)
     candidates = objects.valid[target_steps] & candidate_pairs(
@@ -143,13 +147,18 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     s_idx, o_idx, n_idx = s_idx[keep], o_idx[keep], n_idx[keep]
     if len(s_idx) == 0:  # (s, o, n) stay in time order, then offset, then object
         return 1.0, ()
-    # NAVSIM walks the hits in this order and, for each object, only its first hit not yet ignored by NC
+    # NAVSIM walks the hits in this order and, for each object, only its first hit not skipped
     # decides: a failing one ends TTC at 0, a passing one makes TTC skip the object from then on.
-    ignored_from = nc_details(ctx).ignored_from
+    # Skipped: objects flagged before the frame starts (overlapping the ego at t = 0, NAVSIM's
+    # collided_track_ids shared with NC), and, with TTC_SKIPS_NC_NOT_AT_FAULT, objects from the
+    # step NC found them in a not-at-fault collision.
+    details = nc_details(ctx)
     ignore_step = np.full(len(objects), np.iinfo(np.int64).max)
-    for n, t in ignored_from.items():
-        ignore_step[n] = t
-    live = s_idx < ignore_step[n_idx]  # NC ignores the object from its not-at-fault collision step on
+    if TTC_SKIPS_NC_NOT_AT_FAULT:
+        for n, t in details.ignored_from.items():
+            ignore_step[n] = t
+    ignore_step[list(details.initial)] = -1
+    live = s_idx < ignore_step[n_idx]
     s_idx, o_idx, n_idx = s_idx[live], o_idx[live], n_idx[live]
     if len(s_idx) == 0:
         return 1.0, ()

@@ -146,25 +146,31 @@ def history_comfort(ctx: FrameContext) -> float:
     return 1.0 if all(comfort_bounds(history_states(ctx), ctx.inputs.dt).values()) else 0.0
 
 
-def extended_comfort_features(ego: EgoStates, dt: float) -> dict[str, np.ndarray]:
-    """NAVSIM's four EC features of one (already sliced) state sequence."""
-    acc = _filter(np.hypot(ego.a_lon, ego.a_lat), ACC_WINDOW, 2)
+def _ec_features(a_lon: np.ndarray, a_lat: np.ndarray, heading: np.ndarray, dt: float) -> dict[str, np.ndarray]:
+    """NAVSIM's four EC features of (already sliced) sequences; arrays (..., n), time last."""
+    acc = _filter(np.hypot(a_lon, a_lat), ACC_WINDOW, 2)
     jerk = _filter(acc, JERK_WINDOW, 2, deriv=1, dt=dt)
-    yaw_rate, yaw_accel = _yaw_signals(ego.heading, dt, accel_order=2)
+    yaw_rate, yaw_accel = _yaw_signals(heading, dt, accel_order=2)
     return {"acceleration": acc, "jerk": jerk, "yaw_rate": yaw_rate, "yaw_acceleration": yaw_accel}
 
 
-def extended_comfort_rms(
-    later: EgoStates, earlier: EgoStates, dt: float, gap: int = EC_FRAME_GAP
-) -> dict[str, float]:
-    """RMS over the overlap of each EC feature difference: later[:-gap] against earlier[gap:]."""
+def extended_comfort_features(ego: EgoStates, dt: float) -> dict[str, np.ndarray]:
+    """NAVSIM's four EC features of one (already sliced) state sequence."""
+    return _ec_features(ego.a_lon, ego.a_lat, ego.heading, dt)
+
+
+def extended_comfort_rms(later: EgoStates, earlier: EgoStates, dt: float, gap: int = EC_FRAME_GAP) -> dict[str, float]:
+    """RMS over the overlap of each EC feature difference: later[:-gap] against earlier[gap:].
+
+    Each slice's features are computed on the slice alone (as NAVSIM does); both slices go through
+    the filters together, stacked."""
     if len(later) != len(earlier):
         raise ValueError(f"EC needs frames of equal length, got {len(later)} and {len(earlier)}")
     if len(later) <= gap:
         raise ValueError(f"EC needs more than {gap} states per frame")
-    f_later = extended_comfort_features(later.slice(slice(None, -gap)), dt)
-    f_earlier = extended_comfort_features(earlier.slice(slice(gap, None)), dt)
-    return {k: float(np.sqrt(np.mean((f_later[k] - f_earlier[k]) ** 2))) for k in EC_FEATURES}
+    both = [np.stack([getattr(later, k)[:-gap], getattr(earlier, k)[gap:]]) for k in ("a_lon", "a_lat", "heading")]
+    features = _ec_features(*both, dt)
+    return {k: float(np.sqrt(np.mean((features[k][0] - features[k][1]) ** 2))) for k in EC_FEATURES}
 
 
 def two_frame_extended_comfort_value(later: EgoStates, earlier: EgoStates, dt: float) -> float:

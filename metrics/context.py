@@ -36,7 +36,7 @@ def register(name: str):
 class EgoAreas:
     """Per-step (T,) flags of where the ego box is, NAVSIM's EgoAreaIndex plus intersections.
 
-    multiple_lanes: corners in more than one lane / intersection polygon and no polygon holds all four.
+    multiple_lanes: corners in more than one lane polygon and no lane polygon holds all four.
     non_drivable: at least one corner outside the drivable area.
     corner_outside: (T, 4) which corners are outside the drivable area.
     center_on_route: the box centre lies in an on-route lane polygon.
@@ -108,8 +108,9 @@ class FrameContext:
         corner_in = inside[:, : 4 * n_steps].reshape(len(polygons), n_steps, 4)
         center_in = inside[:, 4 * n_steps :]
         n_lanes = geometry["n_lanes"]
-        touched = corner_in.any(axis=-1).sum(axis=0) > 1
-        none_holds_all = ~corner_in.all(axis=-1).any(axis=0)
+        lane_corners = corner_in[:n_lanes]  # NAVSIM: lane and lane-connector polygons only
+        touched = lane_corners.any(axis=-1).sum(axis=0) > 1
+        none_holds_all = ~lane_corners.all(axis=-1).any(axis=0)
         corner_inside_drivable = shapely.contains_xy(geometry["drivable"], corners[..., 0], corners[..., 1])
         on_route = self.inputs.map.lane_on_route
         return EgoAreas(
@@ -136,9 +137,7 @@ class FrameContext:
         steps, indices = np.nonzero(candidates)
         hits = np.zeros_like(candidates)
         if len(steps):
-            hits[steps, indices] = convex_intersect(
-                self.ego_corners[steps], self.object_corners[steps, indices]
-            )
+            hits[steps, indices] = convex_intersect(self.ego_corners[steps], self.object_corners[steps, indices])
         return hits
 
     @cached_property

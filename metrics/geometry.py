@@ -6,18 +6,26 @@ import numpy as np
 
 
 def convex_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Whether convex quadrilaterals a (..., 4, 2) and b (..., 4, 2) intersect (touching counts).
+    """Whether parallelograms a (..., 4, 2) and b (..., 4, 2) intersect (touching counts).
 
-    Separating-axis test over the edge normals of both shapes, broadcast over leading axes. A
-    degenerate quadrilateral (a segment given as [p, q, q, p]) works too: its zero-length edges give
-    zero axes, which never separate. Equivalent to shapely's ``intersects`` for convex polygons.
+    Separating-axis test on the normals of the first two edges of each shape (enough for
+    parallelograms: boxes, and segments given as [p, q, q, p], whose zero edge gives a zero axis that
+    never separates). Equivalent to shapely's ``intersects`` for these shapes; broadcast over the
+    leading axes.
     """
-    a, b = np.broadcast_arrays(a, b)
-    both = np.concatenate([a, b], axis=-2)  # (..., 8, 2)
-    edges = np.concatenate([a[..., [1, 2, 3, 0], :] - a, b[..., [1, 2, 3, 0], :] - b], axis=-2)
-    # projections of every vertex (8) on every edge normal (8): (..., axis, vertex)
-    proj = both[..., None, :, 1] * edges[..., :, None, 0] - both[..., None, :, 0] * edges[..., :, None, 1]
-    pa, pb = proj[..., :4], proj[..., 4:]
+    if a.shape != b.shape:
+        a, b = np.broadcast_arrays(a, b)
+    ax, ay = a[..., 0], a[..., 1]  # (..., 4)
+    bx, by = b[..., 0], b[..., 1]
+    # edge vectors 0->1 and 1->2 of both shapes; normal of (ex, ey) is (-ey, ex)
+    ex = np.stack(
+        [ax[..., 1] - ax[..., 0], ax[..., 2] - ax[..., 1], bx[..., 1] - bx[..., 0], bx[..., 2] - bx[..., 1]], -1
+    )
+    ey = np.stack(
+        [ay[..., 1] - ay[..., 0], ay[..., 2] - ay[..., 1], by[..., 1] - by[..., 0], by[..., 2] - by[..., 1]], -1
+    )
+    pa = ay[..., None, :] * ex[..., :, None] - ax[..., None, :] * ey[..., :, None]  # (..., 4 axes, 4 vertices)
+    pb = by[..., None, :] * ex[..., :, None] - bx[..., None, :] * ey[..., :, None]
     separated = (pa.max(axis=-1) < pb.min(axis=-1)) | (pb.max(axis=-1) < pa.min(axis=-1))
     return ~separated.any(axis=-1)
 

@@ -136,9 +136,7 @@ class EgoStates:
                 if n == 0:
                     raise InputError(f"{self.name}.{key}", "no states")
             elif len(array) != n:
-                raise InputError(
-                    f"{self.name}.{key}", f"length {len(array)} does not match {self.name}.x ({n})"
-                )
+                raise InputError(f"{self.name}.{key}", f"length {len(array)} does not match {self.name}.x ({n})")
             object.__setattr__(self, key, array)
         for key in ("length", "width", "rear_axle_to_center"):
             value = getattr(self, key)
@@ -192,9 +190,7 @@ class EgoStates:
 
     def corners(self) -> np.ndarray:
         """(T, 4, 2) box corners in the order front-left, rear-left, rear-right, front-right."""
-        return box_corners(
-            self.center, self.heading, np.full(len(self), self.length), np.full(len(self), self.width)
-        )
+        return box_corners(self.center, self.heading, np.full(len(self), self.length), np.full(len(self), self.width))
 
 
 def box_corners(center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
@@ -261,9 +257,7 @@ class Objects:
             raise InputError("objects.types", f"{len(types)} types for {shape[1]} objects")
         for i, t in enumerate(types):
             if t not in OBJECT_TYPES:
-                raise InputError(
-                    f"objects.types[{i}]", f"unknown object type {t!r} (expected one of {OBJECT_TYPES})"
-                )
+                raise InputError(f"objects.types[{i}]", f"unknown object type {t!r} (expected one of {OBJECT_TYPES})")
         if np.any((self.length <= 0) | (self.width <= 0)):
             raise InputError("objects.length", "object dimensions must be positive")
         object.__setattr__(self, "ids", ids)
@@ -329,9 +323,7 @@ class MapGeometry:
         on_route = _bool_array("map.lane_on_route", self.lane_on_route, 1)
         if len(on_route) != len(lanes):
             raise InputError("map.lane_on_route", f"{len(on_route)} flags for {len(lanes)} lanes")
-        intersections = tuple(
-            _polygon(f"map.intersections[{i}]", p) for i, p in enumerate(self.intersections)
-        )
+        intersections = tuple(_polygon(f"map.intersections[{i}]", p) for i, p in enumerate(self.intersections))
         if self.drivable_area is None:
             drivable = shapely.union_all(lanes + intersections)
         else:

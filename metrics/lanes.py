@@ -15,9 +15,7 @@ def centerline_deviation(ctx: FrameContext) -> np.ndarray:
     """(T,) distance of the box centre to the nearest lane centerline [m]."""
     geometry = ctx.inputs.map.geometry
     points = shapely.points(ctx.ego_center)
-    index, distance = geometry["centerline_tree"].query_nearest(
-        points, return_distance=True, all_matches=False
-    )
+    index, distance = geometry["centerline_tree"].query_nearest(points, return_distance=True, all_matches=False)
     out = np.empty(len(points))
     out[index[0]] = distance  # one row per input point (ties resolved to one match)
     return out

@@ -32,9 +32,7 @@ def multiplicative_product(ctx: FrameContext) -> float:
     return float(np.prod([ctx.value(name) for name in MULTIPLICATIVE]))
 
 
-def ego_progress_value(
-    agent_progress: float, agent_multiplicative: float, reference: Reference | None
-) -> float:
+def ego_progress_value(agent_progress: float, agent_multiplicative: float, reference: Reference | None) -> float:
     """EP = clip(raw_agent / max(raw x multiplicative over {agent, reference}), 0, 1) if that max is
     above 5 m, else 1."""
     best = agent_progress * agent_multiplicative

@@ -275,9 +275,7 @@ def load_scene(path: str | Path) -> Scene:
         if hum is not None:
             human_ego = reader.ego(reader.get(hum, "ego", "human"), "human.ego", n_steps)
             human_objects = (
-                objects
-                if hum.get("objects") is None
-                else reader.objects(hum["objects"], "human.objects", n_steps)
+                objects if hum.get("objects") is None else reader.objects(hum["objects"], "human.objects", n_steps)
             )
             human = inputs.with_ego(human_ego, human_objects)
         partner, earlier = None, True
@@ -304,9 +302,7 @@ def scores_to_dict(scores: FrameScores) -> dict:
         "raw_score": scores.raw_score,
         "metrics": {k: clean(v) for k, v in scores.filtered.as_dict().items()},
         "raw_metrics": {k: clean(v) for k, v in scores.raw.as_dict().items()},
-        "human_metrics": None
-        if scores.human is None
-        else {k: clean(v) for k, v in scores.human.as_dict().items()},
+        "human_metrics": None if scores.human is None else {k: clean(v) for k, v in scores.human.as_dict().items()},
         "human_filter_applied": scores.human_filter_applied,
         "progress_m": scores.progress_m,
     }

@@ -123,7 +123,8 @@ class FamilySpec(_Strict):
     road_params: RoadParams = RoadParams()
     traffic: TrafficParams = TrafficParams()
     ego: EgoParams
-    warmup: Annotated[float, Field(ge=1.5, le=30.0)] = 2.0  # [s] simulated before t = 0 (>= 1.5 s history)
+    # [s] simulated before t = 0: 1.5 s of history for the frame at t = 0 and for NAVSIM's `prev` frame at -0.5 s
+    warmup: Annotated[float, Field(ge=2.0, le=30.0)] = 2.0
     duration: Annotated[float, Field(ge=4.0, le=120.0)] = 12.0  # [s] scene length after t = 0
 
 

@@ -222,6 +222,18 @@ class Route(_ArrayRecord):
 
 
 @dataclass(frozen=True)
+class Rollout:
+    """A plan executed in the world: the ego's states and the other objects at each of the same steps."""
+
+    ego: EgoStates
+    objects: tuple[ObjectStates, ...]
+
+    def __post_init__(self):
+        if len(self.ego) != len(self.objects):
+            raise ValueError(f"Rollout: {len(self.ego)} ego states but {len(self.objects)} object steps")
+
+
+@dataclass(frozen=True)
 class Snapshot:
     """Everything an agent or a metric may know about a scene at one 10 Hz step.
 
@@ -248,7 +260,7 @@ class Snapshot:
 
 
 __all__ = [
-    "Command", "EgoStates", "Lane", "MapGeometry", "ObjectStates", "ObjectType", "Route", "Snapshot",
+    "Command", "EgoStates", "Lane", "MapGeometry", "ObjectStates", "ObjectType", "Rollout", "Route", "Snapshot",
     "StopLine", "Trajectory", "PLAN_POSES", "PLAN_DT", "SIM_DT", "STEPS_PER_PLAN_POSE", "HISTORY_STEPS",
     "REAR_AXLE_TO_CENTER",
 ]

@@ -251,3 +251,38 @@ def test_traffic_leaves_at_roundabout_exits():
         world.step()
     assert vehicle not in world.road.vehicles
     assert world.ego in world.road.vehicles
+
+
+def test_warm_up_can_stop_at_the_prev_frame():
+    prev = World.build("merge", 4, until_step=-5)
+    orig = World.build("merge", 4)
+    assert prev.step_count == -5 and len(prev.history()) == HISTORY_STEPS + 1
+    for _ in range(5):
+        prev.step()
+    assert np.array_equal(prev.ego.state, orig.ego.state)
+    assert np.array_equal(prev.objects().center, orig.objects().center)
+
+
+def test_rollout_records_41_states_of_ego_and_objects():
+    world = World.build("highway_sparse", 6)
+    speed = world.ego.speed
+    rollout = world.rollout(Trajectory(np.c_[np.arange(1, 9) * 0.5 * speed, np.zeros(8), np.zeros(8)]))
+    assert len(rollout.ego) == 41 and len(rollout.objects) == 41
+    assert np.allclose(rollout.ego.time, np.arange(41) / 10)
+    assert world.step_count == 40
+
+
+def test_placed_ego_keeps_a_rigidly_moved_history_and_drives_from_there():
+    world = World.build("highway_sparse", 6)
+    before = world.history()
+    pose = world.ego.state[:3] + np.array([5.0, -4.0, 0.0])
+    world.place_ego(pose, speed=20.0, acceleration=0.5)
+    after = world.history()
+    assert np.allclose(after.pose[-1], pose) and after.speed[-1] == 20.0
+    shift = after.pose[:, :2] - before.pose[:, :2]
+    assert np.allclose(shift, [5.0, -4.0])  # a pure translation here: heading unchanged
+    assert world.current_lane_id() == "0:1:2"
+    with pytest.raises(RuntimeError, match="set_plan"):
+        world.step()
+    world.execute(Trajectory(np.c_[np.arange(1, 9) * 10.0, np.zeros(8), np.zeros(8)]), 10)
+    assert world.ego.state[0] > pose[0] + 15.0

@@ -25,7 +25,7 @@ class EgoVehicle(IDMVehicle):
                          enable_lane_change=lane_change)
         self.simdrive_id = 0
         self.route_lanes = dict(route_lanes or {})  # (from, to) -> the lane id the route takes there
-        self.tracker: LQRTracker | None = None
+        self.tracker: LQRTracker | None = None  # set once the ego leaves human mode
         self.reference: np.ndarray | None = None
         self.plan_step = 0
         self.state: np.ndarray = self._state_from_highway_env()
@@ -50,7 +50,17 @@ class EgoVehicle(IDMVehicle):
     # -- tracked mode ----------------------------------------------------------------------------
     @property
     def tracking(self) -> bool:
-        return self.reference is not None
+        return self.tracker is not None
+
+    def place(self, state: np.ndarray) -> None:
+        """Teleport to a bicycle state [x, y, heading, speed, acceleration, steering] (simdrive frame);
+        the ego is then tracked and waits for `set_plan`."""
+        self.state = np.asarray(state, dtype=float).copy()
+        self.position, self.heading = frames.ego_pose_to_hw(self.state[:3])
+        self.speed = float(self.state[3])
+        self.crashed, self.impact = False, None
+        self.tracker, self.reference = LQRTracker(), None
+        self.on_state_update()
 
     def set_plan(self, plan_poses: np.ndarray) -> None:
         """Follow a plan (8 ego-frame poses at 0.5 s) from now on; the tracker takes over from the human."""
@@ -77,6 +87,8 @@ class EgoVehicle(IDMVehicle):
         self.state = self._state_from_highway_env()
 
     def _step_tracked(self, dt: float) -> None:
+        if self.reference is None:
+            raise RuntimeError("the placed ego has no plan: call set_plan before stepping")
         accel, steering_rate = self.tracker.command(self.state, self.reference, self.plan_step)
         self.state = propagate(self.state, accel, steering_rate)
         self.plan_step += 1

@@ -27,6 +27,7 @@ from simdrive.types import (
     MapGeometry,
     ObjectStates,
     ObjectType,
+    Rollout,
     Route,
     Snapshot,
     Trajectory,
@@ -78,8 +79,9 @@ def _cached_map(spec: FamilySpec, route_edges: frozenset, layout: RoadLayout) ->
 
 
 class World:
-    def __init__(self, family: FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE):
+    def __init__(self, family: FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE, until_step: int = 0):
         self.family = family
+        self.until_step = until_step
         self.seed = seed
         self.engine = traffic_engine(traffic)
         self.token = make_token(family.name, seed)
@@ -88,14 +90,15 @@ class World:
             self._build()
 
     @classmethod
-    def build(cls, family: str | FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE) -> World:
-        """`traffic` names the engine that simulates the other vehicles (`traffic.ENGINES`)."""
+    def build(cls, family: str | FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE, until_step: int = 0) -> World:
+        """`traffic` names the engine that simulates the other vehicles (`traffic.ENGINES`); the warm-up
+        stops at `until_step` (0: t = 0; -5 for NAVSIM's `prev` frame at t = -0.5 s)."""
         spec = load_family(family) if isinstance(family, str) else family
-        return cls(spec, seed, traffic)
+        return cls(spec, seed, traffic, until_step)
 
     @classmethod
-    def from_scene(cls, scene: SceneRef, traffic: str = DEFAULT_ENGINE) -> World:
-        return cls.build(scene.family, scene.seed, traffic)
+    def from_scene(cls, scene: SceneRef, traffic: str = DEFAULT_ENGINE, until_step: int = 0) -> World:
+        return cls.build(scene.family, scene.seed, traffic, until_step)
 
     # -- construction ----------------------------------------------------------------------------
     def _build(self) -> None:
@@ -131,9 +134,12 @@ class World:
         route_edges = frozenset((f, t) for f, t, _ in lane_path)
         self.map: MapGeometry = _cached_map(spec, route_edges, self.layout)
         self.step_count = -steps_of(spec.warmup)
+        if self.until_step - self.step_count < HISTORY_STEPS:
+            raise ValueError(f"family {spec.name}: a warm-up of {spec.warmup} s leaves no 1.5 s of history at "
+                             f"step {self.until_step}")
         self.end_step = steps_of(spec.duration)
         self.ego_record = _EgoRecord([self.step_count], [self.ego.record()])
-        while self.step_count < 0:
+        while self.step_count < self.until_step:
             self.step()
         self.ego_record = _EgoRecord(self.ego_record.steps[-HISTORY_STEPS - 1:],
                                      self.ego_record.rows[-HISTORY_STEPS - 1:])
@@ -193,6 +199,31 @@ class World:
         self.set_plan(trajectory)
         for _ in range(steps):
             self.step()
+
+    def rollout(self, trajectory: Trajectory, steps: int = 40) -> Rollout:
+        """Execute a plan for `steps` steps among the reactive traffic, recording the ego and the objects at
+        every step from now (steps + 1 states: NAVSIM's 41 for a 4 s frame)."""
+        first = self.step_count
+        objects = [self.objects()]
+        self.set_plan(trajectory)
+        for _ in range(steps):
+            self.step()
+            objects.append(self.objects())
+        return Rollout(ego=self.ego_record.states(first, self.step_count + 1), objects=tuple(objects))
+
+    def place_ego(self, pose, speed: float, acceleration: float = 0.0) -> None:
+        """Put the ego at a rear-axle pose (x, y, heading), e.g. a stage-two start point, ready for a plan.
+
+        Its history is the recorded one moved rigidly with it, so that history-based features keep their
+        shape; the ego leaves human mode and waits for `set_plan`."""
+        pose = np.asarray(pose, dtype=float)
+        old = self.ego.state[:3].copy()
+        rows = [row.copy() for row in self.ego_record.rows]
+        for row in rows:
+            row[:3] = frames.poses_to_world(frames.poses_to_local(row[:3], old), pose)
+        self.ego_record = _EgoRecord(list(self.ego_record.steps), rows)
+        self.ego.place(np.array([*pose, speed, acceleration, 0.0]))
+        self.ego_record.rows[-1] = self.ego.record()
 
     @property
     def crashed(self) -> bool:

@@ -100,9 +100,7 @@ def _sg(y, window, order, deriv=0):
     from scipy.signal import savgol_filter
 
     y = np.asarray(y, float)
-    return np.round(
-        savgol_filter(y, window_length=min(window, len(y)), polyorder=order, deriv=deriv, delta=DT), 8
-    )
+    return np.round(savgol_filter(y, window_length=min(window, len(y)), polyorder=order, deriv=deriv, delta=DT), 8)
 
 
 def oracle_hc(a_lon, a_lat=None, yaw_rate=None, yaw_acc=None, heading=None):
@@ -176,17 +174,25 @@ scene(
 )
 scene(
     "nc_ego_speed_0_05",
-    "Ego creeps at exactly 0.05 m/s (<= threshold: stopped) into a stopped car that "
-    "touches its front at t = 0: ego stopped, not at fault.",
+    "Ego creeps at exactly 0.05 m/s (<= threshold: stopped) into a stopped car whose rear is 3 mm "
+    "ahead of its front (contact from step 1): ego stopped, not at fault.",
     {"no_at_fault_collisions": 1.0},
     ego=ego_const(0.05),
-    objects=[obj("parked", 6.2, 0.0)],
+    objects=[obj("parked", 6.253, 0.0)],
 )
 scene(
     "nc_ego_speed_0_06",
     "Same as nc_ego_speed_0_05 at 0.06 m/s: ego moving, the car stopped -> at fault, 0.",
     {"no_at_fault_collisions": 0.0},
     ego=ego_const(0.06),
+    objects=[obj("parked", 6.253, 0.0)],
+)
+scene(
+    "nc_initial_overlap_ignored",
+    "A stopped car already overlaps the ego's front at t = 0 (NAVSIM's collided_track_ids): NC and TTC "
+    "ignore it for the whole frame although the ego (1 m/s) keeps pushing into it.",
+    {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 1.0},
+    ego=ego_const(1.0),
     objects=[obj("parked", 6.2, 0.0)],
 )
 scene(
@@ -203,19 +209,18 @@ scene(
 )
 scene(
     "nc_object_speed_0_05",
-    "Ego at 1 m/s; a car overlapping its rear at t = 0 (centre 3 m behind the rear "
-    "axle) moves at 0.05 m/s: that is a stopped object -> at fault, 0.",
+    "Ego reverses at 1 m/s into a car 0.5 m behind it that creeps forward at 0.05 m/s (contact at "
+    "t ~ 0.48 s, bearing 180 deg): a car at <= 0.05 m/s is a stopped object -> at fault, 0.",
     {"no_at_fault_collisions": 0.0},
-    ego=ego_const(1.0),
-    objects=[obj("slow", -3.0, 0.0, vx=0.05)],
+    ego=ego_const(-1.0),
+    objects=[obj("slow", -3.75, 0.0, vx=0.05)],
 )
 scene(
     "nc_object_speed_0_06",
-    "As nc_object_speed_0_05 with the car at 0.06 m/s: moving, bearing 180 deg "
-    "-> rear collision, not at fault.",
+    "As nc_object_speed_0_05 with the car at 0.06 m/s: moving and behind (> 150 deg) -> rear collision, not at fault.",
     {"no_at_fault_collisions": 1.0},
-    ego=ego_const(1.0),
-    objects=[obj("slow", -3.0, 0.0, vx=0.06)],
+    ego=ego_const(-1.0),
+    objects=[obj("slow", -3.75, 0.0, vx=0.06)],
 )
 scene(
     "nc_rear_ended",
@@ -315,8 +320,7 @@ for name, on_route, red, value in (
 red_late = [False] * 20 + [True] * 21
 scene(
     "tlc_red_after_crossing",
-    "The connector (x 0..5) turns red at step 20, when the ego (10 m/s) is long past "
-    "it (box x >= 19 from step 20): 1.",
+    "The connector (x 0..5) turns red at step 20, when the ego (10 m/s) is long past it (box x >= 19 from step 20): 1.",
     {"traffic_light_compliance": 1.0},
     map_=base_map(connectors=[{"polygon": rect(0, 5, -2, 2), "on_route": True, "red": red_late}]),
 )
@@ -502,8 +506,7 @@ scene(
 LK_INTERSECTION = base_map(intersections=[rect(11.0, 16.0, -2, 2)])  # holds the centre at steps 10..14
 scene(
     "lk_intersection_between",
-    "0.6 m off for steps 0..24; steps 10..14 in an intersection are skipped "
-    "without reset: 10 + 10 = 20 counted -> 0.",
+    "0.6 m off for steps 0..24; steps 10..14 in an intersection are skipped without reset: 10 + 10 = 20 counted -> 0.",
     {"lane_keeping": 0.0},
     ego=lk_ego(range(0, 25)),
     map_=LK_INTERSECTION,
@@ -517,8 +520,7 @@ scene(
 )
 scene(
     "lk_reset",
-    "0.6 m off for steps 0..14 and 16..30, on the centre at step 15 (no intersection): the run "
-    "resets, 15 and 15 -> 1.",
+    "0.6 m off for steps 0..14 and 16..30, on the centre at step 15 (no intersection): the run resets, 15 and 15 -> 1.",
     {"lane_keeping": 1.0},
     ego=lk_ego([*range(0, 15), *range(16, 31)]),
 )
@@ -654,8 +656,7 @@ def straight(**fields):
 for a, value in ((1.69, 1.0), (1.71, 0.0)):
     ec_scene(
         f"ec_acceleration_{a:.2f}".replace(".", "_"),
-        f"Later plan a = 1.0, earlier a = {a} (constant): RMS "
-        f"acceleration difference {a - 1.0:.2f} (bound <= 0.7).",
+        f"Later plan a = 1.0, earlier a = {a} (constant): RMS acceleration difference {a - 1.0:.2f} (bound <= 0.7).",
         value,
         straight(a_lon=np.full(T, 1.0)),
         straight(a_lon=np.full(T, a)),
@@ -679,8 +680,7 @@ for side, value in (("below", 1.0), ("above", 0.0)):
 for rate, value in ((0.09, 1.0), (0.11, 0.0)):
     ec_scene(
         f"ec_yaw_rate_{rate:.2f}".replace(".", "_"),
-        f"Later heading turns at {rate} rad/s, earlier straight: "
-        f"RMS yaw-rate difference {rate} (bound <= 0.1).",
+        f"Later heading turns at {rate} rad/s, earlier straight: RMS yaw-rate difference {rate} (bound <= 0.1).",
         value,
         straight(heading=rate * TIMES),
         straight(),
@@ -745,8 +745,7 @@ hf_scene(
 )
 hf_scene(
     "hf_nc_agent_only",
-    "Human drives in lane 1 (clear), the agent hits a stopped car in lane 0: "
-    "human NC 1 -> agent keeps 0; score 0.",
+    "Human drives in lane 1 (clear), the agent hits a stopped car in lane 0: human NC 1 -> agent keeps 0; score 0.",
     {"no_at_fault_collisions": 0.0},
     {"no_at_fault_collisions": 0.0},
     score=0.0,
@@ -866,8 +865,7 @@ AGG["agg_weights_one_close"] = {
     "expected_weights": [1.0, 0.0, 0.0, 0.0, 0.0],
 }
 AGG["agg_combined"] = {
-    "description": "S = 1/2 (S1(orig) sum w S2(now) + S1(prev) sum w' S2(prev)) = 1/2 "
-    "(0.8 x 0.875 + 0.6 x 0.6).",
+    "description": "S = 1/2 (S1(orig) sum w S2(now) + S1(prev) sum w' S2(prev)) = 1/2 (0.8 x 0.875 + 0.6 x 0.6).",
     "s1_orig": 0.8,
     "s1_prev": 0.6,
     "now_scores": [1.0, 0.5],
@@ -885,9 +883,7 @@ def main():
     for name, data in SCENES.items():
         (OUT / f"{name}.json").write_text(json.dumps(data, indent=1) + "\n")
     for name, data in AGG.items():
-        (OUT / f"{name}.json").write_text(
-            json.dumps({"kind": "aggregation", "name": name, **data}, indent=1) + "\n"
-        )
+        (OUT / f"{name}.json").write_text(json.dumps({"kind": "aggregation", "name": name, **data}, indent=1) + "\n")
     print(f"wrote {len(SCENES) + len(AGG)} golden files to {OUT}")
 
 

@@ -26,9 +26,7 @@ def golden_files(kind: str = "scene") -> list[Path]:
 
 
 def straight_map(n_lanes: int = 2, intersections=(), connectors=(), connector_on_route=()) -> MapGeometry:
-    lanes = [
-        [[-100, -2 + 4 * i], [400, -2 + 4 * i], [400, 2 + 4 * i], [-100, 2 + 4 * i]] for i in range(n_lanes)
-    ]
+    lanes = [[[-100, -2 + 4 * i], [400, -2 + 4 * i], [400, 2 + 4 * i], [-100, 2 + 4 * i]] for i in range(n_lanes)]
     centerlines = [[[-100, 4 * i], [400, 4 * i]] for i in range(n_lanes)]
     return MapGeometry(
         lanes=lanes,
@@ -61,16 +59,12 @@ def objects_from(rows, n: int = T) -> Objects:
         cols["vx"].append(np.full(n, vx))
         cols["vy"].append(np.full(n, vy))
     arrays = {k: np.stack(v, axis=1) for k, v in cols.items()}
-    return Objects(
-        **arrays, valid=np.ones((n, len(rows)), bool), ids=[r[0] for r in rows], types=[r[1] for r in rows]
-    )
+    return Objects(**arrays, valid=np.ones((n, len(rows)), bool), ids=[r[0] for r in rows], types=[r[1] for r in rows])
 
 
 @pytest.fixture
 def simple_frame() -> FrameInputs:
-    return FrameInputs(
-        ego=const_ego(), objects=Objects.empty(T), map=straight_map(), history=const_ego(t0=-1.4, n=14)
-    )
+    return FrameInputs(ego=const_ego(), objects=Objects.empty(T), map=straight_map(), history=const_ego(t0=-1.4, n=14))
 
 
 def same(a: float, b: float | None, tol: float = 1e-12) -> bool:

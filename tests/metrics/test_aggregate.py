@@ -84,11 +84,7 @@ def test_report_invalid_scene_counts_zero():
     good = epdms_scene("a", sub(), sub(), [stage_two()], [stage_two()])
     bad = invalid_scene("b", "agent raised ValueError")
     rows = report_rows([good, bad])
-    assert (
-        rows[1]["valid"] is False
-        and rows[1]["score"] == 0.0
-        and rows[1]["error"] == "agent raised ValueError"
-    )
+    assert rows[1]["valid"] is False and rows[1]["score"] == 0.0 and rows[1]["error"] == "agent raised ValueError"
     summary = {r["token"]: r for r in rows[2:]}
     assert summary[COMBINED_TOKEN]["score"] == pytest.approx(0.5)
     assert summary[STAGE_ONE_TOKEN]["score"] == pytest.approx(0.5)

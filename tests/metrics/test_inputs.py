@@ -38,9 +38,7 @@ def test_ego_defaults_and_geometry():
 
 
 def test_ego_dimensions_are_parameters():
-    e = EgoStates(
-        x=[0.0], y=[0.0], heading=[0.0], v_lon=[0.0], length=4.0, width=1.8, rear_axle_to_center=1.2
-    )
+    e = EgoStates(x=[0.0], y=[0.0], heading=[0.0], v_lon=[0.0], length=4.0, width=1.8, rear_axle_to_center=1.2)
     assert np.allclose(e.corners()[0][0], [3.2, 0.9])
 
 

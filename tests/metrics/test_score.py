@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from conftest import T, const_ego, objects_from, straight_map
 from simdrive.metrics import (
@@ -37,9 +38,7 @@ def test_frame_score_weights():
 
 
 def test_frame_score_multiplicative():
-    assert frame_score(sub(driving_direction_compliance=0.5, no_at_fault_collisions=0.5)) == pytest.approx(
-        0.25
-    )
+    assert frame_score(sub(driving_direction_compliance=0.5, no_at_fault_collisions=0.5)) == pytest.approx(0.25)
     assert frame_score(sub(traffic_light_compliance=0.0)) == 0.0
 
 
@@ -49,12 +48,8 @@ def test_frame_score_without_ec_drops_its_weight():
 
 
 def test_human_filter_sets_failed_metrics_to_one_but_never_ec():
-    agent = sub(
-        no_at_fault_collisions=0.0, ego_progress=0.3, lane_keeping=0.0, two_frame_extended_comfort=0.0
-    )
-    human = sub(
-        no_at_fault_collisions=0.0, ego_progress=0.0, lane_keeping=1.0, two_frame_extended_comfort=0.0
-    )
+    agent = sub(no_at_fault_collisions=0.0, ego_progress=0.3, lane_keeping=0.0, two_frame_extended_comfort=0.0)
+    human = sub(no_at_fault_collisions=0.0, ego_progress=0.0, lane_keeping=1.0, two_frame_extended_comfort=0.0)
     f = human_filter(agent, human)
     assert f.no_at_fault_collisions == 1.0 and f.ego_progress == 1.0
     assert f.lane_keeping == 0.0  # the human kept its lane: no filtering
@@ -109,3 +104,29 @@ def test_partner_order_matters_for_ec():
     assert score_frame(frame, partner=partner, partner_is_earlier=True).two_frame_extended_comfort == 1.0
     # as the later plan its states [:-5] are compared, including the 3 m/s2 states -> fail
     assert score_frame(frame, partner=partner, partner_is_earlier=False).two_frame_extended_comfort == 0.0
+
+
+def test_multiple_lanes_counts_lane_polygons_only():
+    from simdrive.metrics import FrameContext
+
+    world = straight_map(intersections=[[[2.0, -2.0], [30.0, -2.0], [30.0, 2.0], [2.0, 2.0]]])
+    # box x in [-1, 4]: half in the intersection polygon, all four corners in lane 0
+    in_one_lane = FrameContext(FrameInputs(ego=const_ego(0.0), objects=Objects.empty(T), map=world))
+    assert not in_one_lane.areas.multiple_lanes.any()
+    assert not in_one_lane.areas.in_intersection.any()  # the centre (x = 1.5) is outside it
+    straddling = FrameContext(FrameInputs(ego=const_ego(0.0, y0=2.0), objects=Objects.empty(T), map=world))
+    assert straddling.areas.multiple_lanes.all()
+    assert not straddling.areas.non_drivable.any()
+
+
+def test_red_connector_touch_on_boundary_counts():
+    # the ego front reaches x = 30 exactly at t = 2.6 s: touching a red connector fails TLC
+    world = straight_map(connectors=[[[30.0, -2.0], [40.0, -2.0], [40.0, 2.0], [30.0, 2.0]]], connector_on_route=[True])
+    red = np.zeros((T, 1), bool)
+    red[26:] = True
+    frame = FrameInputs(ego=const_ego(10.0), objects=Objects.empty(T), map=world, red=red)
+    assert score_frame(frame).traffic_light_compliance == 0.0
+    red[:] = False
+    red[:26] = True  # red only while the ego has not reached it
+    frame = FrameInputs(ego=const_ego(10.0), objects=Objects.empty(T), map=world, red=red)
+    assert score_frame(frame).traffic_light_compliance == 1.0
