@@ -1,8 +1,11 @@
 """simdrive.metrics: NAVSIM v2 EPDMS over plain arrays (numpy, shapely, scipy only).
 
-Build :class:`FrameInputs` (ego states, objects, map, red lights, history), call :func:`score_frame`,
-aggregate two stages with :func:`epdms_scene` and :func:`report_rows`. Every sub-metric is also a
-registered function ``METRICS[name](FrameContext(inputs, reference, partner))``.
+Build :class:`FrameInputs` (ego states, objects, map, red lights, history), call :func:`score_frame`
+(optionally with the PDM-Closed ``reference``, the ``human`` frame for the human filter and the
+``partner`` plan for EC), aggregate two stages with :func:`stage_two_weights`, :func:`epdms_scene`
+and :func:`report_rows`. Every sub-metric is a registered function over a shared per-frame cache:
+``METRICS[name](FrameContext(inputs, reference, partner))``. ``simdrive.metrics.adapter`` converts
+simdrive's world model; ``simdrive.metrics.scene_file.main`` is ``simdrive score``.
 """
 
 from .aggregate import (

@@ -7,7 +7,9 @@ import shapely
 
 from .context import FrameContext, register
 
-DDC_WINDOW_STEPS = 10  # 1.0 s at 10 Hz
+# Displacements summed per window: 10 steps = 1.0 s, as epdms.md states. (NAVSIM's code slices
+# [t - 10, t] inclusive, i.e. 11 displacements; the contract's 10 are used here.)
+DDC_WINDOW_STEPS = 10
 DDC_COMPLIANT_M = 2.0
 DDC_VIOLATION_M = 6.0
 
@@ -27,10 +29,9 @@ def wrong_way_distance(ctx: FrameContext) -> float:
     step[1:] = np.hypot(*(center[1:] - center[:-1]).T)
     areas = ctx.areas
     step[areas.center_on_route | areas.in_intersection] = 0.0
-    csum = np.cumsum(step)
-    window = csum.copy()
-    window[DDC_WINDOW_STEPS:] -= csum[:-DDC_WINDOW_STEPS]
-    return float(window.max())
+    padded = np.concatenate([np.zeros(DDC_WINDOW_STEPS - 1), step])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, DDC_WINDOW_STEPS).sum(axis=-1)
+    return float(windows.max())
 
 
 @register("driving_direction_compliance")

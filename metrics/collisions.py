@@ -1,7 +1,14 @@
 """NC (no_at_fault_collisions) and TTC (time_to_collision_within_bound), NAVSIM's PDM scorer logic.
 
-Box-box intersection is a vectorised separating-axis test over all (step, object) pairs at once; the
-sequential bookkeeping (objects ignored after a not-at-fault collision) then runs over the few hits.
+Box-box intersection is a vectorised separating-axis test over the (step, object) pairs a
+bounding-circle prefilter leaves; NAVSIM's time-ordered bookkeeping (objects ignored after a
+not-at-fault collision, objects TTC has passed) is resolved per object from its first hits, which
+is what that loop amounts to.
+
+As in NAVSIM, objects whose box overlaps the ego box at t = 0 (its ``collided_track_ids``) are
+ignored by NC and TTC for the whole frame. Bearings (ahead < 30 deg, behind > 150 deg) are the
+unsigned angle between the ego heading and the direction from the ego's rear axle to the object's
+box centre; in TTC the rear axle is the one at step t and the object centre the one at t + offset.
 """
 
 from __future__ import annotations
@@ -181,5 +188,7 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
 def time_to_collision_within_bound(ctx: FrameContext) -> float:
     """TTC in {0, 1}: 0 if a constant-velocity projection of the ego box (0..0.9 s) hits an object
     ahead, or one not behind while the ego is in several lanes, off the drivable area or in an
-    intersection. Objects that NC ignores after a not-at-fault collision are skipped from that step."""
+    intersection (centre in an intersection polygon). Step indices 0 .. T-10, offsets 0, 3, 6, 9; steps
+    with ego speed < 5e-3 m/s and objects overlapping the ego at t = 0 are skipped; an object whose first
+    projected contact does not fail is skipped from then on (NAVSIM's temp_collided_track_ids)."""
     return ttc_details(ctx)[0]

@@ -31,7 +31,8 @@ class SceneFileError(ValueError):
     """A malformed scene file; ``field`` is the JSON path of the offending field."""
 
     def __init__(self, path: str, field: str, message: str):
-        super().__init__(f"{path}: field '{field}': {message}")
+        where = "" if field.startswith("<") else f"field '{field}': "
+        super().__init__(f"{path}: {where}{message}")
         self.path = path
         self.field = field
 
@@ -317,12 +318,16 @@ def _format_text(path: str, name: str, scores: FrameScores) -> str:
     if scores.human is not None:
         header += f" {'human':>8s}"
     lines.append(header)
+    def cell(value: float) -> str:
+        return f"{'-':>8s}" if math.isnan(value) else f"{value:8.4f}"
+
     for name_ in METRIC_NAMES:
-        value, raw = getattr(scores.filtered, name_), getattr(scores, name_)
-        row = f"{name_:34s} {value:8.4f} {raw:8.4f}"
+        row = f"{name_:34s} {cell(getattr(scores.filtered, name_))} {cell(getattr(scores, name_))}"
         if scores.human is not None:
-            row += f" {getattr(scores.human, name_):8.4f}"
+            row += f" {cell(getattr(scores.human, name_))}"
         lines.append(row)
+    if math.isnan(scores.two_frame_extended_comfort):
+        lines.append("two_frame_extended_comfort: no partner frame, dropped with its weight")
     lines.append(f"progress along route: {scores.progress_m:.3f} m")
     return "\n".join(lines)
 

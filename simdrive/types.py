@@ -157,6 +157,8 @@ class Lane(_ArrayRecord):
     direction: (P,) heading of traffic along the centerline. left/right lines: highway-env line types
     ('none', 'striped', 'continuous', 'continuous_line'). on_route: whether the lane belongs to a road
     segment of the ego's route. in_intersection: the lane crosses an intersection area (a connector).
+    successors: lanes starting where this one ends; left/right_neighbour: the adjacent lanes of the same
+    road segment in the same direction (None at the road's edge).
     """
 
     id: str
@@ -171,6 +173,9 @@ class Lane(_ArrayRecord):
     on_route: bool
     in_intersection: bool
     polygon: shapely.Polygon = field(compare=False)
+    successors: tuple[str, ...] = ()
+    left_neighbour: str | None = None
+    right_neighbour: str | None = None
     _dtypes = dict.fromkeys(("centerline", "left_boundary", "right_boundary", "direction"), np.float64)
 
 

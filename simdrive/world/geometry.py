@@ -87,6 +87,26 @@ def _junction_patches(network: RoadNetwork) -> list[shapely.Geometry]:
     return patches
 
 
+def _successors(network: RoadNetwork, index) -> tuple[str, ...]:
+    """The lane highway-env continues on for each next road segment: the same index when the lane counts
+    match, else the closest lane (as `RoadNetwork.next_lane_given_next_road`), if within the junction gap
+    and not turning back."""
+    _from, _to, _id = index
+    current = network.get_lane(index)
+    end, end_heading = current.position(current.length, 0), current.heading_at(current.length)
+    found = []
+    for _next, lanes in network.graph.get(_to, {}).items():
+        if len(lanes) == len(network.graph[_from][_to]):
+            j = _id
+        else:
+            j = min(range(len(lanes)), key=lambda k: lanes[k].distance(end))
+        turn = frames.wrap_angle(lanes[j].heading_at(0) - end_heading)
+        # highway-env's intersection exits double as entries: a U-turn "successor" is none
+        if np.linalg.norm(lanes[j].position(0, 0) - end) <= JUNCTION_MAX_GAP and abs(turn) < np.pi / 2:
+            found.append(lane_id((_to, _next, j)))
+    return tuple(found)
+
+
 def build_map(network: RoadNetwork, route_edges: set[tuple[str, str]], connector_edges) -> MapGeometry:
     lanes = []
     for index in [
@@ -108,6 +128,10 @@ def build_map(network: RoadNetwork, route_edges: set[tuple[str, str]], connector
             on_route=index[:2] in route_edges,
             in_intersection=index[:2] in connector_edges,
             polygon=lane_polygon(lane),
+            successors=_successors(network, index),
+            left_neighbour=lane_id((*index[:2], index[2] - 1)) if index[2] > 0 else None,
+            right_neighbour=lane_id((*index[:2], index[2] + 1)) if index[2] + 1 < len(network.graph[index[0]][index[1]])
+            else None,
         ))
     connectors = [lane.polygon for lane in lanes if lane.in_intersection]
     intersections = ()
