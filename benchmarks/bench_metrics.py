@@ -119,7 +119,7 @@ def main() -> None:
 
     scene_ms = timed(scene, max(20, args.repeat // 10))
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}, one core")
-    print(f"frame (41 states, {N_OBJECTS} objects), agent only:      median {frame_ms[0]:.3f} ms, best {frame_ms[1]:.3f} ms")
+    print(f"frame (41 states, {N_OBJECTS} objects), agent only: median {frame_ms[0]:.3f} ms, best {frame_ms[1]:.3f} ms")
     print(f"frame with human filter (agent + human scored): median {frame_h_ms[0]:.3f} ms, best {frame_h_ms[1]:.3f} ms")
     n2 = 2 * len(stage_two_frames)
     print(

@@ -25,7 +25,15 @@ from .comfort import comfort_bounds, extended_comfort_rms
 from .context import METRICS, FrameContext, register
 from .inputs import EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
 from .progress import raw_progress, reference_from_frame
-from .score import METRIC_NAMES, FrameScores, SubMetrics, frame_score, human_filter, score_frame
+from .score import (
+    METRIC_NAMES,
+    FrameScores,
+    SubMetrics,
+    frame_score,
+    human_filter,
+    score_frame,
+    score_stage_one_pair,
+)
 
 __all__ = [
     "COMBINED_TOKEN",
@@ -56,6 +64,7 @@ __all__ = [
     "register",
     "report_rows",
     "score_frame",
+    "score_stage_one_pair",
     "stage_two_weights",
     "weight_anchor",
 ]

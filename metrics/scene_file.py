@@ -318,6 +318,7 @@ def _format_text(path: str, name: str, scores: FrameScores) -> str:
     if scores.human is not None:
         header += f" {'human':>8s}"
     lines.append(header)
+
     def cell(value: float) -> str:
         return f"{'-':>8s}" if math.isnan(value) else f"{value:8.4f}"
 

@@ -149,3 +149,24 @@ def score_frame(
         progress_m=progress.raw_progress(ctx),
         human=human_values,
     )
+
+
+def score_stage_one_pair(
+    orig: FrameInputs,
+    prev: FrameInputs,
+    *,
+    reference_orig: Reference | FrameInputs | None = None,
+    reference_prev: Reference | FrameInputs | None = None,
+    human_orig: FrameInputs | SubMetrics | None = None,
+    human_prev: FrameInputs | SubMetrics | None = None,
+    human_filter_on: bool = True,
+) -> tuple[FrameScores, FrameScores]:
+    """Score the two stage-one frames of a scene as a pair: `orig` (plan at t = 0) and `prev` (plan at
+    t = -0.5 s) are each other's EC partner, so both get the same two-frame extended comfort."""
+    a = score_frame(
+        orig, reference_orig, human_orig, prev.ego, partner_is_earlier=True, human_filter_on=human_filter_on
+    )
+    b = score_frame(
+        prev, reference_prev, human_prev, orig.ego, partner_is_earlier=False, human_filter_on=human_filter_on
+    )
+    return a, b

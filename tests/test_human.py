@@ -51,8 +51,8 @@ def test_human_log_covers_the_scene_and_future_is_consistent(human_logs):
 
 def test_tracker_follows_the_human_log(human_logs):
     """Stated accuracy (closing note of the foundation issue): over navtest-mini, executing the human's 4 s
-    plan from t = 0 among reactive traffic stays within 0.25 m mean and 2.5 m max of the human's log (measured:
-    mean 0.13 m, max 1.9 m; the larger errors come from highway-env's abrupt lane changes)."""
+    plan from t = 0 among reactive traffic stays within 0.2 m mean and 1.5 m max of the human's log (measured:
+    mean 0.08 m, max 0.8 m; the larger errors come in lane changes)."""
     errors = []
     for world, log in human_logs.values():
         tracked_world = world.copy()
@@ -60,7 +60,7 @@ def test_tracker_follows_the_human_log(human_logs):
         tracked = tracked_world.ego_record.states(0, HORIZON_STEPS + 1)
         errors.append(position_errors(tracked, log.states(0, HORIZON_STEPS + 1)))
     errors = np.concatenate(errors)
-    assert errors.mean() < 0.25 and errors.max() < 2.5
+    assert errors.mean() < 0.2 and errors.max() < 1.5
 
 
 @pytest.mark.parametrize("family", ["highway_sparse", "roundabout"])

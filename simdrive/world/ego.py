@@ -28,6 +28,7 @@ class EgoVehicle(IDMVehicle):
         self.tracker: LQRTracker | None = None  # set once the ego leaves human mode
         self.reference: np.ndarray | None = None
         self.plan_step = 0
+        self._applied_accel = 0.0
         self.state: np.ndarray = self._state_from_highway_env()
 
     # -- human mode ------------------------------------------------------------------------------
@@ -80,8 +81,13 @@ class EgoVehicle(IDMVehicle):
         if self.tracking:
             self._step_tracked(dt)
             return
+        # The human's pedal has the bicycle's first-order lag (IDM's command jumps; real cars do not).
+        lag = getattr(self, "ACCEL_TIME_CONSTANT", 0.0)
+        command = float(self.action["acceleration"])
+        self.action["acceleration"] = self._applied_accel + dt / (dt + lag) * (command - self._applied_accel)
         # No reversing: brake at most to a standstill.
         self.action["acceleration"] = max(float(self.action["acceleration"]), -self.speed / dt)
+        self._applied_accel = self.action["acceleration"]
         super().step(dt)
         self.speed = max(self.speed, 0.0)
         self.state = self._state_from_highway_env()

@@ -35,7 +35,7 @@ from simdrive.types import (
 from simdrive.world.ego import EgoVehicle
 from simdrive.world.geometry import build_map, build_route, lane_id
 from simdrive.world.roads import RoadLayout, build_layout, isolated_vehicle_classes
-from simdrive.world.traffic import DEFAULT_ENGINE, draw, pin_defaults, spawn_traffic, traffic_engine
+from simdrive.world.traffic import DEFAULT_ENGINE, HUMAN_DRIVER, draw, pin_defaults, spawn_traffic, traffic_engine
 
 DEPARTED_MARGIN = 20.0  # [m] past the end of a dead-end lane, a vehicle has left the map
 SINK_MARGIN = 5.0  # [m] before the end of a lane into an exit node (highway-env switches lanes 2.5 m before)
@@ -121,7 +121,9 @@ class World:
         self.ego = EgoVehicle(self.road, start_lane.position(s0, 0), start_lane.heading_at(s0), speed,
                               route=hw_route, route_lanes=route_lanes, lane_change=ego_spec.lane_change)
         self.ego.target_lane_index = start_index
-        pin_defaults(self.ego)  # the human driver: highway-env's default IDM + MOBIL driver
+        pin_defaults(self.ego)
+        for name, value in HUMAN_DRIVER.items():  # the human reference driver (see traffic.HUMAN_DRIVER)
+            setattr(self.ego, name, value)
         traffic = spawn_traffic(self.road, self.layout, spec.traffic, self.ego.position, self.ego.heading, rng,
                                 vehicle_class=self.engine.vehicle_class)
         self.road.vehicles = [self.ego, *traffic]

@@ -122,7 +122,7 @@ def test_closed_loop_weight_one():
 
 
 def test_weight_anchor_planned_or_simulated():
-    from conftest import T, const_ego, straight_map
+    from metric_helpers import T, const_ego, straight_map
     from simdrive.metrics import FrameInputs, Objects, weight_anchor
 
     frame = FrameInputs(

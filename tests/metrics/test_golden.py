@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import golden_files, same
+from metric_helpers import golden_files, same
 from simdrive.metrics import combined_score, stage_two_weights
 from simdrive.metrics.scene_file import load_scene
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import T, const_ego, objects_from, straight_map
+from metric_helpers import T, const_ego, objects_from, straight_map
 from simdrive.metrics import EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
 
 

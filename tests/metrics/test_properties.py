@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import shapely
-from conftest import DT, T
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from metric_helpers import DT, T
 from simdrive.metrics import EgoStates, FrameInputs, MapGeometry, Objects, Reference, score_frame
 from simdrive.metrics.comfort import _filter
 from simdrive.metrics.geometry import convex_intersect

@@ -6,7 +6,7 @@ import json
 import math
 
 import pytest
-from conftest import GOLDEN
+from metric_helpers import GOLDEN
 from simdrive.metrics.scene_file import main
 
 SCENE = GOLDEN / "ec_no_partner.json"

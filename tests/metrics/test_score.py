@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import T, const_ego, objects_from, straight_map
+from metric_helpers import T, const_ego, objects_from, straight_map
 from simdrive.metrics import (
     METRIC_NAMES,
     METRICS,
@@ -130,3 +130,20 @@ def test_red_connector_touch_on_boundary_counts():
     red[:26] = True  # red only while the ego has not reached it
     frame = FrameInputs(ego=const_ego(10.0), objects=Objects.empty(T), map=world, red=red)
     assert score_frame(frame).traffic_light_compliance == 1.0
+
+
+def test_stage_one_pair_shares_ec():
+    from simdrive.metrics import EgoStates, score_stage_one_pair
+
+    world = straight_map()
+    orig_ego = const_ego(10.0)
+    a = np.zeros(T)
+    a[:5] = 3.0  # differs from orig only in states the pair comparison drops for prev ([5:])
+    prev_ego = EgoStates(x=orig_ego.x - 5.0, y=orig_ego.y, heading=orig_ego.heading, v_lon=orig_ego.v_lon, a_lon=a)
+    orig = FrameInputs(ego=orig_ego, objects=Objects.empty(T), map=world)
+    prev = FrameInputs(ego=prev_ego, objects=Objects.empty(T), map=world)
+    s_orig, s_prev = score_stage_one_pair(orig, prev)
+    assert s_orig.two_frame_extended_comfort == s_prev.two_frame_extended_comfort == 1.0
+    # swapped roles compare prev[:-5] (with the 3 m/s2 states) against orig[5:]: both fail
+    s_prev2, s_orig2 = score_stage_one_pair(prev, orig)
+    assert s_prev2.two_frame_extended_comfort == s_orig2.two_frame_extended_comfort == 0.0

@@ -1,0 +1,93 @@
+"""`simdrive bench traffic`: frames per second of the stock and the fast traffic engines on the same scenes.
+
+    simdrive bench traffic --vehicles 10 25 50 100 200 [--seconds 10] [--seeds 2] [--json]
+
+Each vehicle count gets a straight four-lane highway scene family (highway_dense's drivers and density)
+whose spawn window is sized for about N vehicles; both engines build the same scenes (same seeds) in this
+process and step them for `--seconds` of simulated time at 10 Hz. Only `World.step` is timed (decisions,
+motion, collisions, departures), not the scene build or warm-up. Reported per count: the actual number of
+vehicles (mean over the seeds at the start of timing), frames/s of each engine, the speedup and the wall
+time per frame. `--json` prints one JSON object: {"results": [{"vehicles_requested": N, "vehicles": ...,
+"stock_fps": ..., "fast_fps": ..., "speedup": ..., ...}, ...]} with one entry per requested count, in the
+order given; with a single count the entry's fields are also repeated at the top level (so `speedup` is
+always a top-level field when one count is asked for).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from simdrive.scenarios import load_family
+from simdrive.scenarios.schema import FamilySpec
+
+LANES = 4
+VEHICLES_PER_METRE = 0.065  # highway_dense's gap process on four lanes: about 26 vehicles per 400 m of window
+SPAWN_BEHIND = 100.0
+
+
+def traffic_family(vehicles: int, seconds: float = 10.0) -> FamilySpec:
+    """A highway_dense-like family whose scenes hold about `vehicles` vehicles (the ego included)."""
+    base = load_family("highway_dense")
+    window = max(vehicles / VEHICLES_PER_METRE, 60.0)
+    ahead = max(window - SPAWN_BEHIND, 10.0)
+    length = 300.0 + ahead + 40.0 * (seconds + base.warmup) + 200.0
+    road_params = base.road_params.model_copy(update={"lanes": LANES, "length": length})
+    traffic = base.traffic.model_copy(update={"spawn_behind": SPAWN_BEHIND, "spawn_ahead": ahead})
+    return base.model_copy(update={"name": f"bench_traffic_{vehicles}", "road_params": road_params,
+                                   "traffic": traffic})
+
+
+def time_engine(family: FamilySpec, seeds: list[int], engine: str, frames: int) -> tuple[float, float]:
+    """(frames per second, mean vehicle count) of `engine` over the seeds' scenes."""
+    from simdrive.world.world import World
+
+    wall, counts = 0.0, []
+    for seed in seeds:
+        world = World.build(family, seed, traffic=engine)
+        counts.append(len(world.road.vehicles))
+        start = time.perf_counter()
+        for _ in range(frames):
+            world.step()
+        wall += time.perf_counter() - start
+    return frames * len(seeds) / wall, sum(counts) / len(counts)
+
+
+def bench_traffic(vehicles: list[int], seconds: float = 10.0, seeds: int = 2) -> list[dict]:
+    frames = int(round(seconds * 10))
+    results = []
+    for n in vehicles:
+        family = traffic_family(n, seconds)
+        seed_list = list(range(seeds))
+        stock_fps, count = time_engine(family, seed_list, "stock", frames)
+        fast_fps, fast_count = time_engine(family, seed_list, "fast", frames)
+        assert fast_count == count
+        results.append({"vehicles_requested": n, "vehicles": count, "frames": frames, "seeds": seeds,
+                        "stock_fps": stock_fps, "fast_fps": fast_fps, "speedup": fast_fps / stock_fps,
+                        "stock_ms_per_frame": 1000.0 / stock_fps, "fast_ms_per_frame": 1000.0 / fast_fps})
+    return results
+
+
+def traffic_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="simdrive bench traffic",
+                                     description="frames/s of the stock and fast traffic engines, same scenes")
+    parser.add_argument("--vehicles", type=int, nargs="+", default=[50], help="vehicle counts (about)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per scene (10 Hz)")
+    parser.add_argument("--seeds", type=int, default=2, help="scenes (seeds) per vehicle count")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    if any(n < 1 for n in args.vehicles) or args.seconds <= 0 or args.seeds < 1:
+        parser.error("--vehicles, --seconds and --seeds must be positive")
+    results = bench_traffic(args.vehicles, args.seconds, args.seeds)
+    if args.json:
+        payload: dict = {"results": results}
+        if len(results) == 1:
+            payload.update(results[0])
+        print(json.dumps(payload, indent=2))
+        return 0
+    print(f"{'vehicles':>8} {'stock fps':>10} {'fast fps':>10} {'speedup':>8} {'stock ms':>9} {'fast ms':>8}")
+    for r in results:
+        print(f"{r['vehicles']:>8.1f} {r['stock_fps']:>10.1f} {r['fast_fps']:>10.1f} {r['speedup']:>7.1f}x "
+              f"{r['stock_ms_per_frame']:>9.2f} {r['fast_ms_per_frame']:>8.2f}")
+    return 0

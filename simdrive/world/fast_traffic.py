@@ -1,0 +1,559 @@
+"""The fast traffic engine: highway-env's IDM + MOBIL with the same trajectories, bit for bit, without n^2 scans.
+
+Stock highway-env (1.12.1) spends most of a frame in linear scans: every `Road.neighbour_vehicles` call
+projects every vehicle onto a lane, `Road.step` tests all pairs for collisions, every vehicle's
+`on_state_update` measures its distance to every lane, and `RegulatedRoad.enforce_road_rules` predicts
+both trajectories again for every pair. This engine keeps highway-env's objects and decision code and
+changes where the numbers come from:
+
+- Per frame (`FastRoad.act`), a `_FrameIndex` projects all vehicles and objects onto a lane once, the first
+  time the lane is asked about, with vectorised numpy that performs the same floating-point operations as the
+  lane's own `local_coordinates` (`np.vecdot` calls the same BLAS dot as `np.dot` on a 2-vector); the
+  vehicles `on_lane(margin=1)` are kept sorted by (longitudinal, list order) and front/rear are found by
+  bisection, ties broken as stock's scan breaks them (front: last in list order; rear: first). The same
+  coordinates serve `lane_distance_to`, steering, `after_end` and `is_reachable_from`.
+- `FastRoad.step` defers the vehicles' closest-lane search to one vectorised pass over all lanes (same
+  per-lane distance, same first-minimum `argmin`), then runs a sweep-and-prune broad phase before calling
+  highway-env's own `handle_collisions` on the surviving pairs, in stock's pair order.
+- `FastRegulatedRoad.enforce_road_rules` predicts each vehicle's constant-speed trajectory once (no deep
+  copies), prunes pairs whose predicted paths never come within a vehicle length, and runs stock's exact
+  per-time test and priority rule on the rest, in stock's pair order.
+- `FastIDMVehicle` replaces scalar `np.clip` with comparisons (the same value) and reads lane coordinates
+  from the frame index; otherwise it is `IDMVehicle` line for line.
+
+No floating-point operation changes order, so states are bit-identical to stock (tests/test_fast_traffic.py
+checks every shipped family x 20 seeds x 200 steps). The ego may be any `Vehicle` subclass (simdrive's
+`EgoVehicle` is a plain `IDMVehicle` subclass): the road serves its neighbour queries like anyone's.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_left
+
+import numpy as np
+from highway_env import utils
+from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
+from highway_env.road.regulation import RegulatedRoad
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
+
+BROAD_PHASE_SLACK = 1e-6  # [m] added to every broad-phase bound: pruning is conservative, never exact
+
+
+def _clip(x, low, high):
+    """`np.clip` of a scalar, as a comparison: the same value (NaN passes through, as in numpy)."""
+    if x < low:
+        return low
+    if x > high:
+        return high
+    return x
+
+
+def lane_coordinates(lane: AbstractLane, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(longitudinal, lateral) of many points on one lane, bit-identical to `lane.local_coordinates` per point.
+
+    The same operations in the same order: `np.vecdot` over rows calls the dot that `np.dot` calls on two
+    2-vectors, `np.linalg.norm` of a 2-vector is `sqrt(x.dot(x))`, and the ufuncs are the ones the scalar
+    code calls. Unknown lane classes fall back to the lane's own method, point by point.
+    """
+    kind = type(lane)
+    if kind is StraightLane or kind is SineLane:
+        delta = points - lane.start
+        s = np.vecdot(delta, lane.direction)
+        r = np.vecdot(delta, lane.direction_lateral)
+        if kind is SineLane:
+            r = r - lane.amplitude * np.sin(lane.pulsation * s + lane.phase)
+        return s, r
+    if kind is CircularLane:
+        delta = points - lane.center
+        phi = np.arctan2(delta[:, 1], delta[:, 0])
+        phi = lane.start_phase + (((phi - lane.start_phase) + np.pi) % (2 * np.pi) - np.pi)
+        radius = np.sqrt(np.vecdot(delta, delta))
+        s = lane.direction * (phi - lane.start_phase) * lane.radius
+        r = lane.direction * (lane.radius - radius)
+        return s, r
+    pairs = [lane.local_coordinates(p) for p in points]
+    return (np.array([p[0] for p in pairs], dtype=float).reshape(-1),
+            np.array([p[1] for p in pairs], dtype=float).reshape(-1))
+
+
+def _heading_at(lane: AbstractLane, s: np.ndarray) -> np.ndarray:
+    kind = type(lane)
+    if kind is StraightLane:
+        return np.full_like(s, lane.heading)
+    if kind is SineLane:
+        return lane.heading + np.arctan(lane.amplitude * lane.pulsation * np.cos(lane.pulsation * s + lane.phase))
+    if kind is CircularLane:
+        phi = lane.direction * s / lane.radius + lane.start_phase
+        return phi + np.pi / 2 * lane.direction
+    return np.array([lane.heading_at(v) for v in s.tolist()], dtype=float).reshape(-1)
+
+
+def lane_distances_with_heading(lane: AbstractLane, points: np.ndarray, headings: np.ndarray) -> np.ndarray:
+    """`lane.distance_with_heading(p, h)` for many (p, h), with the same operations."""
+    if type(lane) not in (StraightLane, SineLane, CircularLane):
+        return np.array([lane.distance_with_heading(p, h) for p, h in zip(points, headings.tolist(), strict=True)],
+                        dtype=float).reshape(-1)
+    s, r = lane_coordinates(lane, points)
+    angle = np.abs(((headings - _heading_at(lane, s)) + np.pi) % (2 * np.pi) - np.pi)
+    return np.abs(r) + np.maximum(s - lane.length, 0) + np.maximum(0 - s, 0) + 1.0 * angle
+
+
+def on_lane_mask(lane: AbstractLane, s: np.ndarray, r: np.ndarray, margin: float = 1) -> np.ndarray:
+    """`lane.on_lane(position, s, r, margin)` for many points."""
+    if type(lane) in (StraightLane, SineLane, CircularLane):
+        return ((np.abs(r) <= lane.width / 2 + margin) & (-lane.VEHICLE_LENGTH <= s)
+                & (s < lane.length + lane.VEHICLE_LENGTH))
+    return np.array([bool(lane.on_lane(None, a, b, margin=margin)) for a, b in zip(s.tolist(), r.tolist(), strict=True)],
+                    dtype=bool).reshape(-1)
+
+
+class _LaneView:
+    """Everyone's coordinates on one lane, and those on it sorted by (longitudinal, list order)."""
+
+    __slots__ = ("s", "r", "sorted_s", "sorted_k")
+
+    def __init__(self, lane: AbstractLane, points: np.ndarray, eligible: np.ndarray):
+        s, r = lane_coordinates(lane, points)
+        on = on_lane_mask(lane, s, r) & eligible
+        ks = np.flatnonzero(on)
+        s_on = s[ks]
+        order = np.lexsort((ks, s_on))
+        self.s = s.tolist()
+        self.r = r.tolist()
+        self.sorted_s = s_on[order].tolist()
+        self.sorted_k = ks[order].tolist()
+
+
+class _FrameIndex:
+    """One frame's view of the road: the positions of `road.vehicles + road.objects` while nobody moves."""
+
+    def __init__(self, road: Road):
+        self.road = road
+        self.items = road.vehicles + road.objects
+        self.slot = {id(item): k for k, item in enumerate(self.items)}
+        self.points = np.array([item.position for item in self.items], dtype=float).reshape(-1, 2)
+        self.eligible = np.array([not isinstance(item, Landmark) for item in self.items], dtype=bool).reshape(-1)
+        self.views: dict[int, _LaneView] = {}
+        # lane changers by target lane, in list order, for the "someone else is changing into my lane" check
+        self.targets: dict = {}
+        for k, vehicle in enumerate(road.vehicles):
+            target = getattr(vehicle, "target_lane_index", None)
+            if target is not None:
+                self.targets.setdefault(target, []).append(k)
+
+    def view(self, lane: AbstractLane) -> _LaneView:
+        view = self.views.get(id(lane))
+        if view is None:
+            view = self.views[id(lane)] = _LaneView(lane, self.points, self.eligible)
+        return view
+
+    def coordinates(self, lane: AbstractLane, item) -> tuple[float, float]:
+        k = self.slot.get(id(item))
+        if k is None or self.items[k] is not item:
+            return lane.local_coordinates(item.position)
+        view = self.view(lane)
+        return view.s[k], view.r[k]
+
+    def retarget(self, k: int, old, new) -> None:
+        if old == new:
+            return
+        if old is not None:
+            self.targets[old].remove(k)
+        if new is not None:
+            bucket = self.targets.setdefault(new, [])
+            bucket.append(k)
+            bucket.sort()
+
+    def neighbours(self, vehicle, lane: AbstractLane):
+        """Stock `neighbour_vehicles` on one lane: front has the smallest s >= s_ego (the last in list order
+        among equals), rear the largest s < s_ego (the first among equals); the vehicle itself is skipped."""
+        view = self.view(lane)
+        me = self.slot.get(id(vehicle))
+        if me is not None and self.items[me] is not vehicle:
+            me = None
+        s = view.s[me] if me is not None else lane.local_coordinates(vehicle.position)[0]
+        values, keys = view.sorted_s, view.sorted_k
+        n = len(values)
+        front = rear = None
+        p = j = bisect_left(values, s)
+        while j < n and front is None:
+            end = j
+            while end + 1 < n and values[end + 1] == values[j]:
+                end += 1
+            for t in range(end, j - 1, -1):
+                if keys[t] != me:
+                    front = self.items[keys[t]]
+                    break
+            j = end + 1
+        j = p - 1
+        while j >= 0 and rear is None:
+            start = j
+            while start - 1 >= 0 and values[start - 1] == values[j]:
+                start -= 1
+            for t in range(start, j + 1):
+                if keys[t] != me:
+                    rear = self.items[keys[t]]
+                    break
+            j = start - 1
+        return front, rear
+
+
+def _frame(road) -> _FrameIndex | None:
+    return getattr(road, "_frame", None)
+
+
+def lane_distance(a, b, lane: AbstractLane | None = None) -> float:
+    """`a.lane_distance_to(b, lane)`, from the frame's coordinates where the road has a frame open."""
+    if not b:
+        return np.nan
+    lane = lane or a.lane
+    frame = _frame(a.road)
+    if frame is None:
+        return lane.local_coordinates(b.position)[0] - lane.local_coordinates(a.position)[0]
+    return frame.coordinates(lane, b)[0] - frame.coordinates(lane, a)[0]
+
+
+def sweep_pairs(points: np.ndarray, reach: np.ndarray) -> list[tuple[int, int]]:
+    """All pairs (a, b), a < b, whose boxes of half-size reach[a] + reach[b] overlap: sweep and prune on x."""
+    n = len(points)
+    if n < 2:
+        return []
+    order = np.argsort(points[:, 0], kind="stable")
+    xs = points[order, 0]
+    ys = points[order, 1]
+    rs = reach[order]
+    top = float(rs.max())
+    hi = np.searchsorted(xs, xs + rs + top, side="right").tolist()
+    xs_l, ys_l, rs_l, order_l = xs.tolist(), ys.tolist(), rs.tolist(), order.tolist()
+    pairs = []
+    for a in range(n):
+        xa, ya, ra = xs_l[a], ys_l[a], rs_l[a]
+        for b in range(a + 1, hi[a]):
+            bound = ra + rs_l[b]
+            if xs_l[b] - xa <= bound and abs(ys_l[b] - ya) <= bound:
+                i, j = order_l[a], order_l[b]
+                pairs.append((i, j) if i < j else (j, i))
+    return pairs
+
+
+class FastRoadMixin:
+    """The fast parts of `Road`: a frame index during `act`, batched lanes and a collision broad phase in `step`."""
+
+    _frame: _FrameIndex | None = None
+    _pending: list | None = None
+
+    def act(self) -> None:
+        self._frame = frame = _FrameIndex(self)
+        try:
+            for k, vehicle in enumerate(self.vehicles):
+                old = getattr(vehicle, "target_lane_index", None)
+                vehicle.act()
+                frame.retarget(k, old, getattr(vehicle, "target_lane_index", None))
+        finally:
+            self._frame = None
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        if self.neighbour_vehicles_connected_lanes:
+            return Road.neighbour_vehicles(self, vehicle, lane_index)
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        frame = self._frame or _FrameIndex(self)
+        return frame.neighbours(vehicle, self.network.get_lane(lane_index))
+
+    # -- step ------------------------------------------------------------------------------------
+    def step(self, dt: float) -> None:
+        self._pending = [] if not self.record_history else None
+        try:
+            for vehicle in self.vehicles:
+                vehicle.step(dt)
+        finally:
+            pending, self._pending = self._pending, None
+        if pending:
+            self._update_lanes(pending)
+        self._handle_collisions(dt)
+
+    def _lane_table(self):
+        table = getattr(self, "_lanes_cache", None)
+        if table is None or table[0] is not self.network:
+            indexes, lanes = [], []
+            for _from, to_dict in self.network.graph.items():
+                for _to, lanes_ in to_dict.items():
+                    for _id, lane in enumerate(lanes_):
+                        indexes.append((_from, _to, _id))
+                        lanes.append(lane)
+            table = self._lanes_cache = (self.network, indexes, lanes)
+        return table[1], table[2]
+
+    def _update_lanes(self, vehicles: list) -> None:
+        """Each vehicle's `on_state_update` (closest lane with heading), for all of them at once."""
+        indexes, lanes = self._lane_table()
+        points = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)
+        headings = np.array([v.heading for v in vehicles], dtype=float).reshape(-1)
+        distances = np.stack([lane_distances_with_heading(lane, points, headings) for lane in lanes])
+        best = np.argmin(distances, axis=0).tolist()
+        for vehicle, k in zip(vehicles, best, strict=True):
+            vehicle.lane_index = indexes[k]
+            vehicle.lane = lanes[k]
+
+    def _handle_collisions(self, dt: float) -> None:
+        """Stock's all-pairs `handle_collisions`, on the pairs a conservative broad phase keeps, in stock's order.
+
+        Stock's own pre-check skips a pair when |p_j - p_i| > (d_i + d_j) / 2 + v_i dt; every pair within
+        that distance lies within the boxes of half-size R_i + R_j, R = d / 2 + max(v dt, 0) + slack.
+        """
+        vehicles, objects = self.vehicles, self.objects
+        items = vehicles + objects
+        if len(items) < 2:
+            return
+        points = np.array([item.position for item in items], dtype=float).reshape(-1, 2)
+        diagonal = np.array([item.diagonal for item in items], dtype=float)
+        speed = np.array([item.speed for item in items], dtype=float)
+        reach = diagonal / 2 + np.maximum(speed * dt, 0.0) + BROAD_PHASE_SLACK
+        nv = len(vehicles)
+        pairs = [(i, j) for i, j in sweep_pairs(points, reach) if i < nv]
+        pairs.sort()  # vehicles j > i in list order, then objects in list order: stock's loop order
+        for i, j in pairs:
+            items[i].handle_collisions(items[j], dt)
+
+
+class FastRoad(FastRoadMixin, Road):
+    """`Road` with indexed neighbour search, batched lane updates and a collision broad phase."""
+
+
+def _predict_constant_speed(vehicle, times: np.ndarray):
+    """`vehicle.predict_trajectory_constant_speed(times)` without deep copies.
+
+    Controlled vehicles (all of simdrive's) predict along their route with no copy in stock already;
+    a plain `Vehicle` is integrated here with `Vehicle.step`'s arithmetic on local variables.
+    """
+    if type(vehicle) is not Vehicle:  # controlled vehicles (and any other class) keep their own prediction
+        return vehicle.predict_trajectory_constant_speed(times)
+    if vehicle.prediction_type == "zero_steering":
+        steering = 0.0
+    elif vehicle.prediction_type == "constant_steering":
+        steering = vehicle.action["steering"]
+    else:
+        raise ValueError("Unknown predition type")
+    acceleration = 0.0
+    position, heading, speed = vehicle.position.copy(), vehicle.heading, vehicle.speed
+    impact, crashed = vehicle.impact, vehicle.crashed
+    positions, headings = [], []
+    for dt in np.diff(np.concatenate(([0.0], times))):
+        if crashed:
+            steering, acceleration = 0, -1.0 * speed
+        steering, acceleration = float(steering), float(acceleration)
+        if speed > vehicle.MAX_SPEED:
+            acceleration = min(acceleration, 1.0 * (vehicle.MAX_SPEED - speed))
+        elif speed < vehicle.MIN_SPEED:
+            acceleration = max(acceleration, 1.0 * (vehicle.MIN_SPEED - speed))
+        beta = np.arctan(1 / 2 * np.tan(steering))
+        v = speed * np.array([np.cos(heading + beta), np.sin(heading + beta)])
+        position += v * dt
+        if impact is not None:
+            position += impact
+            crashed, impact = True, None
+        heading += speed * np.sin(beta) / (vehicle.LENGTH / 2) * dt
+        speed += acceleration * dt
+        positions.append(position.copy())
+        headings.append(heading)
+    return positions, headings
+
+
+class FastRegulatedRoad(FastRoadMixin, RegulatedRoad):
+    """`RegulatedRoad` (right of way by lane priority) on the fast road, with linear-time conflict search."""
+
+    def step(self, dt: float) -> None:
+        self.steps += 1
+        if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
+            self.enforce_road_rules()
+        FastRoadMixin.step(self, dt)
+
+    def enforce_road_rules(self) -> None:
+        for v in self.vehicles:
+            if getattr(v, "is_yielding", False):
+                if v.yield_timer >= self.YIELD_DURATION * self.REGULATION_FREQUENCY:
+                    v.target_speed = v.lane.speed_limit
+                    delattr(v, "color")
+                    v.is_yielding = False
+                else:
+                    v.yield_timer += 1
+        vehicles = self.vehicles
+        for i, j in self.conflict_candidates():
+            v1, v2 = vehicles[i], vehicles[j]
+            if self._conflict(v1, v2):
+                yielding_vehicle = self.respect_priorities(v1, v2)
+                if (yielding_vehicle is not None and isinstance(yielding_vehicle, ControlledVehicle)
+                        and not isinstance(yielding_vehicle, MDPVehicle)):
+                    yielding_vehicle.color = self.YIELDING_COLOR
+                    yielding_vehicle.target_speed = 0
+                    yielding_vehicle.is_yielding = True
+                    yielding_vehicle.yield_timer = 0
+
+    TIMES = np.arange(0.25, 3, 0.25)  # is_conflict_possible's defaults: horizon 3 s, step 0.25 s
+
+    def conflict_candidates(self) -> list[tuple[int, int]]:
+        """Predict each vehicle once; keep the pairs (i < j, sorted) whose predicted boxes come within a length."""
+        vehicles = self.vehicles
+        self._predictions = [_predict_constant_speed(v, self.TIMES) for v in vehicles]
+        self._slots = {id(v): k for k, v in enumerate(vehicles)}
+        if len(vehicles) < 2:
+            return []
+        lo = np.array([np.min(np.array(p[0]), axis=0) for p in self._predictions]).reshape(-1, 2)
+        hi = np.array([np.max(np.array(p[0]), axis=0) for p in self._predictions]).reshape(-1, 2)
+        # pre-check: |p2 - p1| > v1.LENGTH skips; boxes farther apart than the largest LENGTH never conflict
+        length = max(v.LENGTH for v in vehicles)
+        centre, half = (lo + hi) / 2, (hi - lo) / 2 + length / 2 + BROAD_PHASE_SLACK
+        pairs = _box_pairs(centre, half)
+        pairs.sort()
+        return pairs
+
+    def _conflict(self, v1, v2) -> bool:
+        """`is_conflict_possible(v1, v2)` on the cached predictions: the same tests in the same order."""
+        positions_1, headings_1 = self._predictions[self._slots[id(v1)]]
+        positions_2, headings_2 = self._predictions[self._slots[id(v2)]]
+        for position_1, heading_1, position_2, heading_2 in zip(positions_1, headings_1, positions_2, headings_2,
+                                                                 strict=False):
+            if np.linalg.norm(position_2 - position_1) > v1.LENGTH:
+                continue
+            if utils.rotated_rectangles_intersect(
+                (position_1, 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, heading_1),
+                (position_2, 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, heading_2),
+            ):
+                return True
+        return False
+
+
+def _box_pairs(centre: np.ndarray, half: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs (i < j) of axis-aligned boxes that overlap: sweep and prune on x."""
+    n = len(centre)
+    order = np.argsort(centre[:, 0] - half[:, 0], kind="stable").tolist()
+    x0 = (centre[:, 0] - half[:, 0]).tolist()
+    x1 = (centre[:, 0] + half[:, 0]).tolist()
+    y0 = (centre[:, 1] - half[:, 1]).tolist()
+    y1 = (centre[:, 1] + half[:, 1]).tolist()
+    pairs = []
+    for a in range(n):
+        i = order[a]
+        for b in range(a + 1, n):
+            j = order[b]
+            if x0[j] > x1[i]:
+                break
+            if y0[j] <= y1[i] and y0[i] <= y1[j]:
+                pairs.append((i, j) if i < j else (j, i))
+    return pairs
+
+
+class FastIDMVehicle(IDMVehicle):
+    """`IDMVehicle` reading lane coordinates from the road's frame index; the same decisions and numbers."""
+
+    def on_state_update(self) -> None:
+        pending = getattr(self.road, "_pending", None)
+        if pending is not None:
+            pending.append(self)  # the road finds everyone's closest lane at once after the moves
+        else:
+            super().on_state_update()
+
+    def lane_distance_to(self, other, lane=None) -> float:
+        return lane_distance(self, other, lane)
+
+    def act(self, action: dict | str = None):
+        frame = _frame(self.road)
+        if frame is None:
+            return super().act(action)
+        if self.crashed:
+            return
+        action = {}
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        action["steering"] = _clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                                   self.MAX_STEERING_ANGLE)
+        front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
+        action["acceleration"] = self.acceleration(ego_vehicle=self, front_vehicle=front_vehicle,
+                                                   rear_vehicle=rear_vehicle)
+        if self.lane_index != self.target_lane_index:
+            front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.target_lane_index)
+            target_idm_acceleration = self.acceleration(ego_vehicle=self, front_vehicle=front_vehicle,
+                                                        rear_vehicle=rear_vehicle)
+            action["acceleration"] = min(action["acceleration"], target_idm_acceleration)
+        action["acceleration"] = _clip(action["acceleration"], -self.ACC_MAX, self.ACC_MAX)
+        Vehicle.act(self, action)
+
+    def follow_road(self) -> None:
+        frame = _frame(self.road)
+        if frame is None:
+            return super().follow_road()
+        lane = self.road.network.get_lane(self.target_lane_index)
+        s = frame.coordinates(lane, self)[0]
+        if s > lane.length - lane.VEHICLE_LENGTH / 2:
+            self.target_lane_index = self.road.network.next_lane(self.target_lane_index, route=self.route,
+                                                                 position=self.position,
+                                                                 np_random=self.road.np_random)
+
+    def steering_control(self, target_lane_index) -> float:
+        frame = _frame(self.road)
+        if frame is None:
+            return super().steering_control(target_lane_index)
+        target_lane = self.road.network.get_lane(target_lane_index)
+        lane_coords = frame.coordinates(target_lane, self)
+        lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
+        lane_future_heading = target_lane.heading_at(lane_next_coords)
+        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+        heading_command = np.arcsin(_clip(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
+        heading_ref = lane_future_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip_angle = np.arcsin(_clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1))
+        steering_angle = np.arctan(2 * np.tan(slip_angle))
+        steering_angle = _clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        return float(steering_angle)
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
+        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
+            ego_target_speed = _clip(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
+        acceleration = self.COMFORT_ACC_MAX * (
+            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA))
+        if front_vehicle:
+            d = lane_distance(ego_vehicle, front_vehicle)
+            acceleration -= self.COMFORT_ACC_MAX * np.power(
+                self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
+        return acceleration
+
+    def change_lane_policy(self) -> None:
+        frame = _frame(self.road)
+        if frame is None:
+            return super().change_lane_policy()
+        if self.lane_index != self.target_lane_index:
+            if self.lane_index[:2] == self.target_lane_index[:2]:
+                for k in list(frame.targets.get(self.target_lane_index, ())):
+                    v = frame.items[k]
+                    if (v is not self and v.lane_index != self.target_lane_index
+                            and isinstance(v, ControlledVehicle) and v.target_lane_index == self.target_lane_index):
+                        d = self.lane_distance_to(v)
+                        d_star = self.desired_gap(self, v)
+                        if 0 < d < d_star:
+                            self.target_lane_index = self.lane_index
+                            break
+            return
+        if not utils.do_every(self.LANE_CHANGE_DELAY, self.timer):
+            return
+        self.timer = 0
+        for lane_index in self.road.network.side_lanes(self.lane_index):
+            lane = self.road.network.get_lane(lane_index)
+            if lane.forbidden:
+                continue
+            longitudinal, lateral = frame.coordinates(lane, self)
+            if not (np.abs(lateral) <= 2 * lane.width_at(longitudinal)
+                    and 0 <= longitudinal < lane.length + lane.VEHICLE_LENGTH):
+                continue
+            if np.abs(self.speed) < 1:
+                continue
+            if self.mobil(lane_index):
+                self.target_lane_index = lane_index
