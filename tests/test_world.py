@@ -13,6 +13,7 @@ from simdrive.types import HISTORY_STEPS, Command, ObjectType, Trajectory
 from simdrive.world import World
 from simdrive.world.geometry import lane_index
 from simdrive.world.roads import isolated_vehicle_classes
+from simdrive.world.traffic import HUMAN_DRIVER
 
 
 @pytest.mark.parametrize("family", family_names())
@@ -124,7 +125,7 @@ def test_world_restores_class_attributes_changed_by_stock_envs():
         # every traffic vehicle carries the family's own drivers, whatever the classes say
         for vehicle in world.road.vehicles[1:]:
             assert 8.0 <= vehicle.DISTANCE_WANTED <= 12.0
-        assert world.ego.DISTANCE_WANTED == 10.0 and world.ego.COMFORT_ACC_MAX == 3.0
+        assert world.ego.DISTANCE_WANTED == 10.0 and world.ego.COMFORT_ACC_MAX == HUMAN_DRIVER["COMFORT_ACC_MAX"]
     finally:
         for name, value in {"DISTANCE_WANTED": saved, "COMFORT_ACC_MAX": 3.0, "COMFORT_ACC_MIN": -5.0}.items():
             setattr(IDMVehicle, name, value)

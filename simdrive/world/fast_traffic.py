@@ -217,27 +217,47 @@ def lane_distance(a, b, lane: AbstractLane | None = None) -> float:
     return frame.coordinates(lane, b)[0] - frame.coordinates(lane, a)[0]
 
 
-def sweep_pairs(points: np.ndarray, reach: np.ndarray) -> list[tuple[int, int]]:
-    """All pairs (a, b), a < b, whose boxes of half-size reach[a] + reach[b] overlap: sweep and prune on x."""
+def sweep_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs (i, j), i < j, whose boxes of half-size reach[i] + reach[j] overlap: sweep and prune on x."""
     n = len(points)
     if n < 2:
-        return []
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     order = np.argsort(points[:, 0], kind="stable")
-    xs = points[order, 0]
-    ys = points[order, 1]
-    rs = reach[order]
-    top = float(rs.max())
-    hi = np.searchsorted(xs, xs + rs + top, side="right").tolist()
-    xs_l, ys_l, rs_l, order_l = xs.tolist(), ys.tolist(), rs.tolist(), order.tolist()
-    pairs = []
-    for a in range(n):
-        xa, ya, ra = xs_l[a], ys_l[a], rs_l[a]
-        for b in range(a + 1, hi[a]):
-            bound = ra + rs_l[b]
-            if xs_l[b] - xa <= bound and abs(ys_l[b] - ya) <= bound:
-                i, j = order_l[a], order_l[b]
-                pairs.append((i, j) if i < j else (j, i))
-    return pairs
+    xs, ys, rs = points[order, 0], points[order, 1], reach[order]
+    hi = np.searchsorted(xs, xs + rs + rs.max(), side="right")
+    counts = np.maximum(hi - np.arange(1, n + 1), 0)
+    a = np.repeat(np.arange(n), counts)
+    b = a + 1 + (np.arange(len(a)) - np.repeat(np.cumsum(counts) - counts, counts))
+    bound = rs[a] + rs[b]
+    keep = (xs[b] - xs[a] <= bound) & (np.abs(ys[b] - ys[a]) <= bound)
+    i, j = order[a[keep]], order[b[keep]]
+    return np.minimum(i, j), np.maximum(i, j)
+
+
+def separated(points, headings, lengths, widths, velocities, dt, i, j) -> np.ndarray:
+    """Pairs whose rectangles are apart along one of their four axes by more than the relative motion in dt.
+
+    For such a pair `are_polygons_intersecting` finds a separating axis even after sweeping i's interval by
+    the relative displacement, so both `intersecting` and `will_intersect` are False and `handle_collisions`
+    changes nothing. The gap must exceed BROAD_PHASE_SLACK, far above the rounding of either computation.
+    """
+    c, s = np.cos(headings), np.sin(headings)
+    centre_gap = points[j] - points[i]
+    motion = (velocities[i] - velocities[j]) * dt
+    apart = np.zeros(len(i), dtype=bool)
+    for owner in (i, j):
+        for nx, ny in ((c[owner], s[owner]), (-s[owner], c[owner])):
+            def half(k, nx=nx, ny=ny):
+                along = np.abs(c[k] * nx + s[k] * ny)
+                across = np.abs(-s[k] * nx + c[k] * ny)
+                return lengths[k] / 2 * along + widths[k] / 2 * across
+            centre = centre_gap[:, 0] * nx + centre_gap[:, 1] * ny  # B's centre minus A's, on the axis
+            projection = motion[:, 0] * nx + motion[:, 1] * ny
+            extent = half(i) + half(j)
+            gap = np.where(centre >= 0, centre - extent - np.maximum(projection, 0),
+                           -centre - extent + np.minimum(projection, 0))
+            apart |= gap > BROAD_PHASE_SLACK
+    return apart
 
 
 class FastRoadMixin:
@@ -314,11 +334,19 @@ class FastRoadMixin:
         diagonal = np.array([item.diagonal for item in items], dtype=float)
         speed = np.array([item.speed for item in items], dtype=float)
         reach = diagonal / 2 + np.maximum(speed * dt, 0.0) + BROAD_PHASE_SLACK
-        nv = len(vehicles)
-        pairs = [(i, j) for i, j in sweep_pairs(points, reach) if i < nv]
-        pairs.sort()  # vehicles j > i in list order, then objects in list order: stock's loop order
-        for i, j in pairs:
-            items[i].handle_collisions(items[j], dt)
+        i, j = sweep_pairs(points, reach)
+        keep = i < len(vehicles)  # objects are never tested against each other
+        i, j = i[keep], j[keep]
+        if len(i):
+            headings = np.array([item.heading for item in items], dtype=float)
+            lengths = np.array([item.LENGTH for item in items], dtype=float)
+            widths = np.array([item.WIDTH for item in items], dtype=float)
+            velocities = speed[:, None] * np.stack([np.cos(headings), np.sin(headings)], axis=1)
+            keep = ~separated(points, headings, lengths, widths, velocities, dt, i, j)
+            i, j = i[keep], j[keep]
+        order = np.lexsort((j, i))  # vehicles j > i in list order, then objects: stock's loop order
+        for a, b in zip(i[order].tolist(), j[order].tolist(), strict=True):
+            items[a].handle_collisions(items[b], dt)
 
 
 class FastRoad(FastRoadMixin, Road):
