@@ -91,3 +91,36 @@ def traffic_main(argv: list[str]) -> int:
         print(f"{r['vehicles']:>8.1f} {r['stock_fps']:>10.1f} {r['fast_fps']:>10.1f} {r['speedup']:>7.1f}x "
               f"{r['stock_ms_per_frame']:>9.2f} {r['fast_ms_per_frame']:>8.2f}")
     return 0
+
+
+def bench_closed_loop(split: str = "navtest-mini", agent_name: str = "constant_velocity",
+                      engines: tuple[str, ...] = ("stock", "fast")) -> dict[str, dict]:
+    """Scenes/s of `simdrive sim --split SPLIT --agent AGENT` (its `run_closed_loop` per scene) per engine.
+
+    Both engines in this process, over the same scenes; `World.from_scene` is pointed at each engine in
+    turn (only here: the command itself uses the default engine). Returns {engine: {"scenes", "seconds",
+    "scenes_per_s", "collisions"}}; equal engines give equal outcomes, so the collision counts agree.
+    """
+    from unittest import mock
+
+    from simdrive.agents import load_agent
+    from simdrive.rollout import run_closed_loop
+    from simdrive.scenarios import split_scenes
+    from simdrive.world.world import World
+
+    scenes = split_scenes(split)
+    original = World.from_scene.__func__
+    results = {}
+    for engine in engines:
+        def from_scene(cls, scene, traffic=engine):
+            return original(cls, scene, traffic)
+
+        agent = load_agent(agent_name)
+        with mock.patch.object(World, "from_scene", classmethod(from_scene)):
+            start = time.perf_counter()
+            outcomes = [run_closed_loop(ref, agent) for ref in scenes]
+            seconds = time.perf_counter() - start
+        results[engine] = {"scenes": len(scenes), "seconds": seconds, "scenes_per_s": len(scenes) / seconds,
+                           "collisions": sum(r.collision_step is not None for r in outcomes),
+                           "progress": [round(r.progress, 9) for r in outcomes]}
+    return results

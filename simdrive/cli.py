@@ -97,6 +97,50 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
     return 0
 
 
+def _settings(args):
+    from simdrive.eval.settings import EvalSettings
+
+    options = {"traffic": args.traffic}
+    for name in ("protocol", "endpoint", "max_start_points"):
+        if getattr(args, name, None) is not None:
+            options[name] = getattr(args, name)
+    if getattr(args, "no_human_filter", False):
+        options["human_filter"] = False
+    return EvalSettings(**options)
+
+
+def _cmd_eval(args) -> int:
+    from simdrive.eval.runner import run_eval
+    from simdrive.report.tables import summary_table
+
+    summary = run_eval(args.agent, args.split, _settings(args), out=args.out, workers=args.workers,
+                       backend=args.backend, resume=args.resume, cache_root=args.cache_dir,
+                       ray_address=args.ray_address)
+    print(summary_table(summary.out / "report.csv"))
+    print(f"{args.agent} on {args.split}: EPDMS {summary.combined:.4f} over {summary.evaluated} scenes "
+          f"({summary.invalid} invalid, {summary.dropped} dropped at cache time) in {summary.seconds:.1f} s "
+          f"-> {summary.out}")
+    return 0
+
+
+def _cmd_cache(args) -> int:
+    from simdrive.eval.runner import build_cache
+
+    directory, count, dropped = build_cache(args.split, _settings(args), cache_root=args.cache_dir,
+                                            workers=args.workers, backend=args.backend, ray_address=args.ray_address)
+    print(f"cache of {args.split}: {count} scenes, {dropped} dropped (fewer than 5 stage-two start points) "
+          f"-> {directory}")
+    return 0
+
+
+def _forward(module: str, function: str):
+    def run(args) -> int:
+        import importlib
+
+        return getattr(importlib.import_module(module), function)(args.rest)
+    return run
+
+
 def _cmd_score(args) -> int:
     from simdrive.metrics.scene_file import main as score_main
 
@@ -123,6 +167,39 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--agent", default="constant_velocity", help="agent name or package.module:Class")
     sim.add_argument("--replan-steps", type=int, default=5, help="10 Hz steps between plans (default 5)")
     sim.set_defaults(func=_cmd_sim)
+
+    def run_options(command, with_agent: bool):
+        command.add_argument("--split", default="navtest-mini", help="split name (default navtest-mini)")
+        command.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+        command.add_argument("--backend", choices=("local", "ray"), default="local",
+                             help="local process pool or a Ray cluster (install simdrive[ray])")
+        command.add_argument("--ray-address", default=None, help="Ray cluster address (default: a local instance)")
+        command.add_argument("--cache-dir", default="cache", help="scene cache root (default cache/)")
+        command.add_argument("--traffic", default=None, help="traffic engine: fast (default) or stock")
+        command.add_argument("--max-start-points", type=int, default=None, help="stage-two start points per side")
+        if with_agent:
+            command.add_argument("--agent", required=True, help="agent name or package.module:Class")
+            command.add_argument("--protocol", choices=("two-stage", "closed-loop"), default="two-stage")
+            command.add_argument("--out", default=None, help="run directory (default runs/<split>/<agent>)")
+            command.add_argument("--resume", action="store_true", help="keep finished scenes of an interrupted run")
+            command.add_argument("--no-human-filter", action="store_true", help="score stage one unfiltered")
+            command.add_argument("--endpoint", choices=("planned", "simulated"), default="planned",
+                                 help="x_hat of the stage-two weights (NAVSIM's code: planned)")
+
+    evaluate = commands.add_parser("eval", help="EPDMS evaluation of an agent on a split (report.csv and more)")
+    run_options(evaluate, with_agent=True)
+    evaluate.set_defaults(func=_cmd_eval)
+    cache = commands.add_parser("cache", help="build the scene cache of a split (eval builds what is missing)")
+    run_options(cache, with_agent=False)
+    cache.set_defaults(func=_cmd_cache)
+    for name, module, function, text in (
+            ("leaderboard", "simdrive.report.leaderboard", "leaderboard_main", "merge runs into a ranked table"),
+            ("regress", "simdrive.report.regress", "regress_main", "compare scores against a baseline"),
+            ("render", "simdrive.render", "render_main", "animate a scene driven by an agent (GIF / MP4)"),
+            ("bench", "simdrive.bench", "bench_main", "benchmarks: `simdrive bench traffic --vehicles N`")):
+        forwarded = commands.add_parser(name, help=text, add_help=False)
+        forwarded.add_argument("rest", nargs=argparse.REMAINDER)
+        forwarded.set_defaults(func=_forward(module, function))
 
     score = commands.add_parser("score", help="score a user-supplied scene file (see docs/metric-scene-format.md)",
                                 add_help=False)

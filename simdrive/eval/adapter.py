@@ -10,16 +10,18 @@ from simdrive.types import EgoStates, MapGeometry, Rollout, Route
 
 HISTORY_COMFORT_STATES = 14  # NAVSIM prepends t = -1.4 .. -0.1 s for history comfort
 
-_MAPS: dict[tuple[int, int], tuple[MapGeometry, Route, metrics.MapGeometry]] = {}
+_MAPS: dict[tuple[int, tuple[str, ...]], tuple[MapGeometry, metrics.MapGeometry]] = {}
 
 
 def metric_map(world_map: MapGeometry, route: Route) -> metrics.MapGeometry:
-    """The metric map of a (map, route) pair, built once per process (both are immutable and shared)."""
-    cached = _MAPS.get((id(world_map), id(route)))
-    if cached is None or cached[0] is not world_map or cached[1] is not route:
-        cached = (world_map, route, map_from_world(world_map, route))
-        _MAPS[(id(world_map), id(route))] = cached
-    return cached[2]
+    """The metric map of a map and a route, built once per process: maps are immutable and shared, and a
+    route is fixed by its lanes (copies of a world carry equal routes)."""
+    key = (id(world_map), route.lane_ids)
+    cached = _MAPS.get(key)
+    if cached is None or cached[0] is not world_map:  # the map is held, so its id is never reused
+        cached = (world_map, map_from_world(world_map, route))
+        _MAPS[key] = cached
+    return cached[1]
 
 
 def frame_inputs(rollout: Rollout, history: EgoStates, world_map: MapGeometry, route: Route,

@@ -28,6 +28,7 @@ checks every shipped family x 20 seeds x 200 steps). The ego may be any `Vehicle
 
 from __future__ import annotations
 
+import math
 from bisect import bisect_left
 
 import numpy as np
@@ -107,8 +108,8 @@ def on_lane_mask(lane: AbstractLane, s: np.ndarray, r: np.ndarray, margin: float
     if type(lane) in (StraightLane, SineLane, CircularLane):
         return ((np.abs(r) <= lane.width / 2 + margin) & (-lane.VEHICLE_LENGTH <= s)
                 & (s < lane.length + lane.VEHICLE_LENGTH))
-    return np.array([bool(lane.on_lane(None, a, b, margin=margin)) for a, b in zip(s.tolist(), r.tolist(), strict=True)],
-                    dtype=bool).reshape(-1)
+    flags = [bool(lane.on_lane(None, a, b, margin=margin)) for a, b in zip(s.tolist(), r.tolist(), strict=True)]
+    return np.array(flags, dtype=bool).reshape(-1)
 
 
 class _LaneView:
@@ -138,6 +139,7 @@ class _FrameIndex:
         self.points = np.array([item.position for item in self.items], dtype=float).reshape(-1, 2)
         self.eligible = np.array([not isinstance(item, Landmark) for item in self.items], dtype=bool).reshape(-1)
         self.views: dict[int, _LaneView] = {}
+        self.motion: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (direction, velocity), as stock's
         # lane changers by target lane, in list order, for the "someone else is changing into my lane" check
         self.targets: dict = {}
         for k, vehicle in enumerate(road.vehicles):
@@ -157,6 +159,15 @@ class _FrameIndex:
             return lane.local_coordinates(item.position)
         view = self.view(lane)
         return view.s[k], view.r[k]
+
+    def direction_velocity(self, item) -> tuple[np.ndarray, np.ndarray]:
+        """`item.direction` and `item.velocity` (speed and heading do not change while vehicles decide)."""
+        pair = self.motion.get(id(item))
+        if pair is None:
+            direction = item.direction
+            velocity = item.velocity
+            pair = self.motion[id(item)] = (direction, velocity)
+        return pair
 
     def retarget(self, k: int, old, new) -> None:
         if old == new:
@@ -288,9 +299,16 @@ class FastRoadMixin:
     # -- step ------------------------------------------------------------------------------------
     def step(self, dt: float) -> None:
         self._pending = [] if not self.record_history else None
+        batch = []
         try:
             for vehicle in self.vehicles:
-                vehicle.step(dt)
+                if type(vehicle) is FastIDMVehicle and vehicle.impact is None and self._pending is not None:
+                    batch.append(vehicle)  # moved below, all at once
+                else:
+                    vehicle.step(dt)
+            if batch:
+                _step_kinematics(batch, dt)
+                self._pending.extend(batch)
         finally:
             pending, self._pending = self._pending, None
         if pending:
@@ -347,6 +365,38 @@ class FastRoadMixin:
         order = np.lexsort((j, i))  # vehicles j > i in list order, then objects: stock's loop order
         for a, b in zip(i[order].tolist(), j[order].tolist(), strict=True):
             items[a].handle_collisions(items[b], dt)
+
+
+def _step_kinematics(vehicles: list, dt: float) -> None:
+    """`IDMVehicle.step` (timer, `clip_actions`, `Vehicle.step`'s bicycle model) for many vehicles at once.
+
+    Only for vehicles without a pending impact; the same elementwise operations as the scalar code, and
+    numpy's tan/arctan/cos/sin give an array's elements the values they give each scalar (tested). The lane
+    update (`on_state_update`) is left to the caller.
+    """
+    steering, acceleration = [], []
+    for v in vehicles:
+        v.timer += dt
+        v.clip_actions()
+        steering.append(v.action["steering"])
+        acceleration.append(v.action["acceleration"])
+    steer = np.array(steering, dtype=float)
+    accel = np.array(acceleration, dtype=float)
+    speed = np.array([v.speed for v in vehicles], dtype=float)
+    heading = np.array([v.heading for v in vehicles], dtype=float)
+    half_length = np.array([v.LENGTH / 2 for v in vehicles], dtype=float)
+    beta = np.arctan(1 / 2 * np.tan(steer))
+    course = heading + beta
+    vx, vy = speed * np.cos(course), speed * np.sin(course)
+    new_heading = (heading + speed * np.sin(beta) / half_length * dt).tolist()
+    new_speed = (speed + accel * dt).tolist()
+    dx, dy = (vx * dt).tolist(), (vy * dt).tolist()
+    for k, v in enumerate(vehicles):
+        position = v.position
+        position[0] += dx[k]
+        position[1] += dy[k]
+        v.heading = new_heading[k]
+        v.speed = new_speed[k]
 
 
 class FastRoad(FastRoadMixin, Road):
@@ -544,15 +594,42 @@ class FastIDMVehicle(IDMVehicle):
         if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
             return 0
         ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
-        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
-            ego_target_speed = _clip(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
+        lane = ego_vehicle.lane
+        if lane and lane.speed_limit is not None:
+            ego_target_speed = _clip(ego_target_speed, 0, lane.speed_limit)
+        speed = ego_vehicle.speed
         acceleration = self.COMFORT_ACC_MAX * (
-            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA))
+            1 - np.power(max(speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA))
         if front_vehicle:
-            d = lane_distance(ego_vehicle, front_vehicle)
-            acceleration -= self.COMFORT_ACC_MAX * np.power(
-                self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
+            frame = self.road._frame if ego_vehicle.road is self.road else None
+            if frame is None:
+                d = ego_vehicle.lane_distance_to(front_vehicle)
+                gap = self.desired_gap(ego_vehicle, front_vehicle)
+            else:
+                view, slot = frame.view(lane), frame.slot
+                k_front, k_ego = slot.get(id(front_vehicle)), slot.get(id(ego_vehicle))
+                if k_front is None or k_ego is None:
+                    d = frame.coordinates(lane, front_vehicle)[0] - frame.coordinates(lane, ego_vehicle)[0]
+                else:
+                    d = view.s[k_front] - view.s[k_ego]
+                direction, velocity = frame.direction_velocity(ego_vehicle)
+                dv = np.dot(velocity - frame.direction_velocity(front_vehicle)[1], direction)
+                # desired_gap; np.sqrt of a float is the correctly rounded square root, as math.sqrt
+                gap = (self.DISTANCE_WANTED + speed * self.TIME_WANTED
+                       + speed * dv / (2 * math.sqrt(-self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN)))
+            acceleration -= self.COMFORT_ACC_MAX * np.power(gap / utils.not_zero(d), 2)
         return acceleration
+
+    def desired_gap(self, ego_vehicle, front_vehicle=None, projected: bool = True) -> float:
+        frame = _frame(self.road)
+        if frame is None or not projected:
+            return super().desired_gap(ego_vehicle, front_vehicle, projected)
+        d0 = self.DISTANCE_WANTED
+        tau = self.TIME_WANTED
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        direction, velocity = frame.direction_velocity(ego_vehicle)
+        dv = np.dot(velocity - frame.direction_velocity(front_vehicle)[1], direction)
+        return d0 + ego_vehicle.speed * tau + ego_vehicle.speed * dv / (2 * math.sqrt(ab))
 
     def change_lane_policy(self) -> None:
         frame = _frame(self.road)

@@ -36,7 +36,7 @@ ENGINES: dict[str, TrafficEngine] = {
     "stock": TrafficEngine("stock", Road, RegulatedRoad, IDMVehicle),
     "fast": TrafficEngine("fast", FastRoad, FastRegulatedRoad, FastIDMVehicle),
 }
-DEFAULT_ENGINE = "stock"
+DEFAULT_ENGINE = "fast"
 
 
 def traffic_engine(name: str) -> TrafficEngine:

@@ -133,8 +133,8 @@ class World:
             obstacle.simdrive_id = next_id + offset
             self.road.objects.append(obstacle)
 
-        route_edges = frozenset((f, t) for f, t, _ in lane_path)
-        self.map: MapGeometry = _cached_map(spec, route_edges, self.layout)
+        self.route_edges = frozenset((f, t) for f, t, _ in lane_path)
+        self.map: MapGeometry = _cached_map(spec, self.route_edges, self.layout)
         self.step_count = -steps_of(spec.warmup)
         if self.until_step - self.step_count < HISTORY_STEPS:
             raise ValueError(f"family {spec.name}: a warm-up of {spec.warmup} s leaves no 1.5 s of history at "
@@ -234,6 +234,16 @@ class World:
     @property
     def done(self) -> bool:
         return self.step_count >= self.end_step
+
+    def __getstate__(self):
+        # The map is immutable and shared per process: copies and pickles leave it out and look it up again.
+        state = dict(self.__dict__)
+        del state["map"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self.map = _cached_map(self.family, self.route_edges, self.layout)
 
     def copy(self) -> World:
         """An independent world in the same state, RNG included (deepcopy restores bit-identically)."""

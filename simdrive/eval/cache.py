@@ -1,0 +1,157 @@
+"""The scene cache (NAVSIM's metric cache): everything about a scene that no agent changes.
+
+Per scene: the worlds at the frame starts (t = -0.5, 0, 3.5, 4 s of the human rollout), the human log,
+the human's stage-one sub-metrics (for the filter), the stage-two start points, and the PDM-Closed
+reference of every frame start (for ego progress). A scene with fewer than `min_start_points` valid
+start points on either side is dropped, deterministically, and counted. Caches live under
+`<root>/<split>-<key>/`, where the key hashes the scenario files, the code version and the settings,
+so a stale cache is never used.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from simdrive import metrics
+from simdrive.eval.settings import EvalSettings, cache_key
+from simdrive.eval.startpoints import StartPoint, start_points
+from simdrive.scenarios import SceneRef, load_family
+from simdrive.world import World
+from simdrive.world.human import HumanLog, record_human
+from simdrive.world.traffic import DEFAULT_ENGINE
+
+FRAME_STEPS = 40
+PREV_STEP = -5
+CACHE_FORMAT = 1
+REFERENCE_AGENT = "pdm_closed"
+
+
+@dataclass
+class SceneCache:
+    token: str
+    family: str
+    seed: int
+    worlds: dict[int, bytes]  # step -> pickled World (the human-driven world at that step)
+    human_log: HumanLog
+    human_scores: tuple[metrics.SubMetrics, metrics.SubMetrics]  # orig, prev: for the human filter
+    starts_now: list[StartPoint] = field(default_factory=list)
+    starts_prev: list[StartPoint] = field(default_factory=list)
+    references: dict[str, metrics.Reference] = field(default_factory=dict)
+    dropped: str = ""  # why the scene is left out of the split ("" if kept)
+
+    def world(self, step: int) -> World:
+        """A fresh copy of the human-driven world at `step`."""
+        return pickle.loads(self.worlds[step])
+
+    def reference(self, label: str) -> metrics.Reference | None:
+        return self.references.get(label)
+
+
+_REFERENCE_AGENT = None
+
+
+def reference_agent():
+    global _REFERENCE_AGENT
+    if _REFERENCE_AGENT is None:
+        from simdrive.agents import load_agent
+
+        _REFERENCE_AGENT = load_agent(REFERENCE_AGENT)
+    return _REFERENCE_AGENT
+
+
+def reference(world: World) -> metrics.Reference:
+    """PDM-Closed's plan from this world, executed and measured: the EP reference of a frame starting here."""
+    from simdrive.eval.protocol import call_agent, run_frame
+    from simdrive.rollout import agent_observation
+
+    agent = reference_agent()
+    plan = call_agent(agent, agent_observation(world.snapshot(), agent), time_limit=0)
+    return metrics.reference_from_frame(run_frame(world, plan).inputs)
+
+
+def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:
+    from simdrive.eval.protocol import run_frame
+
+    traffic = settings.traffic or DEFAULT_ENGINE
+    world = World.from_scene(scene, traffic=traffic, until_step=PREV_STEP)
+    log = record_human(world)  # from t = -0.5 s to the end of the scene plus 4 s
+    worlds: dict[int, bytes] = {}
+    driven = world.copy()
+    for step in (PREV_STEP, 0, FRAME_STEPS + PREV_STEP, FRAME_STEPS):
+        while driven.step_count < step:
+            driven.step()
+        worlds[step] = pickle.dumps(driven)
+    cache = SceneCache(scene.token, scene.family, scene.seed, worlds, log, human_scores=None)  # type: ignore[arg-type]
+
+    human_frames = {label: run_frame(cache.world(step), log.future(step), log.future(step))
+                    for label, step in (("orig", 0), ("prev", PREV_STEP))}
+    for label, step in (("orig", 0), ("prev", PREV_STEP)):
+        cache.references[label] = reference(cache.world(step))
+    human_orig, human_prev = metrics.score_stage_one_pair(
+        human_frames["orig"].inputs, human_frames["prev"].inputs, reference_orig=cache.references["orig"],
+        reference_prev=cache.references["prev"], human_filter_on=False)
+    cache.human_scores = (human_orig.raw, human_prev.raw)
+
+    rng = np.random.default_rng([scene.seed, 4])  # start-point choice: its own stream of the scene's seed
+    for label, step in (("now", FRAME_STEPS), ("prev", FRAME_STEPS + PREV_STEP)):
+        base = cache.world(step)
+        human = log.states(step - 1, step + 1)
+        starts = start_points(human, base.objects(), base.map, base.route, settings, rng)
+        setattr(cache, f"starts_{label}", starts)
+        if len(starts) < settings.min_start_points:
+            cache.dropped = f"{label}: {len(starts)} valid stage-two start points (< {settings.min_start_points})"
+            return cache
+        for index, start in enumerate(starts):
+            placed = base.copy()
+            placed.place_ego(start.pose, start.speed, start.acceleration)
+            cache.references[f"{label}_{index}"] = reference(placed)
+    return cache
+
+
+def family_texts(scenes: list[SceneRef]) -> dict[str, str]:
+    from importlib import resources
+
+    texts = {}
+    for name in sorted({s.family for s in scenes}):
+        load_family(name)
+        texts[name] = resources.files("simdrive.scenarios").joinpath(f"families/{name}.toml").read_text()
+    return texts
+
+
+def cache_dir(root: Path, split: str, scenes: list[SceneRef], settings: EvalSettings) -> Path:
+    key = cache_key(family_texts(scenes), settings, settings.traffic or DEFAULT_ENGINE)
+    return Path(root) / f"{split}-{key}"
+
+
+def save(cache: SceneCache, directory: Path) -> None:
+    """Atomically (a killed writer leaves no half file)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=directory, suffix=".tmp")
+    with os.fdopen(handle, "wb") as stream:
+        pickle.dump({"format": CACHE_FORMAT, "cache": cache}, stream, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(temporary, directory / f"{cache.token}.pkl")
+
+
+def load(directory: Path, token: str) -> SceneCache | None:
+    path = Path(directory) / f"{token}.pkl"
+    if not path.is_file():
+        return None
+    with path.open("rb") as stream:
+        payload = pickle.load(stream)
+    if payload.get("format") != CACHE_FORMAT:
+        return None
+    return payload["cache"]
+
+
+def get_or_build(directory: Path, scene: SceneRef, settings: EvalSettings) -> SceneCache:
+    cache = load(directory, scene.token)
+    if cache is None:
+        cache = build_scene_cache(scene, settings)
+        save(cache, directory)
+    return cache

@@ -1,0 +1,137 @@
+"""The evaluation protocols over one scene: NAVSIM v2's two-stage pseudo-simulation, and simdrive's
+closed loop, in which stage two starts from the world the agent itself reached.
+
+Every frame is a plan executed for 4 s (40 steps) among reactive traffic, scored with EPDMS against
+the PDM-Closed reference of the same start state; stage one is filtered by the human's frames.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+
+from simdrive import frames, metrics
+from simdrive.agents.base import Agent, SceneInfo
+from simdrive.eval.adapter import frame_inputs
+from simdrive.eval.cache import SceneCache, reference
+from simdrive.eval.settings import EvalSettings
+from simdrive.rollout import agent_observation
+from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE, Trajectory
+from simdrive.world import World
+
+FRAME_STEPS = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps = 4 s
+PREV_STEP = -STEPS_PER_PLAN_POSE  # NAVSIM's `prev` frame plans 0.5 s before `orig`
+
+
+class AgentFailure(Exception):
+    """The agent raised, returned a bad plan, or ran out of time: the scene is invalid."""
+
+
+@contextmanager
+def _time_limit(seconds: float):
+    """Interrupt a plan call that runs longer than `seconds` (SIGALRM: main thread of a process only)."""
+    if not seconds or seconds <= 0 or signal.getsignal(signal.SIGALRM) not in (signal.SIG_DFL, None):
+        yield
+        return
+
+    def _expired(signum, frame):
+        raise TimeoutError(f"plan took longer than {seconds:g} s")
+
+    signal.signal(signal.SIGALRM, _expired)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+
+
+def call_agent(agent: Agent, observation: dict, time_limit: float) -> Trajectory:
+    """One plan, checked: a Trajectory (or array) of shape (8, 3), finite, within the time limit."""
+    try:
+        with _time_limit(time_limit):
+            plan = agent.plan(observation)
+    except TimeoutError as error:
+        raise AgentFailure(f"timeout: {error}") from None
+    except Exception as error:  # the agent's own failure, whatever it is
+        raise AgentFailure(f"agent raised {type(error).__name__}: {error}") from None
+    poses = plan.poses if isinstance(plan, Trajectory) else plan
+    try:
+        poses = np.asarray(poses, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AgentFailure(f"plan is not numeric: {type(plan).__name__}") from None
+    if poses.shape != (PLAN_POSES, 3):
+        raise AgentFailure(f"plan has shape {poses.shape}, expected ({PLAN_POSES}, 3)")
+    if not np.all(np.isfinite(poses)):
+        raise AgentFailure("plan contains NaN or inf")
+    return Trajectory(poses)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """An executed and measured frame: the metric inputs and the world at its end."""
+
+    inputs: metrics.FrameInputs
+    world_after: World
+
+
+def run_frame(world: World, plan: Trajectory, human_future: Trajectory | None = None) -> Frame:
+    """Execute `plan` from a copy of `world` for 4 s; the planned final pose goes with the frame (x_hat)."""
+    snapshot = world.snapshot(human_future)
+    copy = world.copy()
+    rollout = copy.rollout(plan, FRAME_STEPS)
+    final = frames.poses_to_world(plan.poses[-1], snapshot.ego_pose)
+    return Frame(frame_inputs(rollout, snapshot.ego, snapshot.map, snapshot.route, final), copy)
+
+
+def plan_frame(agent: Agent, world: World, cache: SceneCache, settings: EvalSettings) -> Frame:
+    step = world.step_count
+    future = cache.human_log.future(step, world.ego.state[:3]) if agent.privileged else None
+    snapshot = world.snapshot(future)
+    plan = call_agent(agent, agent_observation(snapshot, agent), settings.plan_time_limit)
+    return run_frame(world, plan, future)
+
+
+def _anchor(frame: Frame, settings: EvalSettings) -> np.ndarray:
+    return metrics.weight_anchor(frame.inputs, settings.endpoint)
+
+
+def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings) -> metrics.SceneResult:
+    """The scene's EPDMS under `settings.protocol`; an agent failure gives an invalid scene with its reason."""
+    extra = {"scenario": cache.family, "seed": cache.seed, "agent": agent.name}
+    try:
+        agent.reset(SceneInfo(cache.token, cache.family, cache.seed))
+        orig = plan_frame(agent, cache.world(0), cache, settings)
+        prev = plan_frame(agent, cache.world(PREV_STEP), cache, settings)
+        human = cache.human_scores if settings.human_filter else (None, None)
+        s_orig, s_prev = metrics.score_stage_one_pair(
+            orig.inputs, prev.inputs, reference_orig=cache.reference("orig"), reference_prev=cache.reference("prev"),
+            human_orig=human[0], human_prev=human[1], human_filter_on=settings.human_filter)
+        if settings.protocol == "closed-loop":
+            now = plan_frame(agent, orig.world_after, cache, settings)
+            later = plan_frame(agent, prev.world_after, cache, settings)
+            s_now = metrics.score_frame(now.inputs, reference=reference(orig.world_after), human_filter_on=False)
+            s_later = metrics.score_frame(later.inputs, reference=reference(prev.world_after), human_filter_on=False)
+            return metrics.epdms_scene(cache.token, s_orig, s_prev, [s_now], [s_later], [1.0], [1.0], extra=extra)
+        now_scores, prev_scores = [], []
+        for label, starts, scores in (("now", cache.starts_now, now_scores), ("prev", cache.starts_prev, prev_scores)):
+            base = cache.world(FRAME_STEPS if label == "now" else FRAME_STEPS + PREV_STEP)
+            for index, start in enumerate(starts):
+                world = base.copy()
+                world.place_ego(start.pose, start.speed, start.acceleration)
+                frame = plan_frame(agent, world, cache, settings)
+                scores.append(metrics.score_frame(frame.inputs, reference=cache.reference(f"{label}_{index}"),
+                                                  human_filter_on=False))
+        now_weights = metrics.stage_two_weights(_anchor(orig, settings), [s.pose for s in cache.starts_now])
+        prev_weights = metrics.stage_two_weights(_anchor(prev, settings), [s.pose for s in cache.starts_prev])
+        return metrics.epdms_scene(cache.token, s_orig, s_prev, now_scores, prev_scores, now_weights, prev_weights,
+                                   extra=extra)
+    except AgentFailure as failure:
+        return metrics.invalid_scene(cache.token, str(failure), extra=extra)
+
+
+assert math.isclose(FRAME_STEPS * 0.1, 4.0)

@@ -1,0 +1,69 @@
+"""Evaluation settings: defaults in one place, and the key that names a scene cache."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import simdrive
+
+PROTOCOLS = ("two-stage", "closed-loop")
+ENDPOINTS = ("planned", "simulated")
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What an evaluation does. Only the agent-independent fields enter the scene-cache key."""
+
+    protocol: str = "two-stage"
+    human_filter: bool = True
+    endpoint: str = "planned"  # x_hat of the stage-two weights: the planned (NAVSIM's code) or simulated end
+    traffic: str | None = None  # traffic engine; None: simdrive.world.traffic.DEFAULT_ENGINE
+    lateral_offsets: tuple[float, ...] = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0)  # [m]
+    longitudinal_step: float = 5.0  # [m] between stage-two start points along the human's lane
+    longitudinal_reach: float = 30.0  # [m] what +-4 m/s2 covers in 4 s (32 m), in 5 m steps
+    heading_tolerance_deg: float = 20.0
+    min_start_points: int = 5
+    max_start_points: int = 12  # NAVSIM keeps 5 to 20; fewer is cheaper and changes the weights little
+    plan_time_limit: float = 10.0  # [s] per plan call; beyond it the scene is invalid
+
+    def __post_init__(self):
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        if self.endpoint not in ENDPOINTS:
+            raise ValueError(f"endpoint must be one of {ENDPOINTS}, got {self.endpoint!r}")
+        if not 1 <= self.min_start_points <= self.max_start_points:
+            raise ValueError("need 1 <= min_start_points <= max_start_points")
+
+    def cache_fields(self) -> dict:
+        """The settings the scene cache depends on (not the protocol's agent-side choices)."""
+        keep = ("traffic", "lateral_offsets", "longitudinal_step", "longitudinal_reach", "heading_tolerance_deg",
+                "min_start_points", "max_start_points")
+        return {name: getattr(self, name) for name in keep}
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def code_version() -> str:
+    """A hash of simdrive's installed source (world, metrics, agents, scenarios): a stale cache is never used."""
+    digest = hashlib.sha256()
+    for package in ("simdrive", "simdrive.metrics", "simdrive.agents", "simdrive.scenarios"):
+        root = Path(str(resources.files(package)))
+        for path in sorted(root.rglob("*")):
+            if path.suffix in {".py", ".toml"} and "__pycache__" not in path.parts:
+                digest.update(str(path.relative_to(root)).encode())
+                digest.update(path.read_bytes())
+    digest.update(simdrive.__version__.encode())
+    return digest.hexdigest()[:16]
+
+
+def cache_key(family_texts: dict[str, str], settings: EvalSettings, traffic: str) -> str:
+    """Names a scene cache by the scenario files' contents, the code version and the settings."""
+    payload = json.dumps({"families": family_texts, "code": code_version(), "settings": settings.cache_fields(),
+                          "traffic": traffic}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]

@@ -1,0 +1,95 @@
+"""Stage-two start points (NAVSIM's pseudo-simulation), chosen around the human's state.
+
+Around the human's pose at t = 4 s (3.5 s for the `prev` partner): lateral offsets every 0.5 m up to
++-2 m and longitudinal offsets every 5 m within +-30 m, measured along the route (the human's road).
+A start takes the human's speed and acceleration and the heading of the lane under it; it is kept if
+that heading is within 20 deg of the human's and the placed ego breaks none of NC, DAC, DDC, TLC: no
+overlap with any object, inside the drivable area, in an on-route lane or an intersection, in no red
+connector. Between `min` and `max` of them are kept, chosen with the scene's own generator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from simdrive import frames
+from simdrive.eval.settings import EvalSettings
+from simdrive.types import EgoStates, MapGeometry, ObjectStates, Route
+
+
+@dataclass(frozen=True)
+class StartPoint:
+    pose: tuple[float, float, float]  # rear axle x, y, heading (world)
+    speed: float
+    acceleration: float
+    offset: tuple[float, float]  # (longitudinal, lateral) from the human [m]
+
+
+def _lane_heading(world_map: MapGeometry, point: np.ndarray, reference_heading: float) -> float | None:
+    """Heading of the lane under `point` closest to `reference_heading` (None off every lane)."""
+    best = None
+    geometry = shapely.points(point)
+    for lane in world_map.lanes:
+        if not lane.polygon.contains(geometry):
+            continue
+        index = int(np.argmin(np.sum((lane.centerline - point) ** 2, axis=1)))
+        heading = float(lane.direction[index])
+        if best is None or abs(frames.wrap_angle(heading - reference_heading)) < abs(
+                frames.wrap_angle(best - reference_heading)):
+            best = heading
+    return best
+
+
+def _on_route(world_map: MapGeometry, point: np.ndarray) -> bool:
+    geometry = shapely.points(point)
+    return any(lane.on_route and lane.polygon.contains(geometry) for lane in world_map.lanes) or any(
+        area.contains(geometry) for area in world_map.intersections)
+
+
+def start_points(human: EgoStates, objects: ObjectStates, world_map: MapGeometry, route: Route,
+                 settings: EvalSettings, rng: np.random.Generator) -> list[StartPoint]:
+    """Valid start points around the human's last state in `human`, at most `settings.max_start_points`."""
+    pose = human.pose[-1]
+    speed, acceleration = float(human.speed[-1]), float(human.acceleration[-1, 0])
+    arc, line = route.arc_length, route.centerline
+    s_human = float(route.project(pose[:2]))
+    base = np.array([np.interp(s_human, arc, line[:, k]) for k in (0, 1)])
+    ahead = np.array([np.interp(s_human + 1.0, arc, line[:, k]) for k in (0, 1)]) - base
+    lateral_human = float(frames.to_local(pose[:2], [*base, np.arctan2(ahead[1], ahead[0])])[1])
+    object_boxes = shapely.polygons(objects.corners()) if len(objects) else np.array([])
+    tolerance = np.deg2rad(settings.heading_tolerance_deg)
+    steps = np.arange(-settings.longitudinal_reach, settings.longitudinal_reach + 1e-9, settings.longitudinal_step)
+    candidates = []
+    for ds in steps:
+        s = s_human + ds
+        if not 0.0 <= s <= arc[-1]:
+            continue
+        here = np.array([np.interp(s, arc, line[:, k]) for k in (0, 1)])
+        tangent = np.array([np.interp(min(s + 1.0, arc[-1]), arc, line[:, k]) for k in (0, 1)]) - here
+        if np.allclose(tangent, 0.0):
+            continue
+        road_heading = float(np.arctan2(tangent[1], tangent[0]))
+        for dr in settings.lateral_offsets:
+            point = frames.to_world(np.array([0.0, lateral_human + dr]), [*here, road_heading])
+            heading = _lane_heading(world_map, point, float(pose[2]))
+            if heading is None or abs(frames.wrap_angle(heading - pose[2])) > tolerance:
+                continue
+            corners = frames.box_corners(frames.center_from_rear_axle(point, heading), heading, frames.EGO_LENGTH,
+                                         frames.EGO_WIDTH)
+            if not shapely.contains_xy(world_map.drivable_area, corners).all():
+                continue
+            center = frames.center_from_rear_axle(point, heading)
+            if not _on_route(world_map, center):
+                continue
+            box = shapely.Polygon(corners)
+            if len(object_boxes) and shapely.intersects(box, object_boxes).any():
+                continue
+            candidates.append(StartPoint((float(point[0]), float(point[1]), heading), speed, acceleration,
+                                         (float(ds), float(dr))))
+    if len(candidates) <= settings.max_start_points:
+        return candidates
+    chosen = np.sort(rng.choice(len(candidates), size=settings.max_start_points, replace=False))
+    return [candidates[i] for i in chosen]

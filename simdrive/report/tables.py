@@ -1,0 +1,211 @@
+"""Summary tables of one evaluation run's ``report.csv`` (spec section 5 columns).
+
+``summary_table`` follows the layout of the DiffVLA paper's results table: one metric per row, the
+combined EPDMS first, then the nine stage-one and the nine stage-two sub-metrics (NAVSIM's short
+names), as percentages with one decimal. ``family_breakdown`` splits the run by scenario family.
+``write_summary(run_dir)`` writes both into ``RUN/summary.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from simdrive.metrics import COMBINED_TOKEN, METRIC_NAMES, STAGE_ONE_TOKEN, STAGE_TWO_TOKEN
+from simdrive.metrics.score import MULTIPLICATIVE_METRICS
+
+SUMMARY_TOKENS = (STAGE_ONE_TOKEN, STAGE_TWO_TOKEN, COMBINED_TOKEN)
+SHORT_NAMES = dict(
+    zip(METRIC_NAMES, ("NC", "DAC", "DDC", "TLC", "EP", "TTC", "LK", "HC", "EC"), strict=True)
+)
+STAGE_ONE_COLUMNS = tuple(f"{name}_stage_one" for name in METRIC_NAMES)
+STAGE_TWO_COLUMNS = tuple(f"{name}_stage_two" for name in METRIC_NAMES)
+SUB_METRIC_COLUMNS = STAGE_ONE_COLUMNS + STAGE_TWO_COLUMNS
+NUMERIC_COLUMNS = (*SUB_METRIC_COLUMNS, "score")
+TEXT_COLUMNS = ("token", "scenario", "agent", "error")
+
+PathLike = str | os.PathLike
+
+
+class ReportError(ValueError):
+    """A report file that does not follow the report contract (spec section 5)."""
+
+
+def parse_bool(value) -> bool:
+    """``True``/``False`` as a CSV writes them (also 1/0, yes/no); anything else is an error."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int | float) and not (isinstance(value, float) and math.isnan(value)):
+        return bool(value)
+    text = str(value).strip().lower()
+    if text in ("true", "1", "yes", "1.0"):
+        return True
+    if text in ("false", "0", "no", "0.0", ""):
+        return False
+    raise ReportError(f"not a boolean: {value!r}")
+
+
+def read_report(report_csv: PathLike | pd.DataFrame) -> pd.DataFrame:
+    """Read a per-scene report CSV: text columns as str ('' when empty), the sub-metric and score
+    columns as float (NaN when empty or 'nan'), ``valid`` as bool. A DataFrame passes through the
+    same normalisation."""
+    if isinstance(report_csv, pd.DataFrame):
+        df = report_csv.copy()
+    else:
+        df = pd.read_csv(report_csv, dtype=str, keep_default_na=False)
+    missing = [c for c in ("token", "valid", *NUMERIC_COLUMNS) if c not in df.columns]
+    if missing:
+        raise ReportError(f"{report_csv if not isinstance(report_csv, pd.DataFrame) else 'report'}: "
+                          f"missing columns {', '.join(missing)}")
+    for column in NUMERIC_COLUMNS:
+        df[column] = pd.to_numeric(df[column].replace("", math.nan), errors="coerce").astype(float)
+    for column in TEXT_COLUMNS:
+        if column in df.columns:
+            df[column] = df[column].fillna("").astype(str)
+    df["valid"] = [parse_bool(v) for v in df["valid"]]
+    return df
+
+
+def split_report(df: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, pd.Series]]:
+    """(scene rows, {summary token: summary row}). All three summary rows must be present."""
+    is_summary = df["token"].isin(SUMMARY_TOKENS)
+    scenes = df[~is_summary].reset_index(drop=True)
+    summary = {row["token"]: row for _, row in df[is_summary].iterrows()}
+    missing = [t for t in SUMMARY_TOKENS if t not in summary]
+    if missing:
+        raise ReportError(f"report has no summary row(s) {', '.join(missing)}")
+    return scenes, summary
+
+
+def percent(value: float) -> str:
+    """0.8123 -> '81.2'; NaN -> 'n/a'."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{100.0 * float(value):.1f}"
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[str]], align: Sequence[str] | None = None) -> str:
+    """A GitHub Markdown table; ``align`` per column is 'l' or 'r' (default: first left, rest right)."""
+    align = align or ["l"] + ["r"] * (len(headers) - 1)
+    cells = [list(map(str, headers))] + [list(map(str, row)) for row in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(headers))]
+
+    def line(row):
+        out = []
+        for i, cell in enumerate(row):
+            out.append(cell.ljust(widths[i]) if align[i] == "l" else cell.rjust(widths[i]))
+        return "| " + " | ".join(out) + " |"
+
+    rule = "| " + " | ".join(
+        ("-" * widths[i]) if align[i] == "l" else ("-" * (widths[i] - 1) + ":") for i in range(len(headers))
+    ) + " |"
+    return "\n".join([line(cells[0]), rule, *(line(row) for row in cells[1:])]) + "\n"
+
+
+def summary_values(report_csv: PathLike | pd.DataFrame) -> list[tuple[str, float]]:
+    """The rows of ``summary_table`` as (label, value in [0, 1]): EPDMS, then 'NC (stage one)' ...
+    'EC (stage two)'. Values come from the summary rows of the report (the combined score from
+    ``extended_pdm_score_combined``; the sub-metric means from the same row)."""
+    _, summary = split_report(read_report(report_csv))
+    combined = summary[COMBINED_TOKEN]
+    values = [("EPDMS", float(combined["score"]))]
+    for stage, suffix in (("stage one", "_stage_one"), ("stage two", "_stage_two")):
+        for name in METRIC_NAMES:
+            values.append((f"{SHORT_NAMES[name]} ({stage})", float(combined[f"{name}{suffix}"])))
+    return values
+
+
+def summary_table(report_csv: PathLike | pd.DataFrame) -> str:
+    """Markdown table ``| Metric | Value |``: EPDMS (combined), the nine stage-one and the nine
+    stage-two sub-metrics, in percent with one decimal ('n/a' for NaN, e.g. EC of stage two)."""
+    rows = [(label, percent(value)) for label, value in summary_values(report_csv)]
+    return markdown_table(("Metric", "Value"), rows)
+
+
+def family_frame(report_csv: PathLike | pd.DataFrame) -> pd.DataFrame:
+    """Per scenario family (sorted by name, then an 'all' row): scenes, valid, mean score (an invalid
+    scene counts 0) and the stage-one means over valid scenes of the multiplicative metrics
+    (columns ``no_at_fault_collisions_stage_one`` ...)."""
+    scenes, _ = split_report(read_report(report_csv))
+    if "scenario" not in scenes.columns:
+        scenes = scenes.assign(scenario="")
+    scenes = scenes.assign(
+        family=scenes["scenario"].replace("", "(none)"),
+        counted=[0.0 if not v or math.isnan(s) else s for v, s in zip(scenes["valid"], scenes["score"], strict=True)],
+    )
+    metric_columns = [f"{name}_stage_one" for name in MULTIPLICATIVE_METRICS]
+
+    def row(name: str, group: pd.DataFrame) -> dict[str, object]:
+        valid = group[group["valid"]]
+        out: dict[str, object] = {
+            "family": name,
+            "scenes": len(group),
+            "valid_scenes": len(valid),
+            "score": float(group["counted"].mean()) if len(group) else math.nan,
+        }
+        for column in metric_columns:
+            values = valid[column].dropna()
+            out[column] = float(values.mean()) if len(values) else math.nan
+        return out
+
+    rows = [row(name, group) for name, group in sorted(scenes.groupby("family", sort=False), key=lambda g: g[0])]
+    rows.append(row("all", scenes))
+    return pd.DataFrame(rows, columns=["family", "scenes", "valid_scenes", "score", *metric_columns])
+
+
+def family_breakdown(report_csv: PathLike | pd.DataFrame) -> str:
+    """Markdown table ``| Family | Scenes | Valid | EPDMS | NC | DAC | DDC | TLC |`` (stage one), with
+    a final 'all' row; EPDMS is the mean scene score with invalid scenes counted 0."""
+    frame = family_frame(report_csv)
+    metric_columns = [f"{name}_stage_one" for name in MULTIPLICATIVE_METRICS]
+    headers = ["Family", "Scenes", "Valid", "EPDMS", *(SHORT_NAMES[n] for n in MULTIPLICATIVE_METRICS)]
+    rows = []
+    for _, r in frame.iterrows():
+        rows.append(
+            [r["family"], str(int(r["scenes"])), str(int(r["valid_scenes"])), percent(r["score"])]
+            + [percent(r[c]) for c in metric_columns]
+        )
+    return markdown_table(headers, rows)
+
+
+def read_metadata(run_dir: PathLike) -> dict:
+    """``RUN/metadata.json`` as a dict ({} when absent)."""
+    path = Path(run_dir) / "metadata.json"
+    if not path.exists():
+        return {}
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def write_summary(run_dir: PathLike) -> Path:
+    """Write ``RUN/summary.md`` (a heading from metadata.json when present, the results table and the
+    per-family breakdown) and return its path."""
+    run_dir = Path(run_dir)
+    report = read_report(run_dir / "report.csv")
+    meta = read_metadata(run_dir)
+    scenes, _ = split_report(report)
+    lines = []
+    if meta:
+        title = f"# {meta.get('agent', '?')} on {meta.get('split', '?')} ({meta.get('protocol', '?')}"
+        if meta.get("human_filter") is not None and not parse_bool(meta.get("human_filter")):
+            title += ", no human filter"
+        lines.append(title + ")")
+    else:
+        lines.append(f"# {run_dir.name}")
+    lines.append("")
+    lines.append(f"{int(scenes['valid'].sum())} of {len(scenes)} scenes valid.")
+    lines.append("")
+    lines.append("## Results")
+    lines.append("")
+    lines.append(summary_table(report))
+    lines.append("## Per scenario family (stage one)")
+    lines.append("")
+    lines.append(family_breakdown(report))
+    path = run_dir / "summary.md"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path

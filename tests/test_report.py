@@ -1,0 +1,354 @@
+"""Reports: the DiffVLA-style summary table, the family breakdown, the leaderboard and `regress`."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pandas as pd
+import pytest
+from simdrive.metrics import (
+    COMBINED_TOKEN,
+    METRIC_NAMES,
+    STAGE_ONE_TOKEN,
+    STAGE_TWO_TOKEN,
+    SubMetrics,
+    epdms_scene,
+    invalid_scene,
+    report_rows,
+)
+
+from simdrive.report import (
+    LEADERBOARD_COLUMNS,
+    compare,
+    family_breakdown,
+    leaderboard_main,
+    regress_main,
+    summary_table,
+    write_leaderboard,
+    write_summary,
+)
+from simdrive.report.leaderboard import leaderboard, read_leaderboard
+from simdrive.report.regress import load_scores
+from simdrive.report.tables import ReportError
+
+SHORT = ("NC", "DAC", "DDC", "TLC", "EP", "TTC", "LK", "HC", "EC")
+
+
+def sub(**overrides) -> SubMetrics:
+    values = dict.fromkeys(METRIC_NAMES, 1.0)
+    values.update(overrides)
+    return SubMetrics(**values)
+
+
+def s2(**overrides) -> SubMetrics:
+    return sub(two_frame_extended_comfort=math.nan, **overrides)
+
+
+def scene(token, family, quality=1.0, seed=0, agent="cv", **overrides):
+    """A valid scene whose ego progress is ``quality`` in every frame, with overrides for stage one."""
+    extra = {"scenario": family, "seed": seed, "agent": agent}
+    orig = sub(ego_progress=quality, **overrides)
+    prev = sub(ego_progress=quality, lane_keeping=0.5)
+    return epdms_scene(token, orig, prev, [s2(ego_progress=quality), s2()], [s2(), s2(ego_progress=quality)],
+                       now_weights=[0.75, 0.25], extra=extra)
+
+
+def bad(token, family, agent="cv"):
+    return invalid_scene(token, "agent raised RuntimeError", extra={"scenario": family, "seed": 0, "agent": agent})
+
+
+def write_csv(path, rows, style="csv"):
+    """Write report rows as the runner might: the csv module (floats as repr, NaN as 'nan') or pandas
+    (NaN as empty)."""
+    if style == "pandas":
+        pd.DataFrame(rows).to_csv(path, index=False, lineterminator="\n")
+        return
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def write_run(root, name, scenes, agent="cv", split="navtest-mini", protocol="two-stage", human_filter=True,
+              style="csv"):
+    run = root / name
+    run.mkdir(parents=True)
+    rows = report_rows(scenes)
+    write_csv(run / "report.csv", rows, style)
+    meta = {
+        "agent": agent,
+        "split": split,
+        "protocol": protocol,
+        "human_filter": human_filter,
+        "scenes": len(scenes),
+        "valid_scenes": sum(s.valid for s in scenes),
+        "durations": {"total_s": 1.25},
+    }
+    (run / "metadata.json").write_text(json.dumps(meta), encoding="utf-8")
+    return run
+
+
+def table_cells(markdown: str) -> list[list[str]]:
+    lines = [line for line in markdown.strip().splitlines() if line.startswith("|")]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+
+
+def pct(value: float) -> str:
+    return "n/a" if math.isnan(value) else f"{100 * value:.1f}"
+
+
+@pytest.fixture
+def mixed_scenes():
+    return [
+        scene("a1", "highway", 1.0),
+        scene("a2", "highway", 0.4, no_at_fault_collisions=0.0),
+        bad("a3", "highway"),
+        scene("b1", "merge", 0.7, drivable_area_compliance=0.0),
+        scene("b2", "merge", 0.9),
+    ]
+
+
+# --- summary table ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("style", ["csv", "pandas"])
+def test_summary_table_numbers_equal_the_csv(tmp_path, mixed_scenes, style):
+    run = write_run(tmp_path, "run", mixed_scenes, style=style)
+    rows = report_rows(mixed_scenes)
+    combined = next(r for r in rows if r["token"] == COMBINED_TOKEN)
+    cells = table_cells(summary_table(run / "report.csv"))
+    expected = [["EPDMS", pct(combined["score"])]]
+    names = list(zip(SHORT, METRIC_NAMES, strict=True))
+    expected += [[f"{s} (stage one)", pct(combined[f"{n}_stage_one"])] for s, n in names]
+    expected += [[f"{s} (stage two)", pct(combined[f"{n}_stage_two"])] for s, n in names]
+    assert cells == expected
+    assert cells[-1] == ["EC (stage two)", "n/a"]  # stage two has no partner frame
+    assert cells[1] == ["NC (stage one)", "87.5"]  # (1 + 0.5 + 1 + 1) / 4 valid scenes
+
+
+def test_summary_table_hand_written_csv(tmp_path):
+    header = ["token", "valid", *(f"{n}_stage_one" for n in METRIC_NAMES), *(f"{n}_stage_two" for n in METRIC_NAMES),
+              "score", "scenario", "seed", "agent", "error"]
+    values = {f"{n}_stage_one": 0.5 + 0.05 * i for i, n in enumerate(METRIC_NAMES)}
+    values.update({f"{n}_stage_two": 0.1 + 0.01 * i for i, n in enumerate(METRIC_NAMES)})
+    values["two_frame_extended_comfort_stage_two"] = ""
+    lines = [",".join(header)]
+    lines.append(",".join(["t0", "True"] + ["1.0"] * 18 + ["0.9", "highway", "1", "cv", ""]))
+    for token, score in ((STAGE_ONE_TOKEN, 0.95), (STAGE_TWO_TOKEN, 0.7), (COMBINED_TOKEN, 0.8123)):
+        row = [token, "True"]
+        row += [str(values[c]) for c in header[2:20]] + [str(score), "", "", "", ""]
+        lines.append(",".join(row))
+    path = tmp_path / "report.csv"
+    path.write_text("\n".join(lines) + "\n")
+    cells = dict(table_cells(summary_table(path)))
+    assert cells["EPDMS"] == "81.2"
+    assert cells["NC (stage one)"] == "50.0" and cells["EC (stage one)"] == "90.0"
+    assert cells["TTC (stage two)"] == "15.0" and cells["EC (stage two)"] == "n/a"
+    assert len(cells) == 19
+
+
+def test_summary_table_needs_summary_rows(tmp_path, mixed_scenes):
+    rows = report_rows(mixed_scenes)[:-3]
+    write_csv(tmp_path / "report.csv", rows)
+    with pytest.raises(ReportError, match=COMBINED_TOKEN):
+        summary_table(tmp_path / "report.csv")
+
+
+# --- family breakdown ------------------------------------------------------------------------------
+
+
+def test_family_breakdown_counts_invalid_scenes_as_zero(tmp_path, mixed_scenes):
+    run = write_run(tmp_path, "run", mixed_scenes)
+    cells = {row[0]: row for row in table_cells(family_breakdown(run / "report.csv"))}
+    assert list(cells) == ["highway", "merge", "all"]
+    highway = [s for s in mixed_scenes if s.extra["scenario"] == "highway"]
+    assert cells["highway"][1:3] == ["3", "2"]
+    assert cells["highway"][3] == pct((highway[0].score + highway[1].score + 0.0) / 3)
+    assert cells["highway"][4] == "75.0"  # NC stage one over the two valid scenes: (1 + 0.5) / 2
+    assert cells["merge"][1:3] == ["2", "2"] and cells["merge"][5] == "75.0"  # DAC
+    combined = report_rows(mixed_scenes)[-1]
+    assert cells["all"][1:4] == ["5", "4", pct(combined["score"])]
+
+
+def test_write_summary(tmp_path, mixed_scenes):
+    run = write_run(tmp_path, "run", mixed_scenes, agent="pdm_closed", human_filter=False)
+    path = write_summary(run)
+    text = path.read_text()
+    assert path == run / "summary.md"
+    assert "pdm_closed on navtest-mini (two-stage, no human filter)" in text
+    assert "4 of 5 scenes valid" in text
+    assert summary_table(run / "report.csv") in text and family_breakdown(run / "report.csv") in text
+
+
+# --- leaderboard -----------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def runs(tmp_path):
+    root = tmp_path / "runs"
+    return [
+        write_run(root, "cv", [scene("a", "highway", 0.2, agent="cv"), bad("b", "highway", "cv")], agent="cv"),
+        write_run(root, "pdm", [scene("a", "highway", 1.0), scene("b", "highway", 0.9)], agent="pdm_closed"),
+        write_run(root, "human", [scene("a", "highway", 0.8), scene("b", "merge", 0.9)], agent="human"),
+        write_run(root, "pdm_full", [scene("a", "highway", 0.5)], agent="pdm_closed", split="navtest"),
+        write_run(root, "cv_full", [scene("a", "highway", 0.6)], agent="cv", split="navtest"),
+    ]
+
+
+def test_leaderboard_ranks_by_epdms_within_split_and_merges(runs):
+    df = leaderboard(runs)
+    assert list(df.columns) == list(LEADERBOARD_COLUMNS)
+    assert list(zip(df["split"], df["agent"], df["rank"], strict=True)) == [
+        ("navtest", "cv", 1),
+        ("navtest", "pdm_closed", 2),
+        ("navtest-mini", "pdm_closed", 1),
+        ("navtest-mini", "human", 2),
+        ("navtest-mini", "cv", 3),
+    ]
+    cv = df[(df["agent"] == "cv") & (df["split"] == "navtest-mini")].iloc[0]
+    rows = pd.read_csv(runs[0] / "report.csv").set_index("token")
+    assert (cv["valid_scenes"], cv["scenes"]) == (1, 2)
+    assert cv["extended_pdm_score_combined"] == pytest.approx(rows.loc[COMBINED_TOKEN, "score"])
+    assert cv["extended_pdm_score_stage_one"] == pytest.approx(rows.loc[STAGE_ONE_TOKEN, "score"])
+    assert cv["ego_progress_stage_one"] == pytest.approx(0.2)
+    assert math.isnan(cv["two_frame_extended_comfort_stage_two"])
+
+
+def test_leaderboard_rejects_two_runs_of_one_entry(tmp_path, runs):
+    again = write_run(tmp_path / "more", "cv", [scene("a", "highway")], agent="cv")
+    with pytest.raises(ReportError, match="two runs"):
+        leaderboard([runs[0], again])
+    other = write_run(tmp_path / "more", "cl", [scene("a", "highway")], agent="cv", protocol="closed-loop")
+    assert len(leaderboard([runs[0], other])) == 2
+
+
+def test_write_leaderboard_is_deterministic(tmp_path, runs):
+    write_leaderboard(runs, tmp_path / "a" / "board")
+    write_leaderboard(list(reversed(runs)), tmp_path / "b" / "board")
+    for ext in ("csv", "md"):
+        assert (tmp_path / "a" / f"board.{ext}").read_bytes() == (tmp_path / "b" / f"board.{ext}").read_bytes()
+    text = (tmp_path / "a" / "board.csv").read_text()
+    assert text.splitlines()[0] == ",".join(LEADERBOARD_COLUMNS)
+    assert all(len(v.split(".")[1]) == 6 for line in text.splitlines()[1:] for v in line.split(",") if "." in v)
+
+
+def test_leaderboard_main_prints_and_writes(tmp_path, runs, capsys):
+    assert leaderboard_main([str(r) for r in runs] + ["--out", str(tmp_path / "lb")]) == 0
+    out = capsys.readouterr().out
+    assert out == (tmp_path / "lb.md").read_text()
+    assert "| Rank |" in out and "pdm_closed" in out and "1/2" in out
+    assert (tmp_path / "lb.csv").exists()
+
+
+def test_leaderboard_main_errors_on_missing_metadata(tmp_path, runs, capsys):
+    (runs[0] / "metadata.json").unlink()
+    assert leaderboard_main([str(runs[0])]) == 2
+    assert "metadata.json" in capsys.readouterr().err
+
+
+# --- regress ---------------------------------------------------------------------------------------
+
+
+def test_regress_catches_a_planted_drop(tmp_path, runs, capsys):
+    write_leaderboard(runs, tmp_path / "base")
+    board = pd.read_csv(tmp_path / "base.csv")
+    row = (board["agent"] == "human") & (board["split"] == "navtest-mini")
+    board.loc[row, "ego_progress_stage_one"] -= 0.05
+    board.to_csv(tmp_path / "cand.csv", index=False)
+    code = regress_main(["--baseline", str(tmp_path / "base.csv"), "--candidate", str(tmp_path / "cand.csv"),
+                         "--tolerance", "0.01"])
+    out = capsys.readouterr().out
+    assert code != 0
+    diff_lines = [line for line in out.splitlines() if "ego_progress_stage_one" in line]
+    assert len(diff_lines) == 1
+    assert "human" in diff_lines[0] and "navtest-mini" in diff_lines[0] and "-0.050000" in diff_lines[0]
+    # the same drop passes a wider tolerance
+    assert regress_main(["--baseline", str(tmp_path / "base.csv"), "--candidate", str(tmp_path / "cand.csv"),
+                         "--tolerance", "0.06"]) == 0
+    assert capsys.readouterr().out.startswith("OK:")
+
+
+def test_regress_passes_within_tolerance(tmp_path, runs, capsys):
+    base = leaderboard(runs)
+    cand = base.copy()
+    cand["extended_pdm_score_combined"] += 0.009
+    assert compare(base, cand, 0.01) == []
+    cand["extended_pdm_score_combined"] = base["extended_pdm_score_combined"] + 0.01  # at the bound: passes
+    assert compare(base, cand, 0.01) == []
+    cand["extended_pdm_score_combined"] = base["extended_pdm_score_combined"] - 0.0101
+    diffs = compare(base, cand, 0.01)
+    assert len(diffs) == len(base) and {d.metric for d in diffs} == {"extended_pdm_score_combined"}
+    assert all(d.delta == pytest.approx(-0.0101) for d in diffs)
+
+
+def test_regress_reports_a_missing_agent(tmp_path, runs, capsys):
+    write_leaderboard(runs, tmp_path / "base")
+    write_leaderboard([r for r in runs if r.name != "human"], tmp_path / "cand")
+    code = regress_main(["--baseline", str(tmp_path / "base.csv"), "--candidate", str(tmp_path / "cand.csv")])
+    out = capsys.readouterr().out
+    assert code == 1
+    missing = [line for line in out.splitlines() if "missing" in line and "human" in line]
+    assert missing and "navtest-mini" in missing[0]
+    diffs = compare(read_leaderboard(tmp_path / "base.csv"), read_leaderboard(tmp_path / "cand.csv"))
+    assert [(d.agent, d.split, d.reason) for d in diffs] == [("human", "navtest-mini", "missing")]
+    # extra entries in the candidate are not a failure
+    assert regress_main(["--baseline", str(tmp_path / "cand.csv"), "--candidate", str(tmp_path / "base.csv")]) == 0
+
+
+def test_nan_equals_nan_but_not_a_number(runs):
+    base = leaderboard(runs)
+    assert base["two_frame_extended_comfort_stage_two"].isna().all()
+    assert compare(base, base.copy(), 0.0) == []
+    cand = base.copy()
+    cand.loc[0, "two_frame_extended_comfort_stage_two"] = 0.5
+    diffs = compare(base, cand, 0.01)
+    assert [(d.agent, d.split, d.metric, d.reason) for d in diffs] == [
+        (base.loc[0, "agent"], base.loc[0, "split"], "two_frame_extended_comfort_stage_two", "nan")
+    ]
+
+
+def test_regress_flags_changed_scene_counts(runs):
+    base = leaderboard(runs)
+    cand = base.copy()
+    cand.loc[2, "valid_scenes"] = cand.loc[2, "valid_scenes"] - 1
+    diffs = compare(base, cand, 0.01)
+    assert [(d.metric, d.reason, d.delta) for d in diffs] == [("valid_scenes", "count", -1)]
+
+
+def test_leaderboard_csv_round_trips_into_regress(tmp_path, runs, capsys):
+    df = write_leaderboard(runs, tmp_path / "board")
+    assert compare(df, read_leaderboard(tmp_path / "board.csv"), 0.0) == []
+    assert regress_main(["--baseline", str(tmp_path / "board.csv"), "--candidate", str(tmp_path / "board.csv"),
+                         "--tolerance", "0"]) == 0
+    assert capsys.readouterr().out.startswith("OK: 5 entries, 105 values within tolerance 0")
+    # a run's report.csv (metadata.json beside it) against the leaderboard, both ways
+    report = runs[1] / "report.csv"
+    assert regress_main(["--baseline", str(report), "--candidate", str(tmp_path / "board.csv"),
+                         "--tolerance", "0"]) == 0
+    assert regress_main(["--baseline", str(tmp_path / "board.csv"), "--candidate", str(report)]) == 1
+    assert "missing" in capsys.readouterr().out  # the candidate holds only pdm_closed / navtest-mini
+    one = load_scores(report)
+    assert list(zip(one["agent"], one["split"], one["protocol"], strict=True)) == [
+        ("pdm_closed", "navtest-mini", "two-stage")
+    ]
+
+
+def test_regress_report_against_report_detects_drop(tmp_path):
+    base = write_run(tmp_path, "base", [scene("a", "highway", 1.0), scene("b", "merge", 0.9)], agent="pdm_closed")
+    cand = write_run(tmp_path, "cand", [scene("a", "highway", 1.0), bad("b", "merge")], agent="pdm_closed")
+    diffs = compare(load_scores(base / "report.csv"), load_scores(cand / "report.csv"), 0.01)
+    metrics = {d.metric for d in diffs}
+    assert {"extended_pdm_score_combined", "valid_scenes"} <= metrics
+    assert all(d.agent == "pdm_closed" and d.split == "navtest-mini" for d in diffs)
+
+
+def test_regress_rejects_bad_input(tmp_path, runs, capsys):
+    write_leaderboard(runs, tmp_path / "board")
+    with pytest.raises(SystemExit) as exc:
+        regress_main(["--baseline", str(tmp_path / "board.csv"), "--candidate", str(tmp_path / "board.csv"),
+                      "--tolerance", "-1"])
+    assert exc.value.code == 2
+    assert regress_main(["--baseline", str(tmp_path / "nope.csv"), "--candidate", str(tmp_path / "board.csv")]) == 2
+    assert "nope.csv" in capsys.readouterr().err
