@@ -10,6 +10,7 @@ from simdrive.agents.base import Agent
 BUILTIN = {
     "constant_velocity": "simdrive.agents.constant_velocity:ConstantVelocityAgent",
     "human": "simdrive.agents.human:HumanAgent",
+    "pdm_closed": "simdrive.agents.pdm_closed:PDMClosedAgent",
 }
 ENTRY_POINT_GROUP = "simdrive.agents"
 

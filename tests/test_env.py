@@ -157,7 +157,7 @@ def test_driving_off_the_road_terminates_with_the_penalty():
 
 def test_driving_into_a_vehicle_terminates_with_the_penalty():
     env = SimDriveEnv(split="navtest-mini")
-    for seed in range(1002, 1006):  # the first dense-highway scene with a vehicle ahead in the ego's lane
+    for seed in range(1000, 1050):  # the first dense-highway scene with a vehicle ahead in the ego's lane
         obs, _ = env.reset(options={"scene": f"highway_dense-{seed:06d}"})
         objects = obs["objects"][obs["objects_mask"] == 1]
         if np.any((objects[:, 0] > 0) & (objects[:, 0] < 60) & (np.abs(objects[:, 1]) < 1.0)):

@@ -79,7 +79,7 @@ def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:
     from simdrive.eval.protocol import run_frame
 
     traffic = settings.traffic or DEFAULT_ENGINE
-    world = World.from_scene(scene, traffic=traffic, until_step=PREV_STEP)
+    world = World.from_scene(scene, traffic=traffic, until_step=PREV_STEP, radius=settings.traffic_radius)
     log = record_human(world)  # from t = -0.5 s to the end of the scene plus 4 s
     worlds: dict[int, bytes] = {}
     driven = world.copy()

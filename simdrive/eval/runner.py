@@ -96,36 +96,57 @@ class RunSummary:
     seconds: float
 
 
+def _pool(function, tasks, workers: int):
+    """Yields (task, result or exception) from a process pool; stops at the first dead worker and then
+    returns the tasks left unfinished (a dead worker breaks the whole pool, so which task killed it is
+    not known)."""
+    unfinished = []
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(function, *task): task for task in tasks}
+        while futures:
+            done, _ = wait(futures, return_when=FIRST_COMPLETED)
+            for future in done:
+                task = futures.pop(future)
+                try:
+                    yield task, future.result()
+                except BrokenProcessPool:
+                    unfinished.append(task)
+                except Exception as error:  # noqa: BLE001 - reported as the scene's error
+                    yield task, error
+    return unfinished
+
+
 def _local(function, tasks, workers: int, progress):
-    """Run `function(*task)` for each task; yields (task, result or exception). A dead worker process
-    (an agent that crashed the interpreter) fails only the scenes it had; a new pool takes the rest."""
+    """Run `function(*task)` for each task, yielding (task, result or exception). With several workers, a
+    worker that dies (an agent that crashed the interpreter) costs only its own scene: the scenes left
+    unfinished by the broken pool are rerun one per process, and the one that dies again is reported."""
     if workers <= 1:
         for task in tasks:
             try:
                 yield task, function(*task)
-            except Exception as error:  # noqa: BLE001 - reported as the scene's error
+            except Exception as error:  # noqa: BLE001
                 yield task, error
             progress.update(1)
         return
-    pending = list(tasks)
-    while pending:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(function, *task): task for task in pending}
-            pending = []
-            try:
-                while futures:
-                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
-                    for future in done:
-                        task = futures.pop(future)
-                        try:
-                            yield task, future.result()
-                        except BrokenProcessPool:
-                            yield task, RuntimeError("worker process died")
-                        except Exception as error:  # noqa: BLE001
-                            yield task, error
-                        progress.update(1)
-            except BrokenProcessPool:
-                pending = list(futures.values())
+    suspects = []
+    runner = _pool(function, tasks, workers)
+    while True:
+        try:
+            task, result = next(runner)
+        except StopIteration as stop:
+            suspects = stop.value or []
+            break
+        yield task, result
+        progress.update(1)
+    for task in suspects:
+        alone = _pool(function, [task], 1)
+        try:
+            while True:
+                yield next(alone)
+        except StopIteration as stop:
+            if stop.value:
+                yield task, RuntimeError("worker process died")
+        progress.update(1)
 
 
 def _ray(function, tasks, workers: int, progress, address: str | None):

@@ -23,6 +23,7 @@ class EvalSettings:
     human_filter: bool = True
     endpoint: str = "planned"  # x_hat of the stage-two weights: the planned (NAVSIM's code) or simulated end
     traffic: str | None = None  # traffic engine; None: simdrive.world.traffic.DEFAULT_ENGINE
+    traffic_radius: float | None = 100.0  # [m] traffic simulated around the ego (NAVSIM's 100 m)
     lateral_offsets: tuple[float, ...] = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0)  # [m]
     longitudinal_step: float = 5.0  # [m] between stage-two start points along the human's lane
     longitudinal_reach: float = 30.0  # [m] what +-4 m/s2 covers in 4 s (32 m), in 5 m steps
@@ -41,7 +42,7 @@ class EvalSettings:
 
     def cache_fields(self) -> dict:
         """The settings the scene cache depends on (not the protocol's agent-side choices)."""
-        keep = ("traffic", "lateral_offsets", "longitudinal_step", "longitudinal_reach", "heading_tolerance_deg",
+        keep = ("traffic", "traffic_radius", "lateral_offsets", "longitudinal_step", "longitudinal_reach", "heading_tolerance_deg",
                 "min_start_points", "max_start_points")
         return {name: getattr(self, name) for name in keep}
 

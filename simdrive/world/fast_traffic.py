@@ -140,11 +140,12 @@ class _FrameIndex:
         self.eligible = np.array([not isinstance(item, Landmark) for item in self.items], dtype=bool).reshape(-1)
         self.views: dict[int, _LaneView] = {}
         self.motion: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (direction, velocity), as stock's
-        # lane changers by target lane, in list order, for the "someone else is changing into my lane" check
+        # Lane changers (target lane other than the current lane) by target lane, in list order, for the
+        # "someone else is changing into my lane" check; kept current as vehicles decide (`retarget`).
         self.targets: dict = {}
         for k, vehicle in enumerate(road.vehicles):
             target = getattr(vehicle, "target_lane_index", None)
-            if target is not None:
+            if target is not None and target != vehicle.lane_index:
                 self.targets.setdefault(target, []).append(k)
 
     def view(self, lane: AbstractLane) -> _LaneView:
@@ -172,9 +173,10 @@ class _FrameIndex:
     def retarget(self, k: int, old, new) -> None:
         if old == new:
             return
-        if old is not None:
+        lane_index = self.items[k].lane_index
+        if old is not None and old != lane_index:
             self.targets[old].remove(k)
-        if new is not None:
+        if new is not None and new != lane_index:
             bucket = self.targets.setdefault(new, [])
             bucket.append(k)
             bucket.sort()

@@ -79,9 +79,11 @@ def _cached_map(spec: FamilySpec, route_edges: frozenset, layout: RoadLayout) ->
 
 
 class World:
-    def __init__(self, family: FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE, until_step: int = 0):
+    def __init__(self, family: FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE, until_step: int = 0,
+                 radius: float | None = None):
         self.family = family
         self.until_step = until_step
+        self.radius = radius
         self.seed = seed
         self.engine = traffic_engine(traffic)
         self.token = make_token(family.name, seed)
@@ -90,15 +92,18 @@ class World:
             self._build()
 
     @classmethod
-    def build(cls, family: str | FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE, until_step: int = 0) -> World:
+    def build(cls, family: str | FamilySpec, seed: int, traffic: str = DEFAULT_ENGINE, until_step: int = 0,
+              radius: float | None = None) -> World:
         """`traffic` names the engine that simulates the other vehicles (`traffic.ENGINES`); the warm-up
-        stops at `until_step` (0: t = 0; -5 for NAVSIM's `prev` frame at t = -0.5 s)."""
+        stops at `until_step` (0: t = 0; -5 for NAVSIM's `prev` frame at t = -0.5 s); with a `radius`, only
+        traffic within that many metres of the ego is simulated (NAVSIM considers 100 m), so that the cost
+        does not grow with the length of the road."""
         spec = load_family(family) if isinstance(family, str) else family
-        return cls(spec, seed, traffic, until_step)
+        return cls(spec, seed, traffic, until_step, radius)
 
     @classmethod
-    def from_scene(cls, scene: SceneRef, traffic: str = DEFAULT_ENGINE, until_step: int = 0) -> World:
-        return cls.build(scene.family, scene.seed, traffic, until_step)
+    def from_scene(cls, scene: SceneRef, traffic: str = DEFAULT_ENGINE, **options) -> World:
+        return cls.build(scene.family, scene.seed, traffic, **options)
 
     # -- construction ----------------------------------------------------------------------------
     def _build(self) -> None:
@@ -180,11 +185,14 @@ class World:
 
     def _remove_departed(self) -> None:
         """Traffic leaves the map at dead ends and at exit nodes (highway-env would drive it on: off the end
-        of roundabout exits, or in a U-turn at intersection exits, whose nodes double as entries)."""
+        of roundabout exits, or in a U-turn at intersection exits, whose nodes double as entries), and,
+        with a radius, when it is farther than that from the ego."""
         network, sinks = self.road.network, self.layout.exit_nodes
         kept = []
         for vehicle in self.road.vehicles:
             if vehicle is not self.ego:
+                if self.radius is not None and np.linalg.norm(vehicle.position - self.ego.position) > self.radius:
+                    continue
                 lane = network.get_lane(vehicle.lane_index)
                 s = lane.local_coordinates(vehicle.position)[0]
                 if vehicle.lane_index[1] in sinks and s > lane.length - SINK_MARGIN:

@@ -1,0 +1,190 @@
+"""The evaluation runner: isolation of failing agents, resume after SIGKILL, determinism, backends."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simdrive.agents.base import Agent
+from simdrive.eval.runner import run_eval
+from simdrive.eval.settings import EvalSettings
+from simdrive.scenarios import split_scenes
+from simdrive.types import Trajectory
+
+SPLIT = """name = "tiny"
+description = "three scenes of three families"
+[[scenes]]
+family = "highway_sparse"
+first_seed = 1000
+count = 1
+[[scenes]]
+family = "intersection"
+first_seed = 1000
+count = 1
+[[scenes]]
+family = "roundabout"
+first_seed = 1000
+count = 1
+"""
+SETTINGS = EvalSettings(max_start_points=5, plan_time_limit=2.0)
+
+
+class RaisingAgent(Agent):
+    name = "raising"
+
+    def plan(self, observation):
+        raise RuntimeError("boom")
+
+
+class NaNAgent(Agent):
+    name = "nan"
+
+    def plan(self, observation):
+        return np.full((8, 3), np.nan)
+
+
+class WrongShapeAgent(Agent):
+    name = "wrong_shape"
+
+    def plan(self, observation):
+        return np.zeros((5, 2))
+
+
+class SlowAgent(Agent):
+    name = "slow"
+
+    def plan(self, observation):
+        time.sleep(30)
+
+
+class HighwayCrashAgent(Agent):
+    """Kills its process on the highway scene only: the other scenes must still be scored."""
+
+    name = "crashing"
+
+    def reset(self, scene):
+        self.scene = scene
+
+    def plan(self, observation):
+        if self.scene.family == "highway_sparse":
+            os._exit(3)
+        speed = float(observation["ego_history"][-1, 3])
+        return Trajectory(np.c_[speed * 0.5 * np.arange(1, 9), np.zeros(8), np.zeros(8)])
+
+    inputs = frozenset({"ego_history"})
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    path = tmp_path_factory.mktemp("splits") / "tiny.toml"
+    path.write_text(SPLIT)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def cache_root(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("cache"))
+
+
+def _evaluate(agent, split, cache_root, out, **kwargs):
+    return run_eval(agent, split, SETTINGS, out=out, cache_root=cache_root, **kwargs)
+
+
+def _rows(out):
+    import csv
+
+    with (Path(out) / "report.csv").open() as stream:
+        return {row["token"]: row for row in csv.DictReader(stream)}
+
+
+@pytest.mark.parametrize("agent, reason", [
+    ("tests.test_runner:RaisingAgent", "agent raised RuntimeError: boom"),
+    ("tests.test_runner:NaNAgent", "plan contains NaN or inf"),
+    ("tests.test_runner:WrongShapeAgent", "plan has shape (5, 2), expected (8, 3)"),
+    ("tests.test_runner:SlowAgent", "timeout: plan took longer than 2 s"),
+])
+def test_failing_agents_make_their_scenes_invalid_and_the_run_goes_on(agent, reason, split, cache_root, tmp_path):
+    summary = _evaluate(agent, split, cache_root, tmp_path / "run")
+    rows = _rows(tmp_path / "run")
+    assert summary.evaluated == 3 and summary.invalid == 3
+    for scene in split_scenes(split):
+        assert rows[scene.token]["valid"] == "False" and rows[scene.token]["error"] == reason
+    assert float(rows["extended_pdm_score_combined"]["score"]) == 0.0
+
+
+def test_a_crashed_worker_fails_only_its_scene(split, cache_root, tmp_path):
+    _evaluate("tests.test_runner:HighwayCrashAgent", split, cache_root, tmp_path / "run", workers=2)
+    rows = _rows(tmp_path / "run")
+    assert rows["highway_sparse-001000"]["valid"] == "False"
+    assert "worker process died" in rows["highway_sparse-001000"]["error"]
+    assert rows["intersection-001000"]["valid"] == "True" and rows["roundabout-001000"]["valid"] == "True"
+
+
+def test_reports_are_byte_identical_across_workers_and_repeats(split, cache_root, tmp_path):
+    _evaluate("constant_velocity", split, cache_root, tmp_path / "one")
+    _evaluate("constant_velocity", split, cache_root, tmp_path / "two", workers=2)
+    _evaluate("constant_velocity", split, cache_root, tmp_path / "again")
+    one = (tmp_path / "one" / "report.csv").read_bytes()
+    assert one == (tmp_path / "two" / "report.csv").read_bytes() == (tmp_path / "again" / "report.csv").read_bytes()
+    metadata = json.loads((tmp_path / "two" / "metadata.json").read_text())
+    assert metadata["workers"] == 2 and metadata["scenes"] == 3 and "scene_timings" in metadata
+    assert (tmp_path / "one" / "summary.md").is_file()
+
+
+def test_resume_after_sigkill_redoes_nothing_finished(split, cache_root, tmp_path):
+    out = tmp_path / "run"
+    code = ("import sys; from simdrive.eval.runner import run_eval; from simdrive.eval.settings import EvalSettings; "
+            f"run_eval('tests.test_runner:SlowButFine', {split!r}, EvalSettings(max_start_points=5), out={str(out)!r}, "
+            f"cache_root={cache_root!r})")
+    process = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+                               env={**os.environ, "SIMDRIVE_NO_PROGRESS": "1"})
+    scene_dir = out / "scenes"
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list(scene_dir.glob("*.json"))) < 1:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    finished = {path.name: path.read_bytes() for path in scene_dir.glob("*.json")}
+    assert 1 <= len(finished) < 3
+    summary = run_eval("tests.test_runner:SlowButFine", split, EvalSettings(max_start_points=5), out=out,
+                       cache_root=cache_root, resume=True)
+    assert summary.evaluated == 3
+    for name, content in finished.items():
+        assert (scene_dir / name).read_bytes() == content  # not redone
+    fresh = run_eval("tests.test_runner:SlowButFine", split, EvalSettings(max_start_points=5), out=tmp_path / "fresh",
+                     cache_root=cache_root)
+    assert (out / "report.csv").read_bytes() == (fresh.out / "report.csv").read_bytes()
+
+
+class SlowButFine(Agent):
+    """Constant velocity, slowly enough that a run can be killed half way."""
+
+    name = "slow_but_fine"
+    inputs = frozenset({"ego_history"})
+
+    def plan(self, observation):
+        time.sleep(0.05)
+        speed = float(observation["ego_history"][-1, 3])
+        return Trajectory(np.c_[speed * 0.5 * np.arange(1, 9), np.zeros(8), np.zeros(8)])
+
+
+def test_ray_backend_gives_the_same_report(split, cache_root, tmp_path):
+    # the Ray backend on a local instance; `make setup` installs the `ray` extra, so this runs in CI
+    _evaluate("constant_velocity", split, cache_root, tmp_path / "local")
+    _evaluate("constant_velocity", split, cache_root, tmp_path / "ray", backend="ray", workers=2)
+    assert (tmp_path / "local" / "report.csv").read_bytes() == (tmp_path / "ray" / "report.csv").read_bytes()
+
+
+def test_closed_loop_protocol_scores_the_agents_own_stage_two(split, cache_root, tmp_path):
+    settings = EvalSettings(max_start_points=5, protocol="closed-loop")
+    summary = run_eval("human", split, settings, out=tmp_path / "closed", cache_root=cache_root)
+    rows = _rows(tmp_path / "closed")
+    assert summary.invalid == 0
+    assert all(0.0 <= float(rows[s.token]["score"]) <= 1.0 for s in split_scenes(split))
+    assert json.loads((tmp_path / "closed" / "metadata.json").read_text())["protocol"] == "closed-loop"
