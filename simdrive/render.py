@@ -60,7 +60,7 @@ DEFAULT_SIZE = (800, 500)
 DEFAULT_VIEW_M = 150.0  # [m] across the width of the view when following the ego
 LOOKAHEAD = 0.12  # the view's centre lies this fraction of its width ahead of the ego
 DASH_M, GAP_M = 3.0, 4.5  # striped lane lines
-MAX_CANVAS_PX = 40_000_000  # larger maps are drawn per frame instead of pre-rendered once
+MAX_CANVAS_PX = 16_000_000  # larger maps are drawn per frame instead of pre-rendered once
 
 
 # -- recording --------------------------------------------------------------------------------------
@@ -305,13 +305,16 @@ class _Renderer:
         self.res = res
         self._layout_header()
         self.canvas = None
-        if self.follow:
+        if self.follow:  # the static map pre-rendered once, over all the views of the episode
+            heading = episode.ego.pose[:, 2]
+            self.centres = ego_xy + LOOKAHEAD * self.width * res * np.stack([np.cos(heading), np.sin(heading)], -1)
             pad = np.array([self.width, self.map_h]) * res / 2 + 2 * res
-            self.c_lo, self.c_hi = self.lo - pad, self.hi + pad
+            self.c_lo, self.c_hi = self.centres.min(axis=0) - pad, self.centres.max(axis=0) + pad
             pixels = np.ceil((self.c_hi - self.c_lo) / res).astype(int)
             if pixels[0] * pixels[1] <= MAX_CANVAS_PX:
                 self.canvas = Image.new("RGB", tuple(pixels), COLOURS["background"])
-                draw_static_map(ImageDraw.Draw(self.canvas), episode.map, View(self.c_lo[0], self.c_hi[1], res))
+                draw_static_map(ImageDraw.Draw(self.canvas), episode.map, View(self.c_lo[0], self.c_hi[1], res),
+                                (*self.c_lo, *self.c_hi))
         else:
             centre = (self.lo + self.hi) / 2
             self.fixed = View(centre[0] - self.width * res / 2, centre[1] + self.map_h * res / 2, res)
@@ -324,8 +327,7 @@ class _Renderer:
         res, w, h = self.res, self.width, self.map_h
         if not self.follow:
             return View(self.fixed.x0, self.fixed.y1, res, self.header), self.canvas
-        heading = self.episode.ego.pose[index, 2]
-        centre = self.episode.ego.center[index] + LOOKAHEAD * w * res * np.array([np.cos(heading), np.sin(heading)])
+        centre = self.centres[index]
         x0, y1 = centre[0] - w * res / 2, centre[1] + h * res / 2
         if self.canvas is None:
             view = View(x0, y1, res)

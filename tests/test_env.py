@@ -157,19 +157,20 @@ def test_driving_off_the_road_terminates_with_the_penalty():
 
 def test_driving_into_a_vehicle_terminates_with_the_penalty():
     env = SimDriveEnv(split="navtest-mini")
-    for seed in range(1000, 1050):  # the first dense-highway scene with a vehicle ahead in the ego's lane
+    for seed in range(1000, 1050):  # dense-highway scenes with a vehicle right ahead in the ego's lane
         obs, _ = env.reset(options={"scene": f"highway_dense-{seed:06d}"})
         objects = obs["objects"][obs["objects_mask"] == 1]
-        if np.any((objects[:, 0] > 0) & (objects[:, 0] < 60) & (np.abs(objects[:, 1]) < 1.0)):
-            break
-    else:
-        pytest.fail("no scene with a vehicle ahead in the ego's lane")
-    for _ in range(10):  # 40 m/s straight along the lane, into the slower vehicle ahead
-        _, reward, terminated, truncated, info = env.step(_straight(40.0))
-        if terminated:
-            break
-    assert terminated and info["crashed"] and not info["offroad"]
-    assert reward == pytest.approx(info["progress"] / PROGRESS_SCALE - COLLISION_PENALTY)
+        if not np.any((objects[:, 0] > 0) & (objects[:, 0] < 40) & (np.abs(objects[:, 1]) < 0.3)):
+            continue
+        for _ in range(10):  # 40 m/s straight along the lane, into the slower vehicle ahead (unless it moves away)
+            _, reward, terminated, truncated, info = env.step(_straight(40.0))
+            if terminated:
+                break
+        if terminated and info["crashed"]:
+            assert not info["offroad"]
+            assert reward == pytest.approx(info["progress"] / PROGRESS_SCALE - COLLISION_PENALTY)
+            return
+    pytest.fail("no dense-highway scene ended in a collision when driven at 40 m/s into the vehicle ahead")
 
 
 def test_truncated_when_the_scene_runs_out():
