@@ -48,7 +48,8 @@ EGO_FRONT = frames.EGO_LENGTH - frames.EGO_REAR_OVERHANG  # rear axle to front b
 MIN_PATH_AHEAD = 150.0  # [m] of path ahead of the ego (4 s at 30 m/s plus the ego and a margin)
 PATH_BACK = 10.0  # [m] of lane kept behind the ego
 BLEND_TIME = 3.0  # [s] of driving over which a path moves from the ego onto its target line
-BLEND_MIN, BLEND_MAX = 12.0, 90.0  # [m]
+BLEND_MIN, BLEND_MAX = 8.0, 90.0  # [m]
+MAX_BLEND_SLOPE = 0.3  # the path's initial lateral slope follows the ego's heading up to this
 MAX_HEADING_ERROR = math.radians(60.0)  # a lane whose direction differs more is not the ego's lane
 PROGRESS_THRESHOLD = 0.1  # [m] NAVSIM scorer's PROGRESS_DISTANCE_THRESHOLD
 FALLBACK_SPEED_LIMIT = 15.0  # [m/s] for a lane without a speed limit
@@ -219,9 +220,21 @@ def proposal_lanes(snapshot: Snapshot) -> list[tuple[str, Lane]]:
     return out
 
 
+def connects(lane: Lane, successor: Lane) -> bool:
+    """Whether `successor` really continues `lane`: it starts at its end, or ahead of it and not far to the
+    side (roundabout entries and exits, 5 m gaps); highway-env also lists the lanes of a diverge or of a
+    lane drop 4-8 m to the side, which a path cannot jump to."""
+    end, start = lane.centerline[-1], successor.centerline[0]
+    if np.hypot(*(start - end)) < 0.5:
+        return True
+    forward, lateral = frames.to_local(start, [end[0], end[1], lane.direction[-1]])
+    return bool(forward >= -0.5 and abs(lateral) <= 0.5 + 0.6 * max(forward, 0.0))
+
+
 def next_lane(lane: Lane, lanes: dict[str, Lane], route_ids: set[str]) -> Lane | None:
-    """The successor to continue on: one of the route's lanes, else an on-route one, else the first."""
-    successors = [lanes[i] for i in lane.successors if i in lanes]
+    """The successor to continue on: among those that connect, one of the route's lanes, else an on-route
+    one, else the first; None at a dead end."""
+    successors = [lanes[i] for i in lane.successors if i in lanes and connects(lane, lanes[i])]
     for wanted in (lambda s: s.id in route_ids, lambda s: s.on_route, lambda s: True):
         for successor in successors:
             if wanted(successor):
@@ -270,22 +283,37 @@ def _red_connectors(world_map: MapGeometry) -> list[tuple[str, str]]:
             if states.get(stop.signal_id) == "red"]
 
 
-def smoothstep(u: np.ndarray) -> np.ndarray:
-    """Quintic 0 -> 1 on [0, 1] with zero first and second derivatives at both ends."""
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+def lateral_blend(s: np.ndarray, d0: float, slope0: float, target: float, length: float) -> np.ndarray:
+    """Cubic Hermite lateral offset along arc length `s` (>= 0 from the ego): d0 with slope `slope0` (dd/ds)
+    at 0, `target` with slope 0 from `length` on."""
+    u = np.clip(s / length, 0.0, 1.0)
+    u2, u3 = u * u, u * u * u
+    return (2 * u3 - 3 * u2 + 1) * d0 + (u3 - 2 * u2 + u) * length * slope0 + (3 * u2 - 2 * u3) * target
+
+
+def blend_length(gap: float, speed: float) -> float:
+    """Distance over which a path moves `gap` metres sideways: BLEND_TIME for a whole lane (4 m), less for
+    less (the time goes with the square root of the gap, which keeps the peak lateral acceleration of the
+    cubic near 2.7 m/s2), so that a lane change replanned every 0.5 s still ends."""
+    duration = float(np.clip(BLEND_TIME * math.sqrt(abs(gap) / 4.0), 1.0, BLEND_TIME))
+    return float(np.clip(speed * duration, BLEND_MIN, BLEND_MAX))
 
 
 def blended_path(side: str, lane: Lane, ids, points, ego_station, ego_lateral, dead_end, stops, offset: float,
-                 speed: float) -> Path:
-    """The chain's centerline shifted by a lateral offset that moves from the ego's to `offset`."""
+                 speed: float, ego_heading: float | None = None) -> Path:
+    """The chain's centerline shifted by a lateral offset that moves from the ego's (and its heading's) to
+    `offset`."""
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
     tangent = np.gradient(points, axis=0) if len(points) > 1 else np.array([[1.0, 0.0]])
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-    blend = float(np.clip(speed * BLEND_TIME, BLEND_MIN, BLEND_MAX))
-    w = smoothstep((arc - ego_station) / blend)
-    lateral = ego_lateral + (offset - ego_lateral) * w
+    slope = 0.0
+    if ego_heading is not None:
+        i = int(np.clip(np.searchsorted(arc, ego_station), 0, len(arc) - 1))
+        error = float(frames.wrap_angle(ego_heading - math.atan2(tangent[i, 1], tangent[i, 0])))
+        slope = float(np.clip(math.tan(float(np.clip(error, -1.0, 1.0))), -MAX_BLEND_SLOPE, MAX_BLEND_SLOPE))
+    length = blend_length(offset - ego_lateral, speed)
+    lateral = lateral_blend(np.maximum(arc - ego_station, 0.0), ego_lateral, slope, offset, length)
     shifted = points + lateral[:, None] * normal
     new_arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shifted, axis=0).T))])
     direction = np.gradient(shifted, axis=0)
@@ -322,7 +350,8 @@ def proposal_paths(snapshot: Snapshot, offsets=LATERAL_OFFSETS) -> list[Path]:
         ahead = max(MIN_PATH_AHEAD, 4.0 * max(speed, limit) + 40.0)
         chain = lane_chain(snapshot, lane, ahead)
         for offset in offsets:
-            paths.append(blended_path(side, lane, *chain, offset=offset, speed=speed))
+            paths.append(blended_path(side, lane, *chain, offset=offset, speed=speed,
+                                      ego_heading=float(snapshot.ego_pose[2])))
     return paths
 
 

@@ -1,6 +1,6 @@
 """`simdrive bench traffic`: frames per second of the stock and the fast traffic engines on the same scenes.
 
-    simdrive bench traffic --vehicles 10 25 50 100 200 [--seconds 10] [--seeds 2] [--json]
+    simdrive bench traffic --vehicles 10 25 50 100 200 [--seconds 10] [--seeds 2] [--repeat 1] [--json]
 
 Each vehicle count gets a straight four-lane highway scene family (highway_dense's drivers and density)
 whose spawn window is sized for about N vehicles; both engines build the same scenes (same seeds) in this
@@ -24,6 +24,7 @@ from simdrive.scenarios.schema import FamilySpec
 
 LANES = 4
 VEHICLES_PER_METRE = 0.065  # highway_dense's gap process on four lanes: about 26 vehicles per 400 m of window
+# (the ego clearance makes small windows hold fewer: ask for 13 to get about 10; counts are reported)
 SPAWN_BEHIND = 100.0
 
 
@@ -39,31 +40,36 @@ def traffic_family(vehicles: int, seconds: float = 10.0) -> FamilySpec:
                                    "traffic": traffic})
 
 
-def time_engine(family: FamilySpec, seeds: list[int], engine: str, frames: int) -> tuple[float, float]:
-    """(frames per second, mean vehicle count) of `engine` over the seeds' scenes."""
+def time_engine(family: FamilySpec, seeds: list[int], engine: str, frames: int, repeat: int = 1
+                ) -> tuple[float, float]:
+    """(frames per second, mean vehicle count) of `engine` over the seeds' scenes; per scene the best of
+    `repeat` runs (shared machines are noisy)."""
     from simdrive.world.world import World
 
     wall, counts = 0.0, []
     for seed in seeds:
-        world = World.build(family, seed, traffic=engine)
-        counts.append(len(world.road.vehicles))
-        start = time.perf_counter()
-        for _ in range(frames):
-            world.step()
-        wall += time.perf_counter() - start
+        best = float("inf")
+        for _ in range(repeat):
+            world = World.build(family, seed, traffic=engine)
+            start = time.perf_counter()
+            for _ in range(frames):
+                world.step()
+            best = min(best, time.perf_counter() - start)
+        counts.append(len(World.build(family, seed, traffic=engine).road.vehicles))
+        wall += best
     return frames * len(seeds) / wall, sum(counts) / len(counts)
 
 
-def bench_traffic(vehicles: list[int], seconds: float = 10.0, seeds: int = 2) -> list[dict]:
+def bench_traffic(vehicles: list[int], seconds: float = 10.0, seeds: int = 2, repeat: int = 1) -> list[dict]:
     frames = int(round(seconds * 10))
     results = []
     for n in vehicles:
         family = traffic_family(n, seconds)
         seed_list = list(range(seeds))
-        stock_fps, count = time_engine(family, seed_list, "stock", frames)
-        fast_fps, fast_count = time_engine(family, seed_list, "fast", frames)
+        stock_fps, count = time_engine(family, seed_list, "stock", frames, repeat)
+        fast_fps, fast_count = time_engine(family, seed_list, "fast", frames, repeat)
         assert fast_count == count
-        results.append({"vehicles_requested": n, "vehicles": count, "frames": frames, "seeds": seeds,
+        results.append({"vehicles_requested": n, "vehicles": count, "frames": frames, "seeds": seeds, "repeat": repeat,
                         "stock_fps": stock_fps, "fast_fps": fast_fps, "speedup": fast_fps / stock_fps,
                         "stock_ms_per_frame": 1000.0 / stock_fps, "fast_ms_per_frame": 1000.0 / fast_fps})
     return results
@@ -75,11 +81,12 @@ def traffic_main(argv: list[str]) -> int:
     parser.add_argument("--vehicles", type=int, nargs="+", default=[50], help="vehicle counts (about)")
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per scene (10 Hz)")
     parser.add_argument("--seeds", type=int, default=2, help="scenes (seeds) per vehicle count")
+    parser.add_argument("--repeat", type=int, default=1, help="best of this many runs per scene and engine")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
-    if any(n < 1 for n in args.vehicles) or args.seconds <= 0 or args.seeds < 1:
-        parser.error("--vehicles, --seconds and --seeds must be positive")
-    results = bench_traffic(args.vehicles, args.seconds, args.seeds)
+    if any(n < 1 for n in args.vehicles) or args.seconds <= 0 or args.seeds < 1 or args.repeat < 1:
+        parser.error("--vehicles, --seconds, --seeds and --repeat must be positive")
+    results = bench_traffic(args.vehicles, args.seconds, args.seeds, args.repeat)
     if args.json:
         payload: dict = {"results": results}
         if len(results) == 1:

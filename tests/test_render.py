@@ -161,6 +161,12 @@ def test_mp4_without_ffmpeg_falls_back_to_gif(crash, tmp_path, monkeypatch):
         assert image.n_frames == 3 and image.size == (160, 120)
 
 
+@pytest.mark.skipif(render.shutil.which("ffmpeg") is None, reason="ffmpeg not installed")
+def test_mp4_with_ffmpeg(crash, tmp_path):
+    written = render.render_episode(crash, tmp_path / "clip.mp4", size=(161, 121))  # odd sizes are padded
+    assert written == tmp_path / "clip.mp4" and written.stat().st_size > 1000
+
+
 def test_render_main_writes_and_prints_the_path(tmp_path, capsys):
     out = tmp_path / "cli.gif"
     code = render.render_main(["highway_sparse-001000", "--agent", "constant_velocity", "--out", str(out),
@@ -175,3 +181,15 @@ def test_render_main_rejects_unknown_agent_and_scene(capsys):
     assert render.render_main(["highway_sparse-001000", "--agent", "no_such_agent"]) == 2
     assert render.render_main(["no_such_family-000001", "--agent", "human"]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_drives_exactly_as_run_closed_loop():
+    from simdrive.agents import load_agent
+
+    from simdrive.rollout import run_closed_loop
+
+    episode = render.record_episode("highway_dense-001000", "constant_velocity")
+    result = run_closed_loop(scene("highway_dense-001000"), load_agent("constant_velocity"))
+    np.testing.assert_array_equal(episode.ego.pose, result.ego.pose)
+    offroad = np.flatnonzero(episode.flags["off_road"])
+    assert (offroad[0] if len(offroad) else None) == result.offroad_step
