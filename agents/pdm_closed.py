@@ -31,12 +31,12 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 from simdrive.agents.base import Agent, Observation
-
-from simdrive import frames, metrics
-from simdrive.eval.adapter import HISTORY_COMFORT_STATES, metric_map
 from simdrive.metrics.adapter import ego_from_states, map_from_world, red_from_signal_states
 from simdrive.metrics.context import FrameContext
 from simdrive.metrics.geometry import convex_intersect
+
+from simdrive import frames, metrics
+from simdrive.eval.adapter import HISTORY_COMFORT_STATES, metric_map
 from simdrive.tracker import BicycleParams, LQRParams, interpolate_plan, principal_value
 from simdrive.types import PLAN_POSES, SIM_DT, STEPS_PER_PLAN_POSE, Lane, MapGeometry, ObjectType, Snapshot, Trajectory
 
@@ -69,6 +69,11 @@ class IDMParams:
     accel_max: float = 1.5  # [m/s2]
     decel_max: float = 3.0  # [m/s2]
     exponent: float = 4.0
+
+
+DEFAULT_IDM = IDMParams()
+DEFAULT_LQR = LQRParams()
+DEFAULT_BICYCLE = BicycleParams()
 
 
 @dataclass(frozen=True)
@@ -423,7 +428,7 @@ def path_obstacles(path: Path, objects: metrics.Objects, ignored: np.ndarray):
     return back, centre, along
 
 
-def idm_unroll(paths: list[Path], fractions, v0: float, obstacles, idm: IDMParams = IDMParams(),
+def idm_unroll(paths: list[Path], fractions, v0: float, obstacles, idm: IDMParams = DEFAULT_IDM,
                steps: int = HORIZON_STEPS, dt: float = SIM_DT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """IDM over all (path, fraction) pairs at once. Returns (path index (K,), stations (K, T+1), speeds (K, T+1)).
 
@@ -467,7 +472,7 @@ def idm_unroll(paths: list[Path], fractions, v0: float, obstacles, idm: IDMParam
     return path_index, x, v
 
 
-def propose(snapshot: Snapshot, idm: IDMParams = IDMParams(), fractions=SPEED_FRACTIONS,
+def propose(snapshot: Snapshot, idm: IDMParams = DEFAULT_IDM, fractions=SPEED_FRACTIONS,
             offsets=LATERAL_OFFSETS, objects: metrics.Objects | None = None) -> list[Proposal]:
     """All proposals, in the fixed order lanes (current, left, right) x offsets x speed fractions."""
     paths = proposal_paths(snapshot, offsets)
@@ -489,7 +494,7 @@ def propose(snapshot: Snapshot, idm: IDMParams = IDMParams(), fractions=SPEED_FR
 # ---------------------------------------------------------------------------------------------------
 
 
-def batch_profiles(poses: np.ndarray, p: LQRParams = LQRParams()) -> tuple[np.ndarray, np.ndarray]:
+def batch_profiles(poses: np.ndarray, p: LQRParams = DEFAULT_LQR) -> tuple[np.ndarray, np.ndarray]:
     """`velocity_curvature_profiles` for (K, N, 3) reference poses at once: velocity and curvature (K, N-1)."""
     dt = p.dt
     diffs = np.diff(poses, axis=1)
@@ -527,7 +532,7 @@ def _wrap(angle):
 
 
 def track_plans(initial_state: np.ndarray, plans_ego: np.ndarray, n_steps: int = HORIZON_STEPS,
-                params: LQRParams = LQRParams(), bicycle: BicycleParams = BicycleParams()) -> np.ndarray:
+                params: LQRParams = DEFAULT_LQR, bicycle: BicycleParams = DEFAULT_BICYCLE) -> np.ndarray:
     """`simdrive.tracker.track_plan` for K plans (K, 8, 3) from one state: (K, n_steps + 1, 6) states."""
     initial_state = np.asarray(initial_state, dtype=np.float64)
     refs = np.stack([interpolate_plan(plan, initial_state[:3], dt=params.dt) for plan in plans_ego])

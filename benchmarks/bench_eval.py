@@ -16,13 +16,13 @@ import shutil
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 os.environ.setdefault("SIMDRIVE_NO_PROGRESS", "1")
 
+from simdrive.scenarios import split_scenes  # noqa: E402
+
 from simdrive.eval.runner import build_cache, run_eval  # noqa: E402
 from simdrive.eval.settings import EvalSettings  # noqa: E402
-from simdrive.scenarios import split_scenes  # noqa: E402
 
 
 def _peak_child_mb() -> float:

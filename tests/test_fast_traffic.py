@@ -285,3 +285,14 @@ def test_right_of_way_matches_stock(seed, count):
     assert state(road) == state(stock)
     assert [getattr(v, "is_yielding", False) for v in road.vehicles] == \
            [getattr(v, "is_yielding", False) for v in stock.vehicles]
+
+
+def test_bench_traffic_json(capsys):
+    import json
+
+    from simdrive.bench import traffic_main
+
+    assert traffic_main(["--vehicles", "8", "--seconds", "0.5", "--seeds", "1", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["speedup"] > 0 and payload["results"][0]["vehicles"] >= 2
+    assert payload["stock_fps"] > 0 and payload["fast_fps"] > 0

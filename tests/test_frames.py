@@ -20,7 +20,9 @@ def test_highway_env_y_down_becomes_y_up():
 @given(coords, coords, angles)
 def test_ego_pose_round_trip(x, y, heading):
     center_hw, heading_hw = frames.ego_pose_to_hw([x, y, heading])
-    assert np.allclose(frames.ego_pose_from_hw(center_hw, heading_hw), [x, y, heading], atol=1e-9)
+    back = frames.ego_pose_from_hw(center_hw, heading_hw)
+    assert np.allclose(back[:2], [x, y], atol=1e-9)
+    assert abs(frames.wrap_angle(back[2] - heading)) < 1e-9  # headings come back wrapped to [-pi, pi)
 
 
 def test_rear_axle_is_behind_the_centre():

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from simdrive.agents.base import Agent
+from simdrive.scenarios import split_scenes
+
 from simdrive.eval.runner import run_eval
 from simdrive.eval.settings import EvalSettings
-from simdrive.scenarios import split_scenes
 from simdrive.types import Trajectory
 
 SPLIT = """name = "tiny"

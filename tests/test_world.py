@@ -292,11 +292,15 @@ def test_placed_ego_keeps_a_rigidly_moved_history_and_drives_from_there():
 def test_lane_graph_successors_and_neighbours():
     world = World.build("exit", 1)
     assert world.map.lane("0:1:2").successors == ("1:2:2",)
-    assert set(world.map.lane("1:2:3").successors) == {"2:exit:0", "2:3:2"}  # the exit, or merge back
+    assert world.map.lane("1:2:3").successors == ("2:exit:0",)  # the auxiliary lane leads to the exit only
+    assert world.map.lane("1:2:2").successors == ("2:3:2",)
     assert world.map.lane("1:2:0").left_neighbour is None and world.map.lane("1:2:0").right_neighbour == "1:2:1"
     assert world.map.lane("1:2:3").right_neighbour is None
     ring = World.build("roundabout", 1).map
     assert set(ring.lane("se:ex:1").successors) == {"ex:ee:1", "ex:exs:0"}  # across the 5.6 m junction gap
+    assert ring.lane("se:ex:0").successors == ("ex:ee:0",)  # the inner ring lane does not exit sideways
+    merge = World.build("merge", 1).map
+    assert merge.lane("b:c:2").successors == ()  # the merge lane ends (at highway-env's obstacle)
     crossing = World.build("intersection", 1).map
     assert set(crossing.lane("o0:ir0:0").successors) == {"ir0:il1:0", "ir0:il2:0", "ir0:il3:0"}
     assert crossing.lane("il3:o3:0").successors == ()  # highway-env's U-turn back into o3:ir3 is no successor

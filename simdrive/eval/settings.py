@@ -42,8 +42,8 @@ class EvalSettings:
 
     def cache_fields(self) -> dict:
         """The settings the scene cache depends on (not the protocol's agent-side choices)."""
-        keep = ("traffic", "traffic_radius", "lateral_offsets", "longitudinal_step", "longitudinal_reach", "heading_tolerance_deg",
-                "min_start_points", "max_start_points")
+        keep = ("traffic", "traffic_radius", "lateral_offsets", "longitudinal_step", "longitudinal_reach",
+                "heading_tolerance_deg", "min_start_points", "max_start_points")
         return {name: getattr(self, name) for name in keep}
 
     def as_dict(self) -> dict:

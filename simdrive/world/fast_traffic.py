@@ -12,14 +12,22 @@ changes where the numbers come from:
   vehicles `on_lane(margin=1)` are kept sorted by (longitudinal, list order) and front/rear are found by
   bisection, ties broken as stock's scan breaks them (front: last in list order; rear: first). The same
   coordinates serve `lane_distance_to`, steering, `after_end` and `is_reachable_from`.
-- `FastRoad.step` defers the vehicles' closest-lane search to one vectorised pass over all lanes (same
-  per-lane distance, same first-minimum `argmin`), then runs a sweep-and-prune broad phase before calling
-  highway-env's own `handle_collisions` on the surviving pairs, in stock's pair order.
+- `FastRoad.step` moves the `FastIDMVehicle`s in one vectorised bicycle-model step (elementwise the same
+  operations as `Vehicle.step`), defers their closest-lane search to one vectorised pass over all lanes
+  (same per-lane distance, same first-minimum `argmin`), then runs a sweep-and-prune broad phase and a
+  conservative separating-axis rejection (pairs apart by more than 1e-6 m beyond their relative motion,
+  for which stock's test provably does nothing) before calling highway-env's own `handle_collisions` on the
+  remaining pairs, in stock's pair order.
 - `FastRegulatedRoad.enforce_road_rules` predicts each vehicle's constant-speed trajectory once (no deep
   copies), prunes pairs whose predicted paths never come within a vehicle length, and runs stock's exact
   per-time test and priority rule on the rest, in stock's pair order.
-- `FastIDMVehicle` replaces scalar `np.clip` with comparisons (the same value) and reads lane coordinates
-  from the frame index; otherwise it is `IDMVehicle` line for line.
+- `FastIDMVehicle` replaces scalar `np.clip` with comparisons and `np.sqrt` of a float with `math.sqrt`
+  (both correctly rounded: the same value), reads lane coordinates, directions and velocities from the
+  frame index, and finds lane changers into its target lane from a per-target index; otherwise it is
+  `IDMVehicle` line for line.
+
+Vectorised numpy gives each element the value the scalar call gives (same ufunc loops, same BLAS dot);
+tests/test_fast_traffic.py checks this for every lane of every family, and end to end.
 
 No floating-point operation changes order, so states are bit-identical to stock (tests/test_fast_traffic.py
 checks every shipped family x 20 seeds x 200 steps). The ego may be any `Vehicle` subclass (simdrive's

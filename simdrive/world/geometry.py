@@ -88,21 +88,22 @@ def _junction_patches(network: RoadNetwork) -> list[shapely.Geometry]:
 
 
 def _successors(network: RoadNetwork, index) -> tuple[str, ...]:
-    """The lane highway-env continues on for each next road segment: the same index when the lane counts
-    match, else the closest lane (as `RoadNetwork.next_lane_given_next_road`), if within the junction gap
-    and not turning back."""
+    """The lane highway-env continues on for each next road segment (the same index when the lane counts
+    match, else the closest lane, as `RoadNetwork.next_lane_given_next_road`), kept only if it starts within
+    the junction gap, does not turn back, and starts closer to this lane's end than to any sibling lane's
+    end (so that a lane does not "continue" sideways into a lane its neighbour leads to)."""
     _from, _to, _id = index
-    current = network.get_lane(index)
-    end, end_heading = current.position(current.length, 0), current.heading_at(current.length)
+    siblings = network.graph[_from][_to]
+    ends = [lane.position(lane.length, 0) for lane in siblings]
+    end, end_heading = ends[_id], siblings[_id].heading_at(siblings[_id].length)
     found = []
     for _next, lanes in network.graph.get(_to, {}).items():
-        if len(lanes) == len(network.graph[_from][_to]):
-            j = _id
-        else:
-            j = min(range(len(lanes)), key=lambda k: lanes[k].distance(end))
+        j = _id if len(lanes) == len(siblings) else min(range(len(lanes)), key=lambda k: lanes[k].distance(end))
+        start = lanes[j].position(0, 0)
+        gaps = [np.linalg.norm(start - e) for e in ends]
         turn = frames.wrap_angle(lanes[j].heading_at(0) - end_heading)
         # highway-env's intersection exits double as entries: a U-turn "successor" is none
-        if np.linalg.norm(lanes[j].position(0, 0) - end) <= JUNCTION_MAX_GAP and abs(turn) < np.pi / 2:
+        if gaps[_id] <= JUNCTION_MAX_GAP and abs(turn) < np.pi / 2 and gaps[_id] <= min(gaps) + 1e-9:
             found.append(lane_id((_to, _next, j)))
     return tuple(found)
 
