@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test eval bench lint clean
+.PHONY: setup test eval bench lint baselines clean
 
 setup: $(STAMP)
 
@@ -19,14 +19,23 @@ $(STAMP): pyproject.toml
 test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
-# Until the EPDMS runner lands: closed-loop drives of navtest-mini by the reference agents (CSV in runs/eval).
+# The main job: the two-stage EPDMS of the shipped default agent on navtest-mini (runs/navtest-mini/pdm_closed).
 eval: setup
-	$(VENV)/bin/simdrive sim --split navtest-mini --agent human --out runs/eval
-	$(VENV)/bin/simdrive sim --split navtest-mini --agent constant_velocity --out runs/eval
+	$(VENV)/bin/simdrive eval --agent pdm_closed --split navtest-mini --workers 2
 
 bench: setup
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_metrics.py
+	$(VENV)/bin/simdrive bench traffic --vehicles 10 25 50 100 200
+	$(PY) benchmarks/bench_eval.py
+
+# After an intended change of scores: re-evaluate navtest-mini and rewrite the committed baselines.
+baselines: setup
+	for agent in constant_velocity human pdm_closed; do \
+		$(VENV)/bin/simdrive eval --agent $$agent --split navtest-mini --workers 2 --out runs/baselines/$$agent || exit 1; \
+	done
+	$(VENV)/bin/simdrive leaderboard runs/baselines/constant_velocity runs/baselines/human runs/baselines/pdm_closed \
+		--out tests/baselines/navtest-mini
 
 lint: setup
 	$(VENV)/bin/ruff check simdrive agents metrics scenarios tests benchmarks

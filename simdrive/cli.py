@@ -141,6 +141,15 @@ def _forward(module: str, function: str):
     return run
 
 
+def _bench_main(argv: list[str]) -> int:
+    if not argv or argv[0] != "traffic":
+        print("usage: simdrive bench traffic --vehicles N [N ...] [--json]", file=sys.stderr)
+        return 2
+    from simdrive.bench import traffic_main
+
+    return traffic_main(argv[1:])
+
+
 def _cmd_score(args) -> int:
     from simdrive.metrics.scene_file import main as score_main
 
@@ -196,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("leaderboard", "simdrive.report.leaderboard", "leaderboard_main", "merge runs into a ranked table"),
             ("regress", "simdrive.report.regress", "regress_main", "compare scores against a baseline"),
             ("render", "simdrive.render", "render_main", "animate a scene driven by an agent (GIF / MP4)"),
-            ("bench", "simdrive.bench", "bench_main", "benchmarks: `simdrive bench traffic --vehicles N`")):
+            ("bench", "simdrive.cli", "_bench_main", "benchmarks: `simdrive bench traffic --vehicles N [--json]`")):
         forwarded = commands.add_parser(name, help=text, add_help=False)
         forwarded.add_argument("rest", nargs=argparse.REMAINDER)
         forwarded.set_defaults(func=_forward(module, function))

@@ -1,0 +1,28 @@
+"""CI's score regression: re-evaluate navtest-mini with the baseline agents and compare with the committed
+leaderboard (`make baselines` regenerates it after an intended change of scores)."""
+
+import os
+
+from simdrive.eval.runner import build_cache, run_eval
+from simdrive.eval.settings import EvalSettings
+from simdrive.report.leaderboard import write_leaderboard
+from simdrive.report.regress import regress_main
+
+BASELINE = os.path.join(os.path.dirname(__file__), "baselines", "navtest-mini.csv")
+AGENTS = ("constant_velocity", "human", "pdm_closed")
+TOLERANCE = "1e-4"  # identical code gives identical scores; this only absorbs float noise across machines
+
+
+def test_navtest_mini_scores_match_the_committed_baselines(tmp_path, capsys):
+    settings = EvalSettings()
+    build_cache("navtest-mini", settings, cache_root=str(tmp_path / "cache"), workers=2)
+    runs = []
+    for agent in AGENTS:
+        summary = run_eval(agent, "navtest-mini", settings, out=tmp_path / agent, workers=2,
+                           cache_root=str(tmp_path / "cache"))
+        assert summary.invalid == 0
+        runs.append(summary.out)
+    write_leaderboard(runs, str(tmp_path / "leaderboard"))
+    code = regress_main(["--baseline", BASELINE, "--candidate", str(tmp_path / "leaderboard.csv"),
+                         "--tolerance", TOLERANCE])
+    assert code == 0, capsys.readouterr().out
