@@ -57,7 +57,7 @@ def _cmd_sim(args) -> int:
         raise ScenarioError("give exactly one of --scenario TOKEN or --split NAME")
     agent = load_agent(args.agent)
     if args.scenario:
-        result = run_closed_loop(scene(args.scenario), agent, replan_steps=args.replan_steps)
+        result = run_closed_loop(scene(args.scenario), agent, replan_steps=args.replan_steps, traffic=args.traffic)
         ego = result.ego
         print(f"scene {result.token}  agent {result.agent}  {len(result.plans)} plans, {len(ego) - 1} steps "
               f"({ego.time[-1]:.1f} s)")
@@ -77,7 +77,7 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
 
     rows = []
     for ref in tqdm(scenes, desc=f"{agent.name} on {args.split}", unit="scene"):
-        result = run_closed_loop(ref, agent, replan_steps=args.replan_steps)
+        result = run_closed_loop(ref, agent, replan_steps=args.replan_steps, traffic=args.traffic)
         rows.append({"token": ref.token, "family": ref.family, "seed": ref.seed, "agent": agent.name,
                      "progress_m": f"{result.progress:.3f}", "collision": int(result.collision_step is not None),
                      "offroad": int(result.offroad_step is not None),
@@ -175,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default="runs", help="output folder for --split (default runs/)")
     sim.add_argument("--agent", default="constant_velocity", help="agent name or package.module:Class")
     sim.add_argument("--replan-steps", type=int, default=5, help="10 Hz steps between plans (default 5)")
+    sim.add_argument("--traffic", default=None, help="traffic engine: fast (default) or stock (highway-env's own)")
     sim.set_defaults(func=_cmd_sim)
 
     def run_options(command, with_agent: bool):
@@ -219,11 +220,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from simdrive.agents import AgentNotFound
+    from simdrive.world.traffic import UnknownEngine
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ScenarioError, AgentNotFound) as error:
+    except (ScenarioError, AgentNotFound, UnknownEngine) as error:
         print(f"simdrive: error: {error}", file=sys.stderr)
         return 2
 

@@ -75,7 +75,8 @@ class SimDriveEnv(gymnasium.Env):
     def __init__(self, split: str = "navtest-mini", scene: str | None = None, replan_steps: int = 5,
                  observation: ObservationConfig | dict | None = None, render_mode: str | None = None,
                  progress_scale: float = PROGRESS_SCALE, collision_penalty: float = COLLISION_PENALTY,
-                 offroad_penalty: float = OFFROAD_PENALTY, goal_tolerance: float = GOAL_TOLERANCE):
+                 offroad_penalty: float = OFFROAD_PENALTY, goal_tolerance: float = GOAL_TOLERANCE,
+                 traffic: str | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             modes = self.metadata["render_modes"]
             raise ValueError(f"render_mode must be one of {modes} or None, got {render_mode!r}")
@@ -100,6 +101,7 @@ class SimDriveEnv(gymnasium.Env):
         self.collision_penalty = float(collision_penalty)
         self.offroad_penalty = float(offroad_penalty)
         self.goal_tolerance = float(goal_tolerance)
+        self.traffic = traffic  # traffic engine: None for the default ("fast"), or "stock"
         self.observation_space = observation_space(self.observation_config)
         bound = np.broadcast_to(PLAN_BOUND, (PLAN_POSES, 3))
         self.action_space = spaces.Box(-bound, bound, dtype=np.float32)
@@ -115,7 +117,7 @@ class SimDriveEnv(gymnasium.Env):
             "split": "navtest-mini", "scene": None, "replan_steps": 5,
             "observation": ObservationConfig.default_config(), "render_mode": None,
             "progress_scale": PROGRESS_SCALE, "collision_penalty": COLLISION_PENALTY,
-            "offroad_penalty": OFFROAD_PENALTY, "goal_tolerance": GOAL_TOLERANCE,
+            "offroad_penalty": OFFROAD_PENALTY, "goal_tolerance": GOAL_TOLERANCE, "traffic": None,
         }
 
     # -- gymnasium API ---------------------------------------------------------------------------
@@ -126,7 +128,7 @@ class SimDriveEnv(gymnasium.Env):
         if unknown:
             raise ValueError(f"unknown reset options: {', '.join(unknown)} (known: scene, split)")
         chosen = self._choose_scene(options)
-        self.world = World.build(chosen.family, chosen.seed)
+        self.world = World.build(chosen.family, chosen.seed, **({"traffic": self.traffic} if self.traffic else {}))
         self._steps = 0
         self._route_position = self._project()
         self._snapshot = self.world.snapshot()

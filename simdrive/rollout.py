@@ -47,9 +47,9 @@ class ClosedLoopResult:
     route_length: float  # [m] from the start position to the route's end
 
 
-def run_closed_loop(scene: SceneRef, agent: Agent, replan_steps: int = STEPS_PER_PLAN_POSE,
+def run_closed_loop(scene: SceneRef, agent: Agent, replan_steps: int = STEPS_PER_PLAN_POSE, traffic: str | None = None,
                     human_log: HumanLog | None = None, stop_on_collision: bool = False) -> ClosedLoopResult:
-    world = World.from_scene(scene)
+    world = World.from_scene(scene, **({"traffic": traffic} if traffic else {}))
     if agent.privileged and human_log is None:
         human_log = record_human(world)
     agent.reset(SceneInfo(scene.token, scene.family, scene.seed))

@@ -44,3 +44,13 @@ def test_sim_one_scene_reports_what_happened(capsys):
     assert "collision     no" in out
     assert main(["sim", "--scenario", "highway_sparse-001001", "--agent", "nobody"]) == 2
     assert "unknown agent 'nobody'" in capsys.readouterr().err
+
+
+def test_stock_traffic_is_selectable_and_drives_the_same(capsys):
+    """`--traffic stock` runs highway-env's own traffic; the fast engine is bit-identical, so the report is too."""
+    assert main(["sim", "--scenario", "merge-001001", "--agent", "constant_velocity", "--traffic", "stock"]) == 0
+    stock = capsys.readouterr().out
+    assert main(["sim", "--scenario", "merge-001001", "--agent", "constant_velocity"]) == 0
+    assert capsys.readouterr().out == stock
+    assert main(["sim", "--scenario", "merge-001001", "--agent", "constant_velocity", "--traffic", "warp"]) == 2
+    assert "unknown traffic engine 'warp'" in capsys.readouterr().err

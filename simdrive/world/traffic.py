@@ -39,9 +39,13 @@ ENGINES: dict[str, TrafficEngine] = {
 DEFAULT_ENGINE = "fast"
 
 
+class UnknownEngine(ValueError):
+    pass
+
+
 def traffic_engine(name: str) -> TrafficEngine:
     if name not in ENGINES:
-        raise ValueError(f"unknown traffic engine {name!r}; known: {', '.join(sorted(ENGINES))}")
+        raise UnknownEngine(f"unknown traffic engine {name!r}; known: {', '.join(sorted(ENGINES))}")
     return ENGINES[name]
 
 
