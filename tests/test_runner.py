@@ -188,3 +188,16 @@ def test_closed_loop_protocol_scores_the_agents_own_stage_two(split, cache_root,
     assert summary.invalid == 0
     assert all(0.0 <= float(rows[s.token]["score"]) <= 1.0 for s in split_scenes(split))
     assert json.loads((tmp_path / "closed" / "metadata.json").read_text())["protocol"] == "closed-loop"
+
+
+def test_the_cache_key_follows_the_code_and_the_settings(tmp_path, monkeypatch):
+    from simdrive.eval import settings as settings_module
+    from simdrive.eval.cache import cache_dir
+
+    scenes = split_scenes("navtest-mini")
+    base = cache_dir(tmp_path, "navtest-mini", scenes, SETTINGS)
+    assert base == cache_dir(tmp_path, "navtest-mini", scenes, EvalSettings(max_start_points=5, plan_time_limit=9.0))
+    assert base != cache_dir(tmp_path, "navtest-mini", scenes, EvalSettings(max_start_points=6))
+    assert base != cache_dir(tmp_path, "navtest-mini", scenes, EvalSettings(max_start_points=5, traffic="stock"))
+    monkeypatch.setattr(settings_module, "code_version", lambda: "other code")
+    assert base != cache_dir(tmp_path, "navtest-mini", scenes, SETTINGS)

@@ -50,15 +50,27 @@ class EvalSettings:
         return dataclasses.asdict(self)
 
 
+# The sources a scene cache depends on (the simulation, the metrics, the agents, the scenarios); the CLI,
+# the env, reports, rendering and the runner's bookkeeping are not among them.
+_CACHE_SOURCES = {
+    "simdrive": ("types.py", "frames.py", "tracker.py", "rollout.py", "observe.py", "world", "eval/adapter.py",
+                 "eval/cache.py", "eval/startpoints.py", "eval/protocol.py", "eval/settings.py"),
+    "simdrive.metrics": ("",), "simdrive.agents": ("",), "simdrive.scenarios": ("",),
+}
+
+
 def code_version() -> str:
-    """A hash of simdrive's installed source (world, metrics, agents, scenarios): a stale cache is never used."""
+    """A hash of the installed source the scene cache depends on: a stale cache is never used."""
     digest = hashlib.sha256()
-    for package in ("simdrive", "simdrive.metrics", "simdrive.agents", "simdrive.scenarios"):
+    for package, parts in _CACHE_SOURCES.items():
         root = Path(str(resources.files(package)))
-        for path in sorted(root.rglob("*")):
-            if path.suffix in {".py", ".toml"} and "__pycache__" not in path.parts:
-                digest.update(str(path.relative_to(root)).encode())
-                digest.update(path.read_bytes())
+        for part in parts:
+            base = root / part if part else root
+            paths = [base] if base.is_file() else sorted(base.rglob("*"))
+            for path in paths:
+                if path.suffix in {".py", ".toml"} and "__pycache__" not in path.parts:
+                    digest.update(str(path.relative_to(root)).encode())
+                    digest.update(path.read_bytes())
     digest.update(simdrive.__version__.encode())
     return digest.hexdigest()[:16]
 

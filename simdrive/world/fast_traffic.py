@@ -47,9 +47,11 @@ from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
-from highway_env.vehicle.objects import Landmark
+from highway_env.vehicle.objects import Landmark, RoadObject
 
 BROAD_PHASE_SLACK = 1e-6  # [m] added to every broad-phase bound: pruning is conservative, never exact
+_DIRECTION = RoadObject.direction  # the stock properties, which `_FrameIndex.motion_arrays` computes in bulk
+_VELOCITIES = (RoadObject.velocity, Vehicle.velocity)
 
 
 def _clip(x, low, high):
@@ -148,6 +150,7 @@ class _FrameIndex:
         self.eligible = np.array([not isinstance(item, Landmark) for item in self.items], dtype=bool).reshape(-1)
         self.views: dict[int, _LaneView] = {}
         self.motion: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (direction, velocity), as stock's
+        self._motion_arrays: tuple[np.ndarray, np.ndarray] | None = None
         # Lane changers (target lane other than the current lane) by target lane, in list order, for the
         # "someone else is changing into my lane" check; kept current as vehicles decide (`retarget`).
         self.targets: dict = {}
@@ -188,6 +191,39 @@ class _FrameIndex:
             bucket = self.targets.setdefault(new, [])
             bucket.append(k)
             bucket.sort()
+
+    def front(self, me: int, lane: AbstractLane) -> int:
+        """The slot of `neighbours(items[me], lane)[0]`, or -1: the same search, front side only."""
+        view = self.view(lane)
+        values, keys = view.sorted_s, view.sorted_k
+        n = len(values)
+        j = bisect_left(values, view.s[me])
+        while j < n:
+            value = values[j]
+            end = j
+            while end + 1 < n and values[end + 1] == value:
+                end += 1
+            for t in range(end, j - 1, -1):
+                if keys[t] != me:
+                    return keys[t]
+            j = end + 1
+        return -1
+
+    def motion_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(directions, velocities) of all items, rows as `item.direction` and `item.velocity` give them."""
+        arrays = self._motion_arrays
+        if arrays is None:
+            items = self.items
+            headings = np.array([item.heading for item in items], dtype=float).reshape(-1)
+            speeds = np.array([item.speed for item in items], dtype=float).reshape(-1)
+            directions = np.stack([np.cos(headings), np.sin(headings)], axis=1)
+            velocities = speeds[:, None] * directions
+            for k, item in enumerate(items):  # any class with its own direction or velocity keeps it
+                kind = type(item)
+                if kind.direction is not _DIRECTION or kind.velocity not in _VELOCITIES:
+                    directions[k], velocities[k] = item.direction, item.velocity
+            arrays = self._motion_arrays = (directions, velocities)
+        return arrays
 
     def neighbours(self, vehicle, lane: AbstractLane):
         """Stock `neighbour_vehicles` on one lane: front has the smallest s >= s_ego (the last in list order
@@ -288,12 +324,28 @@ class FastRoadMixin:
     _pending: list | None = None
 
     def act(self) -> None:
+        """Everyone's `act`, in list order; `FastIDMVehicle`s decide their lanes in that order (`follow_road`,
+        `change_lane_policy`: the only parts anyone else reads, through `target_lane_index`) and get their
+        steering and acceleration afterwards, all at once (`_batch_controls`): nothing a vehicle reads while
+        deciding (positions, speeds, headings, target lanes) depends on another vehicle's action."""
         self._frame = frame = _FrameIndex(self)
+        batched = not self.neighbour_vehicles_connected_lanes
+        batch = []
         try:
             for k, vehicle in enumerate(self.vehicles):
                 old = getattr(vehicle, "target_lane_index", None)
-                vehicle.act()
+                if batched and type(vehicle) is FastIDMVehicle and vehicle.road is self:
+                    if vehicle.crashed:
+                        continue
+                    vehicle.follow_road()
+                    if vehicle.enable_lane_change:
+                        vehicle.change_lane_policy()
+                    batch.append(k)
+                else:
+                    vehicle.act()
                 frame.retarget(k, old, getattr(vehicle, "target_lane_index", None))
+            if batch:
+                _batch_controls(frame, batch)
         finally:
             self._frame = None
 
@@ -407,6 +459,102 @@ def _step_kinematics(vehicles: list, dt: float) -> None:
         position[1] += dy[k]
         v.heading = new_heading[k]
         v.speed = new_speed[k]
+
+
+def _not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
+    """`utils.not_zero` elementwise (NaN, neither > eps nor >= 0, gives -eps as there)."""
+    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
+
+
+def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
+    """The second half of `FastIDMVehicle.act` (steering, then IDM on the current and target lanes) for the
+    vehicles at `slots` (not crashed, lanes decided), all at once.
+
+    Elementwise the same operations in the same order as `ControlledVehicle.steering_control` and
+    `IDMVehicle.acceleration` (numpy's arcsin/tan/arctan/power give an array's elements the values they give
+    each scalar; `np.vecdot` is `np.dot`'s dot; `np.power(x, 2)` is `x * x`; Python's `min(a, b)` is
+    `b if b < a else a`); the neighbours are stock's (`_FrameIndex.front`).
+    """
+    items, network = frame.items, frame.road.network
+    get_lane, view_of, front_of = network.get_lane, frame.view, frame.front
+    n = len(slots)
+    vehicles = [items[k] for k in slots]
+    # -- steering_control(target_lane_index) -------------------------------------------------------
+    lateral, future_heading = [], []
+    for k, v in zip(slots, vehicles, strict=True):
+        lane = get_lane(v.target_lane_index)
+        view = view_of(lane)
+        lateral.append(view.r[k])
+        future_heading.append(lane.heading_at(view.s[k] + v.speed * v.TAU_PURSUIT))
+    speed = np.array([v.speed for v in vehicles], dtype=float)
+    heading = np.array([v.heading for v in vehicles], dtype=float)
+    length = np.array([v.LENGTH for v in vehicles], dtype=float)
+    max_steering = np.array([v.MAX_STEERING_ANGLE for v in vehicles], dtype=float)
+    kp_lateral = np.array([v.KP_LATERAL for v in vehicles], dtype=float)
+    kp_heading = np.array([v.KP_HEADING for v in vehicles], dtype=float)
+    speed_nz = _not_zero(speed)
+    lateral_speed_command = -kp_lateral * np.array(lateral, dtype=float)
+    heading_command = np.arcsin(np.clip(lateral_speed_command / speed_nz, -1, 1))
+    heading_ref = np.array(future_heading, dtype=float) + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+    heading_rate_command = kp_heading * (((heading_ref - heading) + np.pi) % (2 * np.pi) - np.pi)
+    slip_angle = np.arcsin(np.clip(length / 2 / speed_nz * heading_rate_command, -1, 1))
+    steering = np.clip(np.arctan(2 * np.tan(slip_angle)), -max_steering, max_steering)
+    steering = np.clip(steering, -max_steering, max_steering).tolist()  # act's clip, as stock
+    # -- acceleration(self, front) on the current lane, and on the target lane while changing ----------
+    target_speed = []
+    rows, egos, fronts, gaps_d = [], [], [], []  # rows with a front vehicle: (row, slot, front slot, distance)
+    second = []  # vehicle number of each second row (target lane), rows n, n + 1, ...
+    for i, (k, v) in enumerate(zip(slots, vehicles, strict=True)):
+        lane = v.lane
+        ego_target_speed = getattr(v, "target_speed", 0)
+        if lane and lane.speed_limit is not None:
+            ego_target_speed = _clip(ego_target_speed, 0, lane.speed_limit)
+        target_speed.append(ego_target_speed)
+        f = front_of(k, get_lane(v.lane_index))
+        if f >= 0:
+            s = view_of(lane).s
+            rows.append(i)
+            egos.append(k)
+            fronts.append(f)
+            gaps_d.append(s[f] - s[k])
+        if v.lane_index != v.target_lane_index:
+            f = front_of(k, get_lane(v.target_lane_index))
+            if f >= 0:
+                s = view_of(lane).s
+                rows.append(n + len(second))
+                egos.append(k)
+                fronts.append(f)
+                gaps_d.append(s[f] - s[k])
+            second.append(i)
+    comfort_max = np.array([v.COMFORT_ACC_MAX for v in vehicles], dtype=float)
+    delta = np.array([v.DELTA for v in vehicles], dtype=float)
+    free = comfort_max * (1 - np.power(np.array([max(s, 0) for s in speed.tolist()], dtype=float)
+                                       / np.abs(_not_zero(np.array(target_speed, dtype=float))), delta))
+    owner = np.array(list(range(n)) + second, dtype=np.intp)
+    acceleration = free[owner]
+    if rows:
+        rows_ = np.array(rows, dtype=np.intp)
+        who = owner[rows_]
+        directions, velocities = frame.motion_arrays()
+        egos_, fronts_ = np.array(egos, dtype=np.intp), np.array(fronts, dtype=np.intp)
+        dv = np.vecdot(velocities[egos_] - velocities[fronts_], directions[egos_])
+        v_speed = speed[who]
+        distance_wanted = np.array([vehicles[i].DISTANCE_WANTED for i in who.tolist()], dtype=float)
+        time_wanted = np.array([vehicles[i].TIME_WANTED for i in who.tolist()], dtype=float)
+        comfort_min = np.array([vehicles[i].COMFORT_ACC_MIN for i in who.tolist()], dtype=float)
+        c_max = comfort_max[who]
+        gap = (distance_wanted + v_speed * time_wanted) + v_speed * dv / (2 * np.sqrt(-c_max * comfort_min))
+        ratio = gap / _not_zero(np.array(gaps_d, dtype=float))
+        acceleration[rows_] = acceleration[rows_] - c_max * (ratio * ratio)
+    current = acceleration[:n]
+    if second:
+        picks = np.array(second, dtype=np.intp)
+        first, other = current[picks], acceleration[n:]
+        current[picks] = np.where(other < first, other, first)
+    acc_max = np.array([v.ACC_MAX for v in vehicles], dtype=float)
+    current = np.clip(current, -acc_max, acc_max).tolist()
+    for v, delta_f, a in zip(vehicles, steering, current, strict=True):
+        v.action = {"steering": delta_f, "acceleration": a}
 
 
 class FastRoad(FastRoadMixin, Road):
