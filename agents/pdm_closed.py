@@ -31,13 +31,17 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 from simdrive.agents.base import Agent, Observation
-from simdrive.metrics.adapter import ego_from_states, map_from_world, red_from_signal_states
+from simdrive.metrics.adapter import (
+    cached_map_from_world,
+    history_before,
+    map_from_world,
+    red_from_signal_states,
+)
 from simdrive.metrics.context import FrameContext
 from simdrive.metrics.geometry import convex_intersect
 
 from simdrive import frames, metrics
-from simdrive.eval.adapter import HISTORY_COMFORT_STATES, metric_map
-from simdrive.tracker import BicycleParams, LQRParams, interpolate_plan, principal_value
+from simdrive.tracker import BicycleParams, LQRParams, principal_value, track_plans
 from simdrive.types import PLAN_POSES, SIM_DT, STEPS_PER_PLAN_POSE, Lane, MapGeometry, ObjectType, Snapshot, Trajectory
 
 HORIZON_STEPS = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps of 0.1 s
@@ -494,113 +498,6 @@ def propose(snapshot: Snapshot, idm: IDMParams = DEFAULT_IDM, fractions=SPEED_FR
 # ---------------------------------------------------------------------------------------------------
 
 
-def batch_profiles(poses: np.ndarray, p: LQRParams = DEFAULT_LQR) -> tuple[np.ndarray, np.ndarray]:
-    """`velocity_curvature_profiles` for (K, N, 3) reference poses at once: velocity and curvature (K, N-1)."""
-    dt = p.dt
-    diffs = np.diff(poses, axis=1)
-    xy = diffs[..., :2]
-    dheading = principal_value(diffs[..., 2])
-    kk, m = diffs.shape[:2]
-    headings = poses[:, :-1, 2]
-    lower = np.tril(np.ones((m, m)), k=-1)
-    a = np.zeros((kk, 2 * m, m))
-    c, s = np.cos(headings), np.sin(headings)
-    a[:, 0::2, 0] = c * dt
-    a[:, 1::2, 0] = s * dt
-    a[:, 0::2, 1:] = c[:, :, None] * dt**2 * lower[None, :, :-1]
-    a[:, 1::2, 1:] = s[:, :, None] * dt**2 * lower[None, :, :-1]
-    band = np.zeros((m - 2, m - 1))
-    idx = np.arange(m - 2)
-    band[idx, idx], band[idx, idx + 1] = -1.0, 1.0
-    reg = np.hstack((np.zeros((m - 2, 1)), band))
-    at = np.swapaxes(a, 1, 2)
-    sol = np.linalg.solve(at @ a + p.jerk_penalty * (reg.T @ reg), (at @ xy.reshape(kk, -1, 1)))[..., 0]
-    velocity = sol[:, :1] + np.concatenate([np.zeros((kk, 1)), np.cumsum(sol[:, 1:] * dt, axis=1)], axis=1)
-    cm = np.broadcast_to(np.tril(np.ones((m, m))), (kk, m, m)).copy()
-    cm[:, :, 0] = velocity * dt
-    cm[:, 1:, 1:] *= (velocity[:, 1:] * dt**2)[:, :, None]
-    q = p.curvature_rate_penalty * np.eye(m)
-    q[0, 0] = 1e-10
-    ct = np.swapaxes(cm, 1, 2)
-    sol_k = np.linalg.solve(ct @ cm + q, ct @ dheading[..., None])[..., 0]
-    curvature = sol_k[:, :1] + np.concatenate([np.zeros((kk, 1)), np.cumsum(sol_k[:, 1:] * dt, axis=1)], axis=1)
-    return velocity, curvature
-
-
-def _wrap(angle):
-    return np.arctan2(np.sin(angle), np.cos(angle))
-
-
-def track_plans(initial_state: np.ndarray, plans_ego: np.ndarray, n_steps: int = HORIZON_STEPS,
-                params: LQRParams = DEFAULT_LQR, bicycle: BicycleParams = DEFAULT_BICYCLE) -> np.ndarray:
-    """`simdrive.tracker.track_plan` for K plans (K, 8, 3) from one state: (K, n_steps + 1, 6) states."""
-    initial_state = np.asarray(initial_state, dtype=np.float64)
-    refs = np.stack([interpolate_plan(plan, initial_state[:3], dt=params.dt) for plan in plans_ego])
-    vel, curv = batch_profiles(refs, params)
-    kk, n_vel = vel.shape
-    n_ref = refs.shape[1]
-    dt, horizon = params.dt, params.tracking_horizon
-    q0, q1, q2 = params.q_lateral
-    inv_l = 1.0 / bicycle.wheelbase
-    states = np.empty((kk, n_steps + 1, 6))
-    states[:, 0] = initial_state[:6]
-    x, y, h, v, a, steer = (np.full(kk, float(value)) for value in initial_state[:6])
-    rows = np.arange(kk)
-    for step in range(n_steps):
-        rx, ry, rh = refs[:, min(step, n_ref - 1)].T
-        st = min(step, n_vel - 1)
-        lateral_error = -(x - rx) * np.sin(rh) + (y - ry) * np.cos(rh)
-        heading_error = (h - rh + np.pi) % (2 * np.pi) - np.pi
-        ref_idx = min(st + horizon, n_vel - 1)
-        v_ref = vel[:, ref_idx]
-        stopping = (v_ref <= params.stopping_velocity) & (v <= params.stopping_velocity)
-        b_long = horizon * dt
-        accel_cmd = -b_long * params.q_longitudinal * (v - v_ref) / (
-            b_long * params.q_longitudinal * b_long + params.r_longitudinal)
-        a01 = np.zeros(kk)
-        a02 = np.zeros(kk)
-        a12 = np.zeros(kk)
-        b0 = np.zeros(kk)
-        b1 = np.zeros(kk)
-        b2 = 0.0
-        g0 = np.zeros(kk)
-        g1 = np.zeros(kk)
-        for k in range(horizon):
-            vdt = (v + accel_cmd * dt * k) * dt
-            idx = st + k
-            kappa = curv[rows, idx if idx < ref_idx else ref_idx]
-            vdtl = vdt * inv_l
-            a02 = a02 + vdt * a12
-            a01 = a01 + vdt
-            a12 = a12 + vdtl
-            b0 = b0 + vdt * b1
-            b1 = b1 + vdtl * b2
-            b2 = b2 + dt
-            g0 = g0 + vdt * g1
-            g1 = g1 - vdt * kappa
-        e0 = lateral_error + a01 * heading_error + a02 * steer + g0
-        e1 = _wrap(heading_error + a12 * steer + g1)
-        e2 = _wrap(steer)
-        bqb = q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2
-        bqe = q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2
-        steer_rate_cmd = -bqe / (bqb + params.r_lateral)
-        accel_cmd = np.where(stopping, -params.stopping_proportional_gain * (v - v_ref), accel_cmd)
-        steer_rate_cmd = np.where(stopping, 0.0, steer_rate_cmd)
-        # the bicycle (simdrive.tracker.propagate)
-        bdt = bicycle.dt
-        new_a = a + bdt / (bdt + bicycle.accel_time_constant) * (accel_cmd - a)
-        rate = bdt / (bdt + bicycle.steering_time_constant) * steer_rate_cmd
-        x, y, h = (x + v * np.cos(h) * bdt, y + v * np.sin(h) * bdt,
-                   (h + v * np.tan(steer) / bicycle.wheelbase * bdt + np.pi) % (2 * np.pi) - np.pi)
-        v = v + new_a * bdt
-        clamped = v <= 0.0
-        v = np.where(clamped, 0.0, v)
-        a = np.where(clamped & (new_a < 0.0), 0.0, new_a)
-        steer = np.clip(steer + rate * bdt, -bicycle.max_steering_angle, bicycle.max_steering_angle)
-        states[:, step + 1] = np.stack([x, y, h, v, a, steer], axis=1)
-    return states
-
-
 def metric_ego(states: np.ndarray, dt: float = SIM_DT, wheelbase: float = frames.EGO_WHEELBASE) -> metrics.EgoStates:
     """Simulated bicycle states (T, 6) as the metrics' EgoStates (as the world records the ego)."""
     speed, steer = states[:, 3], states[:, 5]
@@ -623,11 +520,6 @@ def ego_state(snapshot: Snapshot) -> np.ndarray:
 
 def plans_in_ego_frame(snapshot: Snapshot, proposals: list[Proposal]) -> np.ndarray:
     return np.stack([frames.poses_to_local(p.plan_poses_world(), snapshot.ego_pose) for p in proposals])
-
-
-def _history(snapshot: Snapshot) -> metrics.EgoStates | None:
-    past = snapshot.ego[max(0, len(snapshot.ego) - 1 - HISTORY_COMFORT_STATES):len(snapshot.ego) - 1]
-    return ego_from_states(past, name="history") if len(past) else None
 
 
 def _red(snapshot: Snapshot, n_steps: int) -> np.ndarray | None:
@@ -685,7 +577,7 @@ def scoring_map(snapshot: Snapshot) -> metrics.MapGeometry:
     world_map, route = snapshot.map, snapshot.route
     if max(float(np.hypot(*np.diff(lane.centerline, axis=0).T).sum()) for lane in world_map.lanes[:64]) \
             < WINDOW_MIN_LANE:
-        return metric_map(world_map, route)
+        return cached_map_from_world(world_map, route)
     tile = tuple(np.floor(snapshot.ego_pose[:2] / WINDOW_TILE).astype(int).tolist())
     key = (id(world_map), id(route), tile)
     cached = _WINDOWS.get(key)
@@ -707,7 +599,7 @@ def score_proposals(snapshot: Snapshot, proposals: list[Proposal], objects: metr
     if simulated is None:
         simulated = track_plans(ego_state(snapshot), plans_in_ego_frame(snapshot, proposals))
     world_map = scoring_map(snapshot)
-    history = _history(snapshot)
+    history = history_before(snapshot.ego)
     red = _red(snapshot, simulated.shape[1])
     contexts = [FrameContext(metrics.FrameInputs(ego=metric_ego(s), objects=objects, map=world_map, red=red,
                                                  history=history)) for s in simulated]

@@ -23,6 +23,8 @@ import numpy as np
 from .inputs import DT, EgoStates, MapGeometry, Objects
 
 _TYPE_NAMES = {0: "vehicle", 1: "static"}
+HISTORY_STATES = 14  # NAVSIM prepends t = -1.4 .. -0.1 s to the simulated states for history comfort
+_MAPS: dict = {}
 
 
 def ego_from_states(states, dt: float = DT, **dimensions) -> EgoStates:
@@ -115,6 +117,24 @@ def map_from_world(map_geometry, route) -> MapGeometry:
         connectors=[lane.polygon for lane, _ in connectors],
         connector_on_route=[bool(lane.on_route) or lane.id in route_ids for lane, _ in connectors],
     )
+
+
+def cached_map_from_world(map_geometry, route) -> MapGeometry:
+    """`map_from_world`, built once per process for each map object and route: maps are immutable and
+    shared, and a route is fixed by its lanes (copies of a world carry equal routes)."""
+    key = (id(map_geometry), tuple(route.lane_ids))
+    cached = _MAPS.get(key)
+    if cached is None or cached[0] is not map_geometry:  # the map is held, so its id is never reused
+        cached = (map_geometry, map_from_world(map_geometry, route))
+        _MAPS[key] = cached
+    return cached[1]
+
+
+def history_before(states):
+    """The last `HISTORY_STATES` states before the current (last) one of an ego history, or None."""
+    count = len(states)
+    past = states[max(0, count - 1 - HISTORY_STATES):count - 1]
+    return ego_from_states(past, name="history") if len(past) else None
 
 
 def red_from_signal_states(map_geometry, signal_states_per_step: Sequence) -> np.ndarray:

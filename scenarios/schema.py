@@ -10,13 +10,12 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-RoadKind = Literal["highway", "merge", "exit", "roundabout", "intersection"]
+RoadKind = Literal["highway", "merge", "exit", "roundabout", "intersection", "two_way"]
+SignalState = Literal["green", "yellow", "red"]
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
 
 
 class Range(_Strict):
@@ -40,6 +39,67 @@ class Range(_Strict):
     def _ordered(self):
         if not self.high >= self.low:
             raise ValueError(f"range high {self.high} is below low {self.low}")
+        return self
+
+
+class ApproachSignal(_Strict):
+    """One signalised approach: its green starts `green_start` seconds into the cycle and lasts `green`
+    seconds, then `yellow` (default: the table's), then red for the rest of the cycle."""
+
+    green_start: Annotated[float, Field(ge=0.0)] = 0.0  # [s] into the cycle
+    green: Annotated[float, Field(gt=0.0)] = 10.0  # [s]
+    yellow: Annotated[float, Field(ge=0.0)] | None = None  # [s]; None: SignalParams.yellow
+
+
+class SignalParams(_Strict):
+    """Traffic lights at an intersection (`road = "intersection"`): a fixed-time controller with one signal
+    per approach, keyed by the approach's entry node (`o0` .. `o3`); approaches not listed are not signalised.
+    `phase` is the cycle time at t = 0 [s], drawn per scene (offsets the whole plan)."""
+
+    cycle: Annotated[float, Field(gt=0.0, le=300.0)] = 50.0  # [s]
+    yellow: Annotated[float, Field(ge=0.0)] = 4.0  # [s] default yellow of every approach
+    phase: Range = Range(low=0.0, high=0.0)  # [s] cycle time at scene t = 0
+    approaches: dict[str, ApproachSignal]
+
+    @model_validator(mode="after")
+    def _fits(self):
+        if not self.approaches:
+            raise ValueError("signals.approaches must name at least one approach")
+        for name, approach in self.approaches.items():
+            yellow = self.yellow if approach.yellow is None else approach.yellow
+            if approach.green_start + approach.green + yellow > self.cycle + 1e-9:
+                raise ValueError(f"approach {name!r}: green_start + green + yellow exceeds the cycle {self.cycle}")
+        return self
+
+
+class LeaderParams(_Strict):
+    """A vehicle placed `gap` metres (centre to centre) ahead of the ego on its start lane, driving at `speed`
+    (0: stopped) and wanting no more; `lane_change` lets it change lanes (MOBIL)."""
+
+    gap: Range = Range(low=30.0, high=30.0)  # [m]
+    speed: Range = Range(low=5.0, high=5.0)  # [m/s]
+    lane_change: bool = False
+
+    @model_validator(mode="after")
+    def _positive(self):
+        if self.gap.low < 6.0 or self.speed.low < 0.0:
+            raise ValueError("leader gap must be at least 6 m and its speed not negative")
+        return self
+
+
+class CutInParams(_Strict):
+    """A vehicle in the lane beside the ego's start lane (`side`), `gap` metres ahead of the ego, that moves
+    into the ego's lane at scene time `start` [s] (negative: during the warm-up)."""
+
+    side: Literal["left", "right"] = "left"
+    gap: Range = Range(low=12.0, high=12.0)  # [m] centre to centre, along the lane
+    speed: Range = Range(low=20.0, high=20.0)  # [m/s]
+    start: Range = Range(low=0.0, high=0.0)  # [s]
+
+    @model_validator(mode="after")
+    def _positive(self):
+        if self.gap.low < 0.0 or self.speed.low < 0.0:
+            raise ValueError("cut-in gap and speed must not be negative")
         return self
 
 
@@ -90,6 +150,9 @@ class TrafficParams(_Strict):
     speed: Range = Range(low=20.0, high=26.0)  # [m/s] initial and desired speeds
     idm: IDMParams = IDMParams()
     mobil: MOBILParams = MOBILParams()
+    leader: LeaderParams | None = None  # a slow or stopped vehicle ahead of the ego
+    cut_in: CutInParams | None = None  # a vehicle cutting in close ahead of the ego
+    oncoming: Annotated[float, Field(ge=0.0, le=200.0)] | None = None  # two_way: inflow density [veh/km]
 
     @model_validator(mode="after")
     def _speed(self):
@@ -126,6 +189,19 @@ class FamilySpec(_Strict):
     # [s] simulated before t = 0: 1.5 s of history for the frame at t = 0 and for NAVSIM's `prev` frame at -0.5 s
     warmup: Annotated[float, Field(ge=2.0, le=30.0)] = 2.0
     duration: Annotated[float, Field(ge=4.0, le=120.0)] = 12.0  # [s] scene length after t = 0
+    signals: SignalParams | None = None  # traffic lights (intersection roads only)
+
+    @model_validator(mode="after")
+    def _signals_on_intersections(self):
+        if self.signals is not None:
+            if self.road != "intersection":
+                raise ValueError(f"signals need road = 'intersection', not {self.road!r}")
+            unknown = sorted(set(self.signals.approaches) - {"o0", "o1", "o2", "o3"})
+            if unknown:
+                raise ValueError(f"signals.approaches: unknown approach {unknown[0]!r} (known: o0, o1, o2, o3)")
+        if self.traffic.oncoming is not None and self.road != "two_way":
+            raise ValueError("traffic.oncoming needs road = 'two_way'")
+        return self
 
 
 class SplitEntry(_Strict):

@@ -145,12 +145,11 @@ def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: 
 def episode_flags(ego: EgoStates, objects, world_map: MapGeometry, route: Route):
     """Per-step flags (FLAG_NAMES -> (T,) bool) and the ids the ego box overlaps, from `simdrive.metrics`."""
     from simdrive import metrics
-    from simdrive.eval.adapter import metric_map
-    from simdrive.metrics.adapter import ego_from_states, objects_from_frames
+    from simdrive.metrics.adapter import cached_map_from_world, ego_from_states, objects_from_frames
     from simdrive.metrics.lanes import centerline_deviation
 
     inputs = metrics.FrameInputs(ego=ego_from_states(ego), objects=objects_from_frames(objects),
-                                 map=metric_map(world_map, route))
+                                 map=cached_map_from_world(world_map, route))
     ctx = metrics.FrameContext(inputs)
     hits = ctx.collision_hits
     areas = ctx.areas

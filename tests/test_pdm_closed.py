@@ -13,13 +13,12 @@ from simdrive.agents.pdm_closed import (
     project_on_polyline,
     propose,
     score_proposals,
-    track_plans,
 )
 from simdrive.scenarios import scene
 
 from simdrive import frames
 from simdrive.rollout import agent_observation, run_closed_loop
-from simdrive.tracker import track_plan
+from simdrive.tracker import track_plan, track_plans
 from simdrive.world import World
 
 

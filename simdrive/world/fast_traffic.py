@@ -63,6 +63,16 @@ def _clip(x, low, high):
     return x
 
 
+def _not_zero_scalar(x, eps: float = 1e-2):
+    """`utils.not_zero`, the same comparisons."""
+    if abs(x) > eps:
+        return x
+    elif x >= 0:
+        return eps
+    else:
+        return -eps
+
+
 def lane_coordinates(lane: AbstractLane, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(longitudinal, lateral) of many points on one lane, bit-identical to `lane.local_coordinates` per point.
 
@@ -151,6 +161,8 @@ class _FrameIndex:
         self.views: dict[int, _LaneView] = {}
         self.motion: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (direction, velocity), as stock's
         self._motion_arrays: tuple[np.ndarray, np.ndarray] | None = None
+        self.powers: dict = {}  # (base, exponent) -> np.power(base, exponent)
+        self.dvs: dict[tuple[int, int], float] = {}  # (ego slot, front slot) -> projected speed difference
         # Lane changers (target lane other than the current lane) by target lane, in list order, for the
         # "someone else is changing into my lane" check; kept current as vehicles decide (`retarget`).
         self.targets: dict = {}
@@ -208,6 +220,30 @@ class _FrameIndex:
                     return keys[t]
             j = end + 1
         return -1
+
+    def slot_of(self, item) -> int:
+        """The item's slot in this frame, or -1 where it is not one of the frame's items."""
+        k = self.slot.get(id(item), -1)
+        if k >= 0 and self.items[k] is not item:
+            return -1
+        return k
+
+    def power(self, base, exponent):
+        """`np.power(base, exponent)` of two scalars, memoised for the frame (a pure function of its inputs)."""
+        key = (base, exponent)
+        value = self.powers.get(key)
+        if value is None:
+            value = self.powers[key] = np.power(base, exponent)
+        return value
+
+    def dv(self, k_ego: int, k_front: int) -> float:
+        """`np.dot(ego.velocity - front.velocity, ego.direction)` for the items at two slots, memoised."""
+        key = (k_ego, k_front)
+        value = self.dvs.get(key)
+        if value is None:
+            directions, velocities = self.motion_arrays()
+            value = self.dvs[key] = float(np.dot(velocities[k_ego] - velocities[k_front], directions[k_ego]))
+        return value
 
     def motion_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(directions, velocities) of all items, rows as `item.direction` and `item.velocity` give them."""
@@ -756,26 +792,31 @@ class FastIDMVehicle(IDMVehicle):
         if lane and lane.speed_limit is not None:
             ego_target_speed = _clip(ego_target_speed, 0, lane.speed_limit)
         speed = ego_vehicle.speed
-        acceleration = self.COMFORT_ACC_MAX * (
-            1 - np.power(max(speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA))
+        base = max(speed, 0) / abs(_not_zero_scalar(ego_target_speed))
+        frame = _frame(self.road) if ego_vehicle.road is self.road else None
+        if frame is None:
+            acceleration = self.COMFORT_ACC_MAX * (1 - np.power(base, self.DELTA))
+        else:
+            acceleration = self.COMFORT_ACC_MAX * (1 - frame.power(base, self.DELTA))
         if front_vehicle:
-            frame = self.road._frame if ego_vehicle.road is self.road else None
             if frame is None:
                 d = ego_vehicle.lane_distance_to(front_vehicle)
                 gap = self.desired_gap(ego_vehicle, front_vehicle)
             else:
-                view, slot = frame.view(lane), frame.slot
-                k_front, k_ego = slot.get(id(front_vehicle)), slot.get(id(ego_vehicle))
-                if k_front is None or k_ego is None:
+                k_front, k_ego = frame.slot_of(front_vehicle), frame.slot_of(ego_vehicle)
+                if k_front < 0 or k_ego < 0:
                     d = frame.coordinates(lane, front_vehicle)[0] - frame.coordinates(lane, ego_vehicle)[0]
+                    direction, velocity = frame.direction_velocity(ego_vehicle)
+                    dv = np.dot(velocity - frame.direction_velocity(front_vehicle)[1], direction)
                 else:
-                    d = view.s[k_front] - view.s[k_ego]
-                direction, velocity = frame.direction_velocity(ego_vehicle)
-                dv = np.dot(velocity - frame.direction_velocity(front_vehicle)[1], direction)
+                    s = frame.view(lane).s
+                    d = s[k_front] - s[k_ego]
+                    dv = frame.dv(k_ego, k_front)
                 # desired_gap; np.sqrt of a float is the correctly rounded square root, as math.sqrt
                 gap = (self.DISTANCE_WANTED + speed * self.TIME_WANTED
                        + speed * dv / (2 * math.sqrt(-self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN)))
-            acceleration -= self.COMFORT_ACC_MAX * np.power(gap / utils.not_zero(d), 2)
+            ratio = gap / _not_zero_scalar(d)
+            acceleration -= self.COMFORT_ACC_MAX * (ratio * ratio)  # np.power(x, 2) is x * x, bit for bit
         return acceleration
 
     def desired_gap(self, ego_vehicle, front_vehicle=None, projected: bool = True) -> float:
@@ -785,8 +826,12 @@ class FastIDMVehicle(IDMVehicle):
         d0 = self.DISTANCE_WANTED
         tau = self.TIME_WANTED
         ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
-        direction, velocity = frame.direction_velocity(ego_vehicle)
-        dv = np.dot(velocity - frame.direction_velocity(front_vehicle)[1], direction)
+        k_ego, k_front = frame.slot_of(ego_vehicle), frame.slot_of(front_vehicle)
+        if k_ego < 0 or k_front < 0:
+            direction, velocity = frame.direction_velocity(ego_vehicle)
+            dv = np.dot(velocity - frame.direction_velocity(front_vehicle)[1], direction)
+        else:
+            dv = frame.dv(k_ego, k_front)
         return d0 + ego_vehicle.speed * tau + ego_vehicle.speed * dv / (2 * math.sqrt(ab))
 
     def change_lane_policy(self) -> None:

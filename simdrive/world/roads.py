@@ -35,6 +35,7 @@ class RoadLayout:
     obstacles: list[np.ndarray] = field(default_factory=list)  # static objects (highway-env positions)
     connector_edges: frozenset[tuple[str, str]] = frozenset()  # edges that cross an intersection area
     exit_nodes: tuple[str, ...] = ()  # where traffic may be routed to (empty: follow the road)
+    inflow_lanes: tuple[tuple[str, str, int], ...] = ()  # lanes fed with new traffic ahead of the ego (two_way)
 
     def make_road(self, np_random, road_class: type[Road] = Road,
                   regulated_road_class: type[RegulatedRoad] = RegulatedRoad) -> Road:
@@ -139,8 +140,22 @@ def intersection(params: RoadParams) -> RoadLayout:
     return RoadLayout(network, regulated=True, connector_edges=connectors, exit_nodes=("o0", "o1", "o2", "o3"))
 
 
+def two_way(params: RoadParams) -> RoadLayout:
+    """A straight two-way road, one lane per direction (right-hand traffic): `w0 -> e0` eastbound at
+    y_hw = 0 and the oncoming `e1 -> w1` just left of it (y_hw = -4), separated by a striped centre line,
+    so the oncoming lane may be used to overtake. The two directions are separate edges with dead ends
+    (no U-turns); the oncoming lane is fed with new traffic ahead of the ego (`inflow_lanes`)."""
+    s, c, n = LineType.STRIPED, LineType.CONTINUOUS_LINE, LineType.NONE
+    network = RoadNetwork()
+    length, limit = params.length, params.speed_limit
+    network.add_lane("w0", "e0", StraightLane([0.0, 0.0], [length, 0.0], line_types=[s, c], speed_limit=limit))
+    network.add_lane("e1", "w1", StraightLane([length, -LANE_WIDTH], [0.0, -LANE_WIDTH], line_types=[n, c],
+                                              speed_limit=limit))
+    return RoadLayout(network, inflow_lanes=(("e1", "w1", 0),))
+
+
 BUILDERS = {"highway": highway, "merge": merge, "exit": exit_road, "roundabout": roundabout,
-            "intersection": intersection}
+            "intersection": intersection, "two_way": two_way}
 
 
 def build_layout(kind: str, params: RoadParams) -> RoadLayout:
