@@ -20,7 +20,10 @@ describes exactly these):
   `polyline_points` points evenly spaced along its arc length (a lane that leaves and re-enters the
   disc gives one piece per visit). Order: on-route pieces first, then by distance of the piece to the
   ego, then by lane id.
-- `map_features` (max_polylines, 3) float32: [on_route, in_intersection, speed_limit (m/s)].
+- `map_features` (max_polylines, 4) float32: [on_route, in_intersection, speed_limit (m/s), signal]: `signal`
+  is the state of the traffic light controlling the lane (0 none, 1 green, 2 yellow, 3 red): that of its
+  stop line for a signalised approach lane (so the ego's next stop line shows on the lane it drives in) and
+  for the connector lanes after it.
 - `map_mask` (max_polylines,) int8.
 - `command` Discrete(4): `simdrive.types.Command` (left, straight, right, unknown), as np.int64.
 - `bev` (3, H, W) uint8 in {0, 1}, only when `config.bev`: channel 0 drivable area, 1 on-route lanes,
@@ -56,7 +59,8 @@ SPEED_LIMIT_BOUND = 100.0  # [m/s]
 
 EGO_FEATURES = ("x", "y", "heading", "vx", "vy", "ax", "ay", "yaw_rate", "steering")
 OBJECT_FEATURES = ("x", "y", "heading", "length", "width", "vx", "vy", "is_static")
-MAP_FEATURES = ("on_route", "in_intersection", "speed_limit")
+MAP_FEATURES = ("on_route", "in_intersection", "speed_limit", "signal")
+SIGNAL_CODES = {"green": 1.0, "yellow": 2.0, "red": 3.0}  # the `signal` map feature; 0: no traffic light
 BEV_CHANNELS = ("drivable", "route", "objects")
 
 
@@ -163,7 +167,7 @@ def _bounds(config: ObservationConfig) -> dict[str, tuple[np.ndarray, np.ndarray
         "ego_history": (-ego, ego),
         "objects": (objects_low, objects_high),
         "map_polylines": (np.array([-m, -m]), np.array([m, m])),
-        "map_features": (np.zeros(3), np.array([1.0, 1.0, SPEED_LIMIT_BOUND])),
+        "map_features": (np.zeros(len(MAP_FEATURES)), np.array([1.0, 1.0, SPEED_LIMIT_BOUND, 3.0])),
     }
 
 
@@ -259,9 +263,27 @@ def _resample(piece: np.ndarray, count: int) -> np.ndarray:
     return np.stack([np.interp(stations, arc, piece[:, k]) for k in (0, 1)], axis=-1)
 
 
+def lane_signals(world_map) -> dict[str, float]:
+    """Lane id -> `signal` code of the lanes a traffic light controls: the approach lanes that end at a stop line
+    and the connectors after it (lanes without a light are left out)."""
+    if not world_map.stop_lines:
+        return {}
+    states = dict(world_map.signal_states)
+    codes = {}
+    for stop in world_map.stop_lines:
+        code = SIGNAL_CODES.get(states.get(stop.signal_id), 0.0)
+        for lane_id in stop.connector_ids:
+            codes[lane_id] = code
+        for lane in world_map.lanes:  # the approach lane: the one whose end is the stop line's midpoint
+            if not lane.in_intersection and np.hypot(*(lane.centerline[-1] - stop.line.mean(axis=0))) < 0.5:
+                codes[lane.id] = code
+    return codes
+
+
 def map_polylines(snapshot: Snapshot, config: ObservationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(K, polyline_points, 2) ego-frame centerline pieces and their (K, 3) features, K <= max_polylines."""
+    """(K, polyline_points, 2) ego-frame centerline pieces and their (K, 4) features, K <= max_polylines."""
     pose = snapshot.ego_pose
+    signals = lane_signals(snapshot.map)
     entries = []
     for lane in snapshot.map.lanes:
         local = to_local(lane.centerline, pose)
@@ -274,7 +296,7 @@ def map_polylines(snapshot: Snapshot, config: ObservationConfig) -> tuple[np.nda
     features = np.zeros((len(entries), len(MAP_FEATURES)))
     for row, (_, piece, lane) in enumerate(entries):
         points[row] = _resample(piece, config.polyline_points)
-        features[row] = [float(lane.on_route), float(lane.in_intersection), lane.speed_limit]
+        features[row] = [float(lane.on_route), float(lane.in_intersection), lane.speed_limit, signals.get(lane.id, 0.0)]
     return points, features
 
 
@@ -366,6 +388,6 @@ def build_observation(snapshot: Snapshot, config: ObservationConfig | None = Non
 
 __all__ = [
     "ObservationConfig", "BevFrame", "observation_space", "build_observation", "ego_history",
-    "nearby_objects", "map_polylines", "bev_raster", "EGO_FEATURES", "OBJECT_FEATURES", "MAP_FEATURES",
-    "BEV_CHANNELS",
+    "nearby_objects", "map_polylines", "lane_signals", "bev_raster", "EGO_FEATURES", "OBJECT_FEATURES",
+    "MAP_FEATURES", "SIGNAL_CODES", "BEV_CHANNELS",
 ]

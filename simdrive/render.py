@@ -53,6 +53,7 @@ COLOURS = {
     "outline": (20, 20, 24), "plan": (70, 235, 255), "executed": (255, 140, 30), "human": (255, 105, 200),
     "failed": (230, 40, 40), "failed_dim": (120, 50, 54), "panel": (26, 28, 32), "text": (240, 240, 240),
     "muted": (140, 144, 150), "chip": (48, 52, 58), "timeline": (60, 64, 70),
+    "signal_green": (40, 210, 80), "signal_yellow": (250, 210, 40), "signal_red": (235, 40, 40),
 }
 HEADER_PX = 58
 HEADER_PAD = 8
@@ -80,6 +81,7 @@ class Episode:
     collided_ids: tuple[tuple[int, ...], ...]  # (T,) ids of the objects the ego box overlaps
     map: MapGeometry
     route: Route
+    signal_states: tuple = ()  # (T,) the (signal id, state) pairs at each state; () without traffic lights
 
     def __len__(self) -> int:
         return len(self.steps)
@@ -119,7 +121,7 @@ def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: 
     last = world.end_step if max_steps is None else min(world.end_step, first + int(max_steps))
     if last <= first:
         raise ValueError(f"scene {token}: nothing to drive from step {first} to step {last}")
-    objects = [world.objects()]
+    objects, signal_states = [world.objects()], [world.signal_states()]
     plans, plan_steps = [], []
     plan_world, plan_step = None, first
     while world.step_count < last:
@@ -132,6 +134,7 @@ def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: 
         plan_steps.append(plan_step)
         world.step()
         objects.append(world.objects())
+        signal_states.append(world.signal_states())
     plans.append(plan_world)
     plan_steps.append(plan_step)
     ego = world.ego_record.states(first, world.step_count + 1)
@@ -139,7 +142,8 @@ def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: 
     flags, collided = episode_flags(ego, objects, world.map, world.route)
     return Episode(token=ref.token, agent=agent.name, steps=steps, ego=ego, objects=tuple(objects),
                    plans=tuple(plans), plan_steps=np.array(plan_steps), human=log.states(first, steps[-1] + 1),
-                   flags=flags, collided_ids=collided, map=world.map, route=world.route)
+                   flags=flags, collided_ids=collided, map=world.map, route=world.route,
+                   signal_states=tuple(signal_states) if world.signals is not None else ())
 
 
 def episode_flags(ego: EgoStates, objects, world_map: MapGeometry, route: Route):
@@ -347,6 +351,11 @@ class _Renderer:
         image.paste(layer, (0, self.header))
         draw = ImageDraw.Draw(image)
         thick = max(2, round(0.5 / self.res))
+        if ep.signal_states:  # stop lines in their signal's colour at this step
+            states = dict(ep.signal_states[index])
+            for stop in ep.map.stop_lines:
+                colour = COLOURS.get(f"signal_{states.get(stop.signal_id)}", COLOURS["muted"])
+                draw.line(view.flat(stop.line), fill=colour, width=max(3, thick + 1))
         # the human's whole path, then the ego's executed path so far
         draw.line(view.flat(ep.human.center), fill=COLOURS["human"], width=max(1, thick - 1), joint="curve")
         if index > 0:

@@ -191,7 +191,10 @@ class StopLine(_ArrayRecord):
 
 @dataclass(frozen=True)
 class MapGeometry:
-    """The static map plus the signal states at the snapshot's time (empty until traffic lights exist)."""
+    """The static map plus the signal states at the snapshot's time (empty without traffic lights).
+
+    stop_lines: one per signalised approach lane, at the entry of its connectors; signal_states: the state of
+    every signal at the snapshot's step (the world shares one map object per distinct set of states)."""
 
     lanes: tuple[Lane, ...]
     intersections: tuple[shapely.Polygon, ...]
@@ -228,14 +231,18 @@ class Route(_ArrayRecord):
 
 @dataclass(frozen=True)
 class Rollout:
-    """A plan executed in the world: the ego's states and the other objects at each of the same steps."""
+    """A plan executed in the world: the ego's states and the other objects at each of the same steps, and the
+    signal states (`MapGeometry.signal_states`) at each of them (empty: a world without traffic lights)."""
 
     ego: EgoStates
     objects: tuple[ObjectStates, ...]
+    signal_states: tuple[tuple[tuple[str, str], ...], ...] = ()
 
     def __post_init__(self):
         if len(self.ego) != len(self.objects):
             raise ValueError(f"Rollout: {len(self.ego)} ego states but {len(self.objects)} object steps")
+        if self.signal_states and len(self.signal_states) != len(self.objects):
+            raise ValueError(f"Rollout: {len(self.objects)} steps but {len(self.signal_states)} signal steps")
 
 
 @dataclass(frozen=True)

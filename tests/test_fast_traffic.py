@@ -13,6 +13,7 @@ import copy
 
 import numpy as np
 import pytest
+from highway_env.road.lane import StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
@@ -29,6 +30,7 @@ from simdrive.world.fast_traffic import (
     FastRoad,
     lane_coordinates,
     lane_distances_with_heading,
+    straight_lane_distances,
     sweep_pairs,
 )
 from simdrive.world.roads import build_layout
@@ -139,6 +141,40 @@ def test_batched_closest_lane_is_stock():
             assert v.lane is network.get_lane(v.lane_index)
 
 
+def test_stacked_straight_lane_distances_are_stock_bits():
+    rng = np.random.default_rng(2)
+    for family, network in NETWORKS.items():
+        lanes = [lane for lane in network.lanes_list() if type(lane) is StraightLane]
+        if not lanes:
+            continue
+        points = np.concatenate([_points_near(lane, rng, 20) for lane in lanes]).reshape(-1, 2)
+        headings = rng.uniform(-4, 4, len(points))
+        got = straight_lane_distances(points, headings, np.array([lane.start for lane in lanes]),
+                                      np.array([lane.direction for lane in lanes]),
+                                      np.array([lane.direction_lateral for lane in lanes]),
+                                      np.array([lane.heading for lane in lanes]),
+                                      np.array([lane.length for lane in lanes]))
+        expected = np.array([[lane.distance_with_heading(p, h) for p, h in zip(points, headings, strict=True)]
+                             for lane in lanes])
+        assert got.tobytes() == expected.tobytes(), family
+
+
+def test_numpy_arrays_give_scalar_bits():
+    """What the batched paths rely on: numpy's ufunc loops give a contiguous array's elements the bits they
+    give each 0-d call, `np.vecdot` is `np.dot`'s dot on 2-vectors, and `np.power(x, 2)` is `x * x`."""
+    rng = np.random.default_rng(5)
+    cases = [(np.arcsin, rng.uniform(-1, 1, 4000)), (np.tan, rng.uniform(-1.6, 1.6, 4000)),
+             (np.arctan, rng.uniform(-40, 40, 4000)), (np.cos, rng.uniform(-10, 10, 4000)),
+             (np.sin, rng.uniform(-10, 10, 4000)), (lambda x: np.power(x, 4.0), rng.uniform(0, 3, 4000)),
+             (lambda x: np.power(x, 3.0), rng.uniform(0, 3, 4000))]
+    for function, values in cases:
+        assert function(values).tobytes() == np.array([function(x) for x in values.tolist()]).tobytes()
+    values = rng.uniform(-50, 50, 4000)
+    assert all(np.power(x, 2) == x * x for x in values.tolist())
+    a, b = rng.normal(size=(2000, 2)) * 30, rng.normal(size=(2000, 2))
+    assert np.vecdot(a, b).tobytes() == np.array([np.dot(x, y) for x, y in zip(a, b, strict=True)]).tobytes()
+
+
 # -- neighbour search -----------------------------------------------------------------------------
 def _crowd(road_class, family, rng, count, duplicates=True):
     """Vehicles scattered over a family's lanes, some on exactly the same spot (ties), some between lanes."""
@@ -209,6 +245,31 @@ def test_merge_obstacle_is_a_neighbour_in_world():
     probe = FastIDMVehicle(world.road, obstacle.position - [30.0, 0.0], heading=0.0, speed=10.0)
     assert world.road.neighbour_vehicles(probe, obstacle.lane_index)[0] is obstacle
     assert world.road.neighbour_vehicles(probe) == Road.neighbour_vehicles(world.road, probe)
+
+
+@HYPOTHESIS
+@given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(sorted(NETWORKS)), count=st.integers(1, 40))
+def test_batched_decisions_match_stock_act(seed, family, count):
+    """`FastRoad.act` (lanes decided in order, then steering and IDM for all at once) gives every vehicle the
+    action and target lane that stock's `Road.act` (each vehicle's `IDMVehicle.act` in turn) gives."""
+    rng = np.random.default_rng(seed)
+    road = _crowd(FastRoad, family, rng, count)
+    lane_indexes = list(road.network.lanes_dict())
+    for v in road.vehicles:
+        v.timer = float(rng.choice([0.0, 0.05, 1.0, 2.0]))  # MOBIL runs when the timer says so
+        v.target_speed = float(rng.choice([0.0, rng.uniform(0, 35)]))
+        v.TIME_WANTED, v.DISTANCE_WANTED = float(rng.uniform(0.5, 2.5)), float(rng.uniform(2, 12))
+        v.COMFORT_ACC_MAX, v.DELTA = float(rng.uniform(1, 4)), float(rng.choice([4.0, 3.0]))
+        if rng.random() < 0.3:
+            v.target_lane_index = lane_indexes[rng.integers(len(lane_indexes))]
+        if rng.random() < 0.05:
+            v.crashed = True
+    stock = copy.deepcopy(road)
+    Road.act(stock)  # every vehicle's act in list order; no frame: the stock code paths
+    road.act()
+    assert [(v.target_lane_index, float(v.action["steering"]), float(v.action["acceleration"]), v.timer)
+            for v in road.vehicles] == [(v.target_lane_index, float(v.action["steering"]),
+                                         float(v.action["acceleration"]), v.timer) for v in stock.vehicles]
 
 
 # -- collisions -----------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ GOOD = (ROOT / "scenarios" / "families" / "highway_sparse.toml").read_text()
 
 def test_shipped_families_cover_the_base_roads():
     roads = {load_family(name).road for name in family_names()}
-    assert roads >= {"highway", "merge", "exit", "roundabout", "intersection"}
+    assert roads >= {"highway", "merge", "exit", "roundabout", "intersection", "two_way"}
     assert {"highway_sparse", "highway_dense"} <= set(family_names())
     assert load_family("highway_dense").traffic.density > 2 * load_family("highway_sparse").traffic.density
 
@@ -36,10 +36,16 @@ def test_split_sizes_and_disjoint_seeds():
     for test_split in ("navtest", "navtest-mini"):
         assert not train & {s.token for s in split_scenes(test_split)}
     assert {s.token for s in split_scenes("navtest-mini")} <= {s.token for s in split_scenes("navtest")}
+    base = {"highway_sparse", "highway_dense", "merge", "exit", "roundabout", "intersection"}
     for name in split_names():
         tokens = [s.token for s in split_scenes(name)]
         assert len(tokens) == len(set(tokens))
-        assert {s.family for s in split_scenes(name)} == set(family_names())
+        if name != "navhard":  # the original splits cover the original families; navhard the hard and new ones
+            assert {s.family for s in split_scenes(name)} == base
+    hard = {s.family for s in split_scenes("navhard")}
+    assert sizes["navhard"] >= 200 and hard == set(family_names()) - base
+    assert not {s.token for s in split_scenes("navhard")} & (train | {s.token for s in split_scenes("navtest")})
+    assert not {s.seed for s in split_scenes("navhard")} & {s.seed for s in split_scenes("navtrain")}
 
 
 def test_tokens_are_stable_and_readable():

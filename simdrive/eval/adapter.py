@@ -5,18 +5,29 @@ from __future__ import annotations
 import numpy as np
 
 from simdrive import metrics
-from simdrive.metrics.adapter import cached_map_from_world, ego_from_states, history_before, objects_from_frames
+from simdrive.metrics.adapter import (
+    cached_map_from_world,
+    ego_from_states,
+    history_before,
+    objects_from_frames,
+    red_from_signal_states,
+)
 from simdrive.types import EgoStates, MapGeometry, Rollout, Route
 
 
 def frame_inputs(rollout: Rollout, history: EgoStates, world_map: MapGeometry, route: Route,
                  planned_final_pose: np.ndarray | None = None) -> metrics.FrameInputs:
     """One EPDMS frame: the rollout's states, the objects at the same steps, and the 1.4 s of history before
-    them (`history` is the snapshot's ego history, whose last state is the rollout's first)."""
+    them (`history` is the snapshot's ego history, whose last state is the rollout's first). The rollout's
+    signal states give TLC its red connectors (`red`, None without traffic lights)."""
+    red = None
+    if world_map.stop_lines and rollout.signal_states:
+        red = red_from_signal_states(world_map, rollout.signal_states)
     return metrics.FrameInputs(
         ego=ego_from_states(rollout.ego),
         objects=objects_from_frames(rollout.objects),
         map=cached_map_from_world(world_map, route),
+        red=red,
         history=history_before(history),
         planned_final_pose=planned_final_pose,
     )

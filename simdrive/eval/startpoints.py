@@ -49,6 +49,14 @@ def _on_route(world_map: MapGeometry, point: np.ndarray) -> bool:
         area.contains(geometry) for area in world_map.intersections)
 
 
+def red_connectors(world_map: MapGeometry) -> list[shapely.Polygon]:
+    """Polygons of the connector lanes whose signal is red in `world_map.signal_states` (TLC's red lanes)."""
+    states = dict(world_map.signal_states)
+    red_ids = {lane_id for stop in world_map.stop_lines if states.get(stop.signal_id) == "red"
+               for lane_id in stop.connector_ids}
+    return [lane.polygon for lane in world_map.lanes if lane.id in red_ids]
+
+
 def start_points(human: EgoStates, objects: ObjectStates, world_map: MapGeometry, route: Route,
                  settings: EvalSettings, rng: np.random.Generator) -> list[StartPoint]:
     """Valid start points around the human's last state in `human`, at most `settings.max_start_points`."""
@@ -60,6 +68,7 @@ def start_points(human: EgoStates, objects: ObjectStates, world_map: MapGeometry
     ahead = np.array([np.interp(s_human + 1.0, arc, line[:, k]) for k in (0, 1)]) - base
     lateral_human = float(frames.to_local(pose[:2], [*base, np.arctan2(ahead[1], ahead[0])])[1])
     object_boxes = shapely.polygons(objects.corners()) if len(objects) else np.array([])
+    red = red_connectors(world_map)
     tolerance = np.deg2rad(settings.heading_tolerance_deg)
     steps = np.arange(-settings.longitudinal_reach, settings.longitudinal_reach + 1e-9, settings.longitudinal_step)
     candidates = []
@@ -86,6 +95,8 @@ def start_points(human: EgoStates, objects: ObjectStates, world_map: MapGeometry
                 continue
             box = shapely.Polygon(corners)
             if len(object_boxes) and shapely.intersects(box, object_boxes).any():
+                continue
+            if red and shapely.intersects(box, np.array(red, dtype=object)).any():
                 continue
             candidates.append(StartPoint((float(point[0]), float(point[1]), heading), speed, acceleration,
                                          (float(ds), float(dr))))

@@ -22,9 +22,17 @@ changes where the numbers come from:
   copies), prunes pairs whose predicted paths never come within a vehicle length, and runs stock's exact
   per-time test and priority rule on the rest, in stock's pair order.
 - `FastIDMVehicle` replaces scalar `np.clip` with comparisons and `np.sqrt` of a float with `math.sqrt`
-  (both correctly rounded: the same value), reads lane coordinates, directions and velocities from the
-  frame index, and finds lane changers into its target lane from a per-target index; otherwise it is
-  `IDMVehicle` line for line.
+  (both correctly rounded: the same value), `np.power(x, 2)` with `x * x` (numpy's own fast path gives the
+  same bits), reads lane coordinates, directions and velocities from the frame index, memoises `np.power`
+  and the projected speed differences for the frame, and finds lane changers into its target lane from a
+  per-target index; otherwise it is `IDMVehicle` line for line.
+- `FastRoad.act` lets the `FastIDMVehicle`s decide their lanes (`follow_road`, `change_lane_policy`, MOBIL)
+  one by one in list order, other vehicles (the ego) acting in their places, and then computes everyone's
+  steering and IDM acceleration in one vectorised pass (`_batch_controls`): nothing a vehicle reads while it
+  decides depends on another vehicle's action. Scalar `np.dot`, `np.arcsin`, `np.tan`, `np.arctan` and
+  `np.power` are not replaced by plain-float or `math` versions: on this numpy (AVX-512 SVML loops, BLAS
+  dot with FMA) those differ in the last bit; numpy's loops on contiguous arrays give the same bits as on
+  0-d arrays (tested).
 
 Vectorised numpy gives each element the value the scalar call gives (same ufunc loops, same BLAS dot);
 tests/test_fast_traffic.py checks this for every lane of every family, and end to end.
@@ -38,6 +46,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_left
+from operator import attrgetter
 
 import numpy as np
 from highway_env import utils
@@ -121,6 +130,16 @@ def lane_distances_with_heading(lane: AbstractLane, points: np.ndarray, headings
     s, r = lane_coordinates(lane, points)
     angle = np.abs(((headings - _heading_at(lane, s)) + np.pi) % (2 * np.pi) - np.pi)
     return np.abs(r) + np.maximum(s - lane.length, 0) + np.maximum(0 - s, 0) + 1.0 * angle
+
+
+def straight_lane_distances(points, headings, starts, directions, laterals, lane_headings, lengths) -> np.ndarray:
+    """`lane.distance_with_heading(p, h)` for many straight lanes (rows) and points (columns) in one pass:
+    `lane_distances_with_heading`'s operations, elementwise (`np.vecdot` over the last axis is the same dot)."""
+    delta = points[None, :, :] - starts[:, None, :]
+    s = np.vecdot(delta, directions[:, None, :])
+    r = np.vecdot(delta, laterals[:, None, :])
+    angle = np.abs(((headings[None, :] - lane_headings[:, None]) + np.pi) % (2 * np.pi) - np.pi)
+    return np.abs(r) + np.maximum(s - lengths[:, None], 0) + np.maximum(0 - s, 0) + 1.0 * angle
 
 
 def on_lane_mask(lane: AbstractLane, s: np.ndarray, r: np.ndarray, margin: float = 1) -> np.ndarray:
@@ -333,24 +352,26 @@ def separated(points, headings, lengths, widths, velocities, dt, i, j) -> np.nda
     For such a pair `are_polygons_intersecting` finds a separating axis even after sweeping i's interval by
     the relative displacement, so both `intersecting` and `will_intersect` are False and `handle_collisions`
     changes nothing. The gap must exceed BROAD_PHASE_SLACK, far above the rounding of either computation.
+    The four axes (i's length and width axes, then j's) are rows of one (4, pairs) computation.
     """
     c, s = np.cos(headings), np.sin(headings)
     centre_gap = points[j] - points[i]
     motion = (velocities[i] - velocities[j]) * dt
-    apart = np.zeros(len(i), dtype=bool)
-    for owner in (i, j):
-        for nx, ny in ((c[owner], s[owner]), (-s[owner], c[owner])):
-            def half(k, nx=nx, ny=ny):
-                along = np.abs(c[k] * nx + s[k] * ny)
-                across = np.abs(-s[k] * nx + c[k] * ny)
-                return lengths[k] / 2 * along + widths[k] / 2 * across
-            centre = centre_gap[:, 0] * nx + centre_gap[:, 1] * ny  # B's centre minus A's, on the axis
-            projection = motion[:, 0] * nx + motion[:, 1] * ny
-            extent = half(i) + half(j)
-            gap = np.where(centre >= 0, centre - extent - np.maximum(projection, 0),
-                           -centre - extent + np.minimum(projection, 0))
-            apart |= gap > BROAD_PHASE_SLACK
-    return apart
+    ci, si, cj, sj = c[i], s[i], c[j], s[j]
+    nx = np.stack((ci, -si, cj, -sj))  # axis normals, one row per axis
+    ny = np.stack((si, ci, sj, cj))
+
+    def half(k_c, k_s, k):
+        along = np.abs(k_c * nx + k_s * ny)
+        across = np.abs(-k_s * nx + k_c * ny)
+        return lengths[k] / 2 * along + widths[k] / 2 * across
+
+    centre = centre_gap[:, 0] * nx + centre_gap[:, 1] * ny  # B's centre minus A's, on each axis
+    projection = motion[:, 0] * nx + motion[:, 1] * ny
+    extent = half(ci, si, i) + half(cj, sj, j)
+    gap = np.where(centre >= 0, centre - extent - np.maximum(projection, 0),
+                   -centre - extent + np.minimum(projection, 0))
+    return (gap > BROAD_PHASE_SLACK).any(axis=0)
 
 
 class FastRoadMixin:
@@ -425,12 +446,34 @@ class FastRoadMixin:
             table = self._lanes_cache = (self.network, indexes, lanes)
         return table[1], table[2]
 
+    def _straight_lanes(self):
+        """The network's straight lanes (rows of the lane table) and their parameters, stacked."""
+        _, lanes = self._lane_table()
+        cached = getattr(self, "_straight_cache", None)
+        if cached is None or cached[0] is not lanes:
+            rows = [k for k, lane in enumerate(lanes) if type(lane) is StraightLane]
+            chosen = [lanes[k] for k in rows]
+            arrays = (np.array([lane.start for lane in chosen], dtype=float).reshape(-1, 2),
+                      np.array([lane.direction for lane in chosen], dtype=float).reshape(-1, 2),
+                      np.array([lane.direction_lateral for lane in chosen], dtype=float).reshape(-1, 2),
+                      np.array([lane.heading for lane in chosen], dtype=float),
+                      np.array([lane.length for lane in chosen], dtype=float))
+            cached = self._straight_cache = (lanes, bool(rows), np.array(rows, dtype=np.intp), *arrays)
+        return cached[1:]
+
     def _update_lanes(self, vehicles: list) -> None:
         """Each vehicle's `on_state_update` (closest lane with heading), for all of them at once."""
         indexes, lanes = self._lane_table()
         points = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)
         headings = np.array([v.heading for v in vehicles], dtype=float).reshape(-1)
-        distances = np.stack([lane_distances_with_heading(lane, points, headings) for lane in lanes])
+        straight, rows, starts, directions, laterals, lane_headings, lengths = self._straight_lanes()
+        distances = np.empty((len(lanes), len(vehicles)), dtype=float)
+        if straight:
+            distances[rows] = straight_lane_distances(points, headings, starts, directions, laterals,
+                                                      lane_headings, lengths)
+        for k, lane in enumerate(lanes):
+            if type(lane) is not StraightLane:
+                distances[k] = lane_distances_with_heading(lane, points, headings)
         best = np.argmin(distances, axis=0).tolist()
         for vehicle, k in zip(vehicles, best, strict=True):
             vehicle.lane_index = indexes[k]
@@ -502,59 +545,52 @@ def _not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
     return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
 
 
+_CONTROL_PARAMETERS = attrgetter("speed", "heading", "LENGTH", "MAX_STEERING_ANGLE", "KP_LATERAL", "KP_HEADING",
+                                 "TAU_PURSUIT", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DELTA", "ACC_MAX",
+                                 "DISTANCE_WANTED", "TIME_WANTED")
+
+
 def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
     """The second half of `FastIDMVehicle.act` (steering, then IDM on the current and target lanes) for the
     vehicles at `slots` (not crashed, lanes decided), all at once.
 
     Elementwise the same operations in the same order as `ControlledVehicle.steering_control` and
-    `IDMVehicle.acceleration` (numpy's arcsin/tan/arctan/power give an array's elements the values they give
-    each scalar; `np.vecdot` is `np.dot`'s dot; `np.power(x, 2)` is `x * x`; Python's `min(a, b)` is
-    `b if b < a else a`); the neighbours are stock's (`_FrameIndex.front`).
+    `IDMVehicle.acceleration` (numpy's arcsin/tan/arctan/power give a contiguous array's elements the values
+    they give each scalar; `np.vecdot` is `np.dot`'s dot; `np.power(x, 2)` is `x * x`; Python's `max(x, 0)`
+    is `0 if 0 > x else x` and `min(a, b)` is `b if b < a else a`); the neighbours are stock's
+    (`_FrameIndex.front`).
     """
     items, network = frame.items, frame.road.network
     get_lane, view_of, front_of = network.get_lane, frame.view, frame.front
     n = len(slots)
     vehicles = [items[k] for k in slots]
-    # -- steering_control(target_lane_index) -------------------------------------------------------
-    lateral, future_heading = [], []
-    for k, v in zip(slots, vehicles, strict=True):
-        lane = get_lane(v.target_lane_index)
-        view = view_of(lane)
-        lateral.append(view.r[k])
-        future_heading.append(lane.heading_at(view.s[k] + v.speed * v.TAU_PURSUIT))
-    speed = np.array([v.speed for v in vehicles], dtype=float)
-    heading = np.array([v.heading for v in vehicles], dtype=float)
-    length = np.array([v.LENGTH for v in vehicles], dtype=float)
-    max_steering = np.array([v.MAX_STEERING_ANGLE for v in vehicles], dtype=float)
-    kp_lateral = np.array([v.KP_LATERAL for v in vehicles], dtype=float)
-    kp_heading = np.array([v.KP_HEADING for v in vehicles], dtype=float)
-    speed_nz = _not_zero(speed)
-    lateral_speed_command = -kp_lateral * np.array(lateral, dtype=float)
-    heading_command = np.arcsin(np.clip(lateral_speed_command / speed_nz, -1, 1))
-    heading_ref = np.array(future_heading, dtype=float) + np.clip(heading_command, -np.pi / 4, np.pi / 4)
-    heading_rate_command = kp_heading * (((heading_ref - heading) + np.pi) % (2 * np.pi) - np.pi)
-    slip_angle = np.arcsin(np.clip(length / 2 / speed_nz * heading_rate_command, -1, 1))
-    steering = np.clip(np.arctan(2 * np.tan(slip_angle)), -max_steering, max_steering)
-    steering = np.clip(steering, -max_steering, max_steering).tolist()  # act's clip, as stock
-    # -- acceleration(self, front) on the current lane, and on the target lane while changing ----------
-    target_speed = []
+    (speed, heading, length, max_steering, kp_lateral, kp_heading, tau_pursuit, comfort_max, comfort_min, delta,
+     acc_max, distance_wanted, time_wanted) = np.array([_CONTROL_PARAMETERS(v) for v in vehicles],
+                                                       dtype=float).reshape(n, -1).T.copy()
+    lateral, lateral_s, target_speed = [], [], []
     rows, egos, fronts, gaps_d = [], [], [], []  # rows with a front vehicle: (row, slot, front slot, distance)
-    second = []  # vehicle number of each second row (target lane), rows n, n + 1, ...
+    second = []  # the vehicle (by number) of each target-lane row: rows n, n + 1, ...
     for i, (k, v) in enumerate(zip(slots, vehicles, strict=True)):
+        target_lane_index = v.target_lane_index
+        target_lane = get_lane(target_lane_index)
+        view = view_of(target_lane)
+        lateral.append(view.r[k])
+        lateral_s.append(view.s[k])
         lane = v.lane
         ego_target_speed = getattr(v, "target_speed", 0)
         if lane and lane.speed_limit is not None:
             ego_target_speed = _clip(ego_target_speed, 0, lane.speed_limit)
         target_speed.append(ego_target_speed)
-        f = front_of(k, get_lane(v.lane_index))
+        lane_index = v.lane_index
+        f = front_of(k, get_lane(lane_index))
         if f >= 0:
             s = view_of(lane).s
             rows.append(i)
             egos.append(k)
             fronts.append(f)
             gaps_d.append(s[f] - s[k])
-        if v.lane_index != v.target_lane_index:
-            f = front_of(k, get_lane(v.target_lane_index))
+        if lane_index != target_lane_index:
+            f = front_of(k, target_lane)
             if f >= 0:
                 s = view_of(lane).s
                 rows.append(n + len(second))
@@ -562,10 +598,21 @@ def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
                 fronts.append(f)
                 gaps_d.append(s[f] - s[k])
             second.append(i)
-    comfort_max = np.array([v.COMFORT_ACC_MAX for v in vehicles], dtype=float)
-    delta = np.array([v.DELTA for v in vehicles], dtype=float)
-    free = comfort_max * (1 - np.power(np.array([max(s, 0) for s in speed.tolist()], dtype=float)
-                                       / np.abs(_not_zero(np.array(target_speed, dtype=float))), delta))
+    # -- steering_control(target_lane_index), then act's clip --------------------------------------
+    future_s = np.array(lateral_s, dtype=float) + speed * tau_pursuit
+    future_heading = [get_lane(v.target_lane_index).heading_at(x) for v, x in zip(vehicles, future_s.tolist(),
+                                                                                     strict=True)]
+    speed_nz = _not_zero(speed)
+    lateral_speed_command = -kp_lateral * np.array(lateral, dtype=float)
+    heading_command = np.arcsin(np.clip(lateral_speed_command / speed_nz, -1, 1))
+    heading_ref = np.array(future_heading, dtype=float) + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+    heading_rate_command = kp_heading * (((heading_ref - heading) + np.pi) % (2 * np.pi) - np.pi)
+    slip_angle = np.arcsin(np.clip(length / 2 / speed_nz * heading_rate_command, -1, 1))
+    steering = np.clip(np.arctan(2 * np.tan(slip_angle)), -max_steering, max_steering)
+    steering = np.clip(steering, -max_steering, max_steering).tolist()
+    # -- acceleration(self, front) on the current lane, and on the target lane while changing ----------
+    base = np.where(0 > speed, 0.0, speed) / np.abs(_not_zero(np.array(target_speed, dtype=float)))
+    free = comfort_max * (1 - np.power(base, delta))
     owner = np.array(list(range(n)) + second, dtype=np.intp)
     acceleration = free[owner]
     if rows:
@@ -574,12 +621,9 @@ def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
         directions, velocities = frame.motion_arrays()
         egos_, fronts_ = np.array(egos, dtype=np.intp), np.array(fronts, dtype=np.intp)
         dv = np.vecdot(velocities[egos_] - velocities[fronts_], directions[egos_])
-        v_speed = speed[who]
-        distance_wanted = np.array([vehicles[i].DISTANCE_WANTED for i in who.tolist()], dtype=float)
-        time_wanted = np.array([vehicles[i].TIME_WANTED for i in who.tolist()], dtype=float)
-        comfort_min = np.array([vehicles[i].COMFORT_ACC_MIN for i in who.tolist()], dtype=float)
-        c_max = comfort_max[who]
-        gap = (distance_wanted + v_speed * time_wanted) + v_speed * dv / (2 * np.sqrt(-c_max * comfort_min))
+        v_speed, c_max = speed[who], comfort_max[who]
+        gap = ((distance_wanted[who] + v_speed * time_wanted[who])
+               + v_speed * dv / (2 * np.sqrt(-c_max * comfort_min[who])))
         ratio = gap / _not_zero(np.array(gaps_d, dtype=float))
         acceleration[rows_] = acceleration[rows_] - c_max * (ratio * ratio)
     current = acceleration[:n]
@@ -587,7 +631,6 @@ def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
         picks = np.array(second, dtype=np.intp)
         first, other = current[picks], acceleration[n:]
         current[picks] = np.where(other < first, other, first)
-    acc_max = np.array([v.ACC_MAX for v in vehicles], dtype=float)
     current = np.clip(current, -acc_max, acc_max).tolist()
     for v, delta_f, a in zip(vehicles, steering, current, strict=True):
         v.action = {"steering": delta_f, "acceleration": a}
@@ -793,25 +836,33 @@ class FastIDMVehicle(IDMVehicle):
             ego_target_speed = _clip(ego_target_speed, 0, lane.speed_limit)
         speed = ego_vehicle.speed
         base = max(speed, 0) / abs(_not_zero_scalar(ego_target_speed))
-        frame = _frame(self.road) if ego_vehicle.road is self.road else None
+        frame = getattr(self.road, "_frame", None) if ego_vehicle.road is self.road else None
         if frame is None:
             acceleration = self.COMFORT_ACC_MAX * (1 - np.power(base, self.DELTA))
         else:
-            acceleration = self.COMFORT_ACC_MAX * (1 - frame.power(base, self.DELTA))
+            key = (base, self.DELTA)
+            power = frame.powers.get(key)
+            if power is None:
+                power = frame.powers[key] = np.power(base, self.DELTA)
+            acceleration = self.COMFORT_ACC_MAX * (1 - power)
         if front_vehicle:
             if frame is None:
                 d = ego_vehicle.lane_distance_to(front_vehicle)
                 gap = self.desired_gap(ego_vehicle, front_vehicle)
             else:
-                k_front, k_ego = frame.slot_of(front_vehicle), frame.slot_of(ego_vehicle)
-                if k_front < 0 or k_ego < 0:
+                slot, items = frame.slot, frame.items
+                k_front, k_ego = slot.get(id(front_vehicle), -1), slot.get(id(ego_vehicle), -1)
+                if k_front < 0 or k_ego < 0 or items[k_front] is not front_vehicle or items[k_ego] is not ego_vehicle:
                     d = frame.coordinates(lane, front_vehicle)[0] - frame.coordinates(lane, ego_vehicle)[0]
                     direction, velocity = frame.direction_velocity(ego_vehicle)
                     dv = np.dot(velocity - frame.direction_velocity(front_vehicle)[1], direction)
                 else:
-                    s = frame.view(lane).s
+                    view = frame.views.get(id(lane)) or frame.view(lane)
+                    s = view.s
                     d = s[k_front] - s[k_ego]
-                    dv = frame.dv(k_ego, k_front)
+                    dv = frame.dvs.get((k_ego, k_front))
+                    if dv is None:
+                        dv = frame.dv(k_ego, k_front)
                 # desired_gap; np.sqrt of a float is the correctly rounded square root, as math.sqrt
                 gap = (self.DISTANCE_WANTED + speed * self.TIME_WANTED
                        + speed * dv / (2 * math.sqrt(-self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN)))

@@ -23,6 +23,7 @@ class HumanLog:
     ego: EgoStates  # from the earliest recorded history step to end_step + 4 s
     objects: tuple[ObjectStates, ...]  # the other objects at each step from `first_step`
     first_step: int  # the step of objects[0]
+    signal_states: tuple[tuple[tuple[str, str], ...], ...] = ()  # per step from `first_step` (empty: no lights)
 
     def index(self, step: int) -> int:
         return int(np.searchsorted(np.round(self.ego.time * 10).astype(int), step))
@@ -46,8 +47,10 @@ def record_human(world: World, extra_steps: int = HORIZON_STEPS) -> HumanLog:
     if log_world.ego.tracking:
         raise ValueError("the human log starts from a world whose ego is still the human driver")
     first = log_world.step_count
-    objects = [log_world.objects()]
+    objects, signal_states = [log_world.objects()], [log_world.signal_states()]
     while log_world.step_count < log_world.end_step + extra_steps:
         log_world.step()
         objects.append(log_world.objects())
-    return HumanLog(token=world.token, ego=log_world.ego_record.states(), objects=tuple(objects), first_step=first)
+        signal_states.append(log_world.signal_states())
+    return HumanLog(token=world.token, ego=log_world.ego_record.states(), objects=tuple(objects), first_step=first,
+                    signal_states=tuple(signal_states) if log_world.signals is not None else ())

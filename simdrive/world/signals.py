@@ -8,12 +8,14 @@ k holds.
 
 The stop line lies at the end of the approach lane (where the connector lanes across the intersection
 begin); the connectors take their approach's state. IDM vehicles (traffic, and the ego as the human
-reference driver) stop through a per-vehicle hook in the road's `neighbour_vehicles`, which every engine
-calls when a vehicle decides: a vehicle that has not passed the stop line gets a virtual stopped obstacle
-beyond the line as its leader, placed so that it comes to rest with its front `STOP_MARGIN` before the
-line. On red every such vehicle is held; on yellow a vehicle is held unless it can clear its connector
-before red at its current speed or cannot stop in time (decided once per vehicle and yellow). The virtual
-obstacle is never in `road.objects`: nothing collides with it and it is not exported.
+reference driver) stop for a virtual stopped obstacle that the controller puts into `road.objects` on the
+approach lane, `OBSTACLE_BEFORE_LINE` before the stop line, while the approach must stop: every engine's
+neighbour search sees road objects, and a vehicle finds the obstacle ahead only while its centre has not
+passed it (those past it are in the intersection and drive on). On red the obstacle is always there; on
+yellow only while the vehicle nearest the line (among those before the obstacle) is to stop: it stops unless
+it can clear its connector before red at its current speed, or cannot stop before the line braking at
+`BRAKE_FRACTION` of its ACC_MAX (decided once per vehicle and yellow). The obstacle is not collidable and
+not exported (`is_signal_obstacle`).
 """
 
 from __future__ import annotations
@@ -21,19 +23,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from highway_env.road.regulation import RegulatedRoad
-from highway_env.road.road import Road
 from highway_env.vehicle.objects import Obstacle
 
 from simdrive import frames
 from simdrive.scenarios.schema import SignalParams
 from simdrive.types import SIM_DT, StopLine
-from simdrive.world.fast_traffic import FastRegulatedRoad, FastRoad
 from simdrive.world.geometry import lane_id
 
-STOP_MARGIN = 1.5  # [m] a held vehicle comes to rest with its front this far before the stop line
-HOLD_PAST = 2.0  # [m] a vehicle whose front is farther than this past the line is in the intersection
-BRAKE_FRACTION = 0.75  # of a vehicle's ACC_MAX: the deceleration it is willing to stop with for yellow
+OBSTACLE_BEFORE_LINE = 1.0  # [m] the virtual obstacle's centre before the stop line
+BRAKE_FRACTION = 0.9  # of a vehicle's ACC_MAX: the deceleration it is willing to stop with for yellow
 STATES = ("green", "yellow", "red")
 
 
@@ -98,31 +96,36 @@ class SignalController:
         return tuple((name, self.state(name, step)) for name in sorted(self.approaches))
 
     # -- stopping --------------------------------------------------------------------------------
-    def stop_obstacle(self, road, vehicle, lane_index) -> Obstacle | None:
-        """The virtual stopped obstacle `vehicle` must treat as its leader on `lane_index` now, or None."""
-        approach = self.by_lane.get(tuple(lane_index))
-        if approach is None:
-            return None
-        state = self.state(approach.signal_id)
-        if state == "green":
-            return None
-        lane = road.network.get_lane(lane_index)
-        s = float(lane.local_coordinates(vehicle.position)[0])
-        to_line = lane.length - (s + vehicle.LENGTH / 2)  # front bumper to the stop line
-        if to_line < -HOLD_PAST:
-            return None
-        if state == "yellow" and not self._holds_for_yellow(approach, vehicle, to_line):
-            return None
-        obstacle = self._obstacles.get(tuple(lane_index))
-        if obstacle is None:
-            obstacle = Obstacle(None, np.zeros(2))
-            obstacle.road = road
-            obstacle.heading = float(lane.heading_at(lane.length))
-            obstacle.simdrive_id = -1
-            self._obstacles[tuple(lane_index)] = obstacle
-        # IDM comes to rest a (centre) distance DISTANCE_WANTED behind its leader
-        s_obstacle = lane.length - STOP_MARGIN - vehicle.LENGTH / 2 + float(vehicle.DISTANCE_WANTED)
-        obstacle.position = np.asarray(lane.position(s_obstacle, 0.0), dtype=float)
+    def update(self, road) -> None:
+        """Put the virtual stop obstacles of the current step into `road.objects` (and take the others out)."""
+        kept = [o for o in road.objects if not is_signal_obstacle(o)]
+        for approach in self.approaches.values():
+            state = self.state(approach.signal_id)
+            if state == "green":
+                continue
+            for index in approach.lanes:
+                lane = road.network.get_lane(index)
+                s_obstacle = lane.length - OBSTACLE_BEFORE_LINE
+                if state == "yellow":
+                    before = [(float(lane.local_coordinates(v.position)[0]), v) for v in road.vehicles
+                              if tuple(v.lane_index) == index]
+                    before = [(s, v) for s, v in before if s < s_obstacle]
+                    if not before:
+                        continue
+                    s, nearest = max(before, key=lambda pair: pair[0])
+                    if not self._holds_for_yellow(approach, nearest, lane.length - s - nearest.LENGTH / 2):
+                        continue
+                kept.append(self._obstacle(road, index, lane, s_obstacle))
+        road.objects = kept
+
+    def _obstacle(self, road, index, lane, s_obstacle: float) -> Obstacle:
+        obstacle = self._obstacles.get(index)
+        if obstacle is None or obstacle.road is not road:
+            obstacle = Obstacle(road, lane.position(s_obstacle, 0.0), heading=lane.heading_at(s_obstacle))
+            obstacle.collidable = False
+            obstacle.signal_obstacle = True
+            obstacle.simdrive_id = -1 - len(self._obstacles)
+            self._obstacles[index] = obstacle
         return obstacle
 
     def _holds_for_yellow(self, approach: Approach, vehicle, to_line: float) -> bool:
@@ -131,7 +134,7 @@ class SignalController:
         latched = self.decisions.get(approach.signal_id)
         if latched is None or latched[0] != start:
             latched = self.decisions[approach.signal_id] = (start, {})
-        key = getattr(vehicle, "simdrive_id", id(vehicle))
+        key = getattr(vehicle, "simdrive_id", None)
         if key not in latched[1]:
             left = (approach.green + approach.yellow - t) * SIM_DT  # [s] until red
             speed = max(float(vehicle.speed), 0.0)
@@ -163,46 +166,5 @@ class SignalController:
         return tuple(lines)
 
 
-class SignalRoadMixin:
-    """A road whose `neighbour_vehicles` adds the signals' virtual stop obstacles (any engine's road)."""
-
-    signals: SignalController | None = None
-
-    def neighbour_vehicles(self, vehicle, lane_index=None):
-        front, rear = super().neighbour_vehicles(vehicle, lane_index)
-        index = lane_index or vehicle.lane_index
-        if self.signals is None or not index:
-            return front, rear
-        stop = self.signals.stop_obstacle(self, vehicle, index)
-        if stop is not None:
-            lane = self.network.get_lane(index)
-            if front is None or lane.local_coordinates(front.position)[0] > lane.local_coordinates(stop.position)[0]:
-                front = stop
-        return front, rear
-
-
-class SignalRoad(SignalRoadMixin, Road):
-    pass
-
-
-class SignalRegulatedRoad(SignalRoadMixin, RegulatedRoad):
-    pass
-
-
-class FastSignalRoad(SignalRoadMixin, FastRoad):
-    pass
-
-
-class FastSignalRegulatedRoad(SignalRoadMixin, FastRegulatedRoad):
-    pass
-
-
-SIGNAL_ROADS: dict[type, type] = {Road: SignalRoad, RegulatedRoad: SignalRegulatedRoad, FastRoad: FastSignalRoad,
-                                  FastRegulatedRoad: FastSignalRegulatedRoad}
-
-
-def signal_road_class(road_class: type) -> type:
-    """The signal-aware subclass of an engine's road class."""
-    if road_class not in SIGNAL_ROADS:
-        raise ValueError(f"no signal-aware road for {road_class.__name__}")
-    return SIGNAL_ROADS[road_class]
+def is_signal_obstacle(item) -> bool:
+    return getattr(item, "signal_obstacle", False)

@@ -9,10 +9,12 @@ are counted as integers (highway-env's float `env.time` drifts). `snapshot()` ex
 from __future__ import annotations
 
 import copy
+import dataclasses
 import zlib
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import Obstacle
 
 from simdrive import frames
@@ -35,7 +37,17 @@ from simdrive.types import (
 from simdrive.world.ego import EgoVehicle
 from simdrive.world.geometry import build_map, build_route, lane_id
 from simdrive.world.roads import RoadLayout, build_layout, isolated_vehicle_classes
-from simdrive.world.traffic import DEFAULT_ENGINE, HUMAN_DRIVER, draw, pin_defaults, spawn_traffic, traffic_engine
+from simdrive.world.signals import SignalController, is_signal_obstacle
+from simdrive.world.traffic import (
+    DEFAULT_ENGINE,
+    HUMAN_DRIVER,
+    MIN_SPAWN_DISTANCE,
+    apply_driver,
+    draw,
+    pin_defaults,
+    spawn_traffic,
+    traffic_engine,
+)
 
 DEPARTED_MARGIN = 20.0  # [m] past the end of a dead-end lane, a vehicle has left the map
 SINK_MARGIN = 5.0  # [m] before the end of a lane into an exit node (highway-env switches lanes 2.5 m before)
@@ -68,14 +80,31 @@ class _EgoRecord:
 
 
 _MAPS: dict[tuple, MapGeometry] = {}
+_STATE_MAPS: dict[tuple, MapGeometry] = {}
 
 
-def _cached_map(spec: FamilySpec, route_edges: frozenset, layout: RoadLayout) -> MapGeometry:
-    """Maps are immutable and depend only on the road and the route's edges: build each once per process."""
-    key = (spec.road, spec.road_params, route_edges)
+def _cached_map(spec: FamilySpec, route_edges: frozenset, layout: RoadLayout,
+                signals: SignalController | None = None) -> MapGeometry:
+    """Maps are immutable and depend only on the road, the route's edges and where the stop lines are: build
+    each once per process (without signal states; `_map_with_states` adds those)."""
+    key = (spec.road, spec.road_params, route_edges, tuple(sorted(signals.approaches)) if signals else ())
     if key not in _MAPS:
-        _MAPS[key] = build_map(layout.network, set(route_edges), layout.connector_edges)
+        world_map = build_map(layout.network, set(route_edges), layout.connector_edges)
+        if signals is not None:
+            world_map = dataclasses.replace(world_map, stop_lines=signals.stop_lines(layout.network))
+        _MAPS[key] = world_map
     return _MAPS[key]
+
+
+def _map_with_states(static: MapGeometry, states: tuple) -> MapGeometry:
+    """The static map with the signal states of one step; one shared object per distinct set of states."""
+    if not states:
+        return static
+    key = (id(static), states)
+    cached = _STATE_MAPS.get(key)
+    if cached is None or cached.lanes is not static.lanes:
+        cached = _STATE_MAPS[key] = dataclasses.replace(static, signal_states=states)
+    return cached
 
 
 class World:
@@ -110,6 +139,8 @@ class World:
         spec, rng = self.family, self.rng
         self.layout: RoadLayout = build_layout(spec.road, spec.road_params)
         network = self.layout.network
+        if spec.signals is not None:  # the lights regulate the intersection (no priority regulation)
+            self.layout.regulated = False
         self.road = self.layout.make_road(np.random.default_rng(rng.integers(2**63)), self.engine.road_class,
                                           self.engine.regulated_road_class)
 
@@ -137,10 +168,22 @@ class World:
             obstacle = Obstacle(self.road, position)
             obstacle.simdrive_id = next_id + offset
             self.road.objects.append(obstacle)
+        self._next_id = next_id + len(self.layout.obstacles)
+        self._cut_in: tuple[IDMVehicle, int, tuple] | None = None  # vehicle, step, target lane
+        self._place_leader_and_cut_in(start_index, s0)
+
+        self.signals: SignalController | None = None
+        if spec.signals is not None:
+            self.signals = SignalController.build(network, spec.signals, draw(rng, spec.signals.phase))
+        self._inflow: dict[tuple, float] = {}
+        if spec.traffic.oncoming:
+            self._inflow = {lane: self._inflow_gap() for lane in self.layout.inflow_lanes}
 
         self.route_edges = frozenset((f, t) for f, t, _ in lane_path)
-        self.map: MapGeometry = _cached_map(spec, self.route_edges, self.layout)
+        self._static_map: MapGeometry = _cached_map(spec, self.route_edges, self.layout, self.signals)
         self.step_count = -steps_of(spec.warmup)
+        if self.signals is not None:
+            self.signals.step = self.step_count
         if self.until_step - self.step_count < HISTORY_STEPS:
             raise ValueError(f"family {spec.name}: a warm-up of {spec.warmup} s leaves no 1.5 s of history at "
                              f"step {self.until_step}")
@@ -173,13 +216,91 @@ class World:
                                              key=lambda i: network.get_lane((_from, _to, i)).distance(end))))
         return path
 
+    def _new_vehicle(self, lane_index, s: float, speed: float) -> IDMVehicle:
+        lane = self.layout.network.get_lane(lane_index)
+        vehicle = self.engine.vehicle_class(self.road, lane.position(s, 0), heading=lane.heading_at(s), speed=speed,
+                                            target_lane_index=lane_index, target_speed=speed)
+        apply_driver(vehicle, self.family.traffic, self.rng)
+        vehicle.simdrive_id = self._next_id
+        self._next_id += 1
+        return vehicle
+
+    def _clear_around(self, lane_index, s_from: float, s_to: float) -> None:
+        """Remove spawned traffic within MIN_SPAWN_DISTANCE of the stretch [s_from, s_to] of a lane."""
+        lane = self.layout.network.get_lane(lane_index)
+        kept = []
+        for vehicle in self.road.vehicles:
+            s, r = lane.local_coordinates(vehicle.position)
+            if vehicle is not self.ego and abs(r) < 3.0 and s_from - MIN_SPAWN_DISTANCE < s < s_to + MIN_SPAWN_DISTANCE:
+                continue
+            kept.append(vehicle)
+        self.road.vehicles = kept
+
+    def _place_leader_and_cut_in(self, start_index, s0: float) -> None:
+        """The family's scripted vehicles: a slow or stopped leader on the ego's lane, a cut-in beside it."""
+        traffic, network = self.family.traffic, self.layout.network
+        if traffic.leader is not None:
+            gap, speed = draw(self.rng, traffic.leader.gap), draw(self.rng, traffic.leader.speed)
+            self._clear_around(start_index, s0 + 1.0, s0 + gap)
+            leader = self._new_vehicle(start_index, s0 + gap, speed)
+            leader.enable_lane_change = traffic.leader.lane_change
+            self.road.vehicles.append(leader)
+        if traffic.cut_in is not None:
+            side = -1 if traffic.cut_in.side == "left" else 1
+            lanes = network.graph[start_index[0]][start_index[1]]
+            beside = start_index[2] + side
+            if 0 <= beside < len(lanes):
+                gap, speed = draw(self.rng, traffic.cut_in.gap), draw(self.rng, traffic.cut_in.speed)
+                start = steps_of(draw(self.rng, traffic.cut_in.start))
+                index = (*start_index[:2], beside)
+                self._clear_around(index, s0 + gap - 2.0, s0 + gap + 2.0)
+                self._clear_around(start_index, s0 + 1.0, s0 + gap + 2.0)
+                vehicle = self._new_vehicle(index, s0 + gap, speed)
+                vehicle.enable_lane_change = False  # it changes lanes when told to, and only then
+                self.road.vehicles.append(vehicle)
+                self._cut_in = (vehicle, start, start_index)
+
+    def _inflow_gap(self) -> float:
+        density = float(self.family.traffic.oncoming)
+        return 8.0 + 0.6 * self.family.traffic.speed.high + float(self.rng.exponential(1000.0 / density))
+
+    def _spawn_inflow(self) -> None:
+        """New traffic enters the inflow lanes (the oncoming lane of a two-way road) at the edge of the
+        simulated area ahead of the ego, as a gap process, so that oncoming traffic never runs out."""
+        reach = self.family.traffic.spawn_ahead
+        if self.radius is not None:
+            reach = min(reach, self.radius - 5.0)
+        for lane_index, gap in self._inflow.items():
+            lane = self.layout.network.get_lane(lane_index)
+            s_spawn = float(lane.local_coordinates(self.ego.position)[0]) - reach
+            if s_spawn < 0.0:
+                continue
+            nearest = min((lane.local_coordinates(v.position)[0] - s_spawn for v in self.road.vehicles
+                           if v.lane_index == lane_index and lane.local_coordinates(v.position)[0] > s_spawn - 5.0),
+                          default=np.inf)
+            if nearest >= gap:
+                speed = min(draw(self.rng, self.family.traffic.speed), lane.speed_limit or np.inf)
+                self.road.vehicles.append(self._new_vehicle(lane_index, s_spawn, speed))
+                self._inflow[lane_index] = self._inflow_gap()
+
     # -- simulation ------------------------------------------------------------------------------
     def step(self) -> None:
         """Advance 0.1 s: everyone decides, everyone moves, collisions are resolved."""
+        if self._cut_in is not None and self.step_count >= self._cut_in[1]:
+            vehicle, _, target = self._cut_in
+            if vehicle in self.road.vehicles and vehicle.lane_index[:2] == target[:2]:
+                vehicle.target_lane_index = target
+            self._cut_in = None
+        if self.signals is not None:
+            self.signals.update(self.road)
         self.road.act()
         self.road.step(SIM_DT)
         self._remove_departed()
+        if self._inflow:
+            self._spawn_inflow()
         self.step_count += 1
+        if self.signals is not None:
+            self.signals.step = self.step_count
         self.ego_record.steps.append(self.step_count)
         self.ego_record.rows.append(self.ego.record())
 
@@ -214,12 +335,14 @@ class World:
         """Execute a plan for `steps` steps among the reactive traffic, recording the ego and the objects at
         every step from now (steps + 1 states: NAVSIM's 41 for a 4 s frame)."""
         first = self.step_count
-        objects = [self.objects()]
+        objects, signal_states = [self.objects()], [self.signal_states()]
         self.set_plan(trajectory)
         for _ in range(steps):
             self.step()
             objects.append(self.objects())
-        return Rollout(ego=self.ego_record.states(first, self.step_count + 1), objects=tuple(objects))
+            signal_states.append(self.signal_states())
+        return Rollout(ego=self.ego_record.states(first, self.step_count + 1), objects=tuple(objects),
+                       signal_states=tuple(signal_states) if self.signals is not None else ())
 
     def place_ego(self, pose, speed: float, acceleration: float = 0.0) -> None:
         """Put the ego at a rear-axle pose (x, y, heading), e.g. a stage-two start point, ready for a plan.
@@ -246,12 +369,21 @@ class World:
     def __getstate__(self):
         # The map is immutable and shared per process: copies and pickles leave it out and look it up again.
         state = dict(self.__dict__)
-        del state["map"]
+        del state["_static_map"]
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self.map = _cached_map(self.family, self.route_edges, self.layout)
+        self._static_map = _cached_map(self.family, self.route_edges, self.layout, self.signals)
+
+    @property
+    def map(self) -> MapGeometry:
+        """The map with the signal states of the current step (the static map itself without signals)."""
+        return _map_with_states(self._static_map, self.signal_states())
+
+    def signal_states(self, step: int | None = None) -> tuple[tuple[str, str], ...]:
+        """(signal id, 'green' | 'yellow' | 'red') of every signal at `step` (default: now); () without signals."""
+        return self.signals.states(step) if self.signals is not None else ()
 
     def copy(self) -> World:
         """An independent world in the same state, RNG included (deepcopy restores bit-identically)."""
@@ -260,7 +392,8 @@ class World:
     # -- export ----------------------------------------------------------------------------------
     def objects(self) -> ObjectStates:
         vehicles = [v for v in self.road.vehicles if v is not self.ego]
-        things = vehicles + list(self.road.objects)
+        statics = [o for o in self.road.objects if not is_signal_obstacle(o)]  # stop obstacles are no objects
+        things = vehicles + statics
         if not things:
             return ObjectStates.empty()
         heading_hw = np.array([t.heading for t in things])
@@ -270,7 +403,7 @@ class World:
         direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
         return ObjectStates(
             ids=np.array([t.simdrive_id for t in things]),
-            types=np.array([ObjectType.VEHICLE] * len(vehicles) + [ObjectType.STATIC] * len(self.road.objects)),
+            types=np.array([ObjectType.VEHICLE] * len(vehicles) + [ObjectType.STATIC] * len(statics)),
             center=frames.points_from_hw(np.array([t.position for t in things])),
             heading=heading,
             length=np.array([t.LENGTH for t in things]),
