@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import shapely
-from simdrive.scenarios import split_scenes
+from simdrive.scenarios import family_names, split_scenes
 
 from simdrive.rollout import position_errors
 from simdrive.world import World
@@ -11,8 +11,10 @@ from simdrive.world.human import HORIZON_STEPS
 
 
 def _extra_scenes():
-    # beyond navtest-mini: two training seeds of every family, so that the check is not tuned to one split
-    return [scene for scene in split_scenes("navtrain") if scene.seed in (100000, 100001)]
+    # beyond navtest-mini: two training seeds of every family, and two navhard scenes of every hard family,
+    # so that the check covers every shipped family and is not tuned to one split
+    hard = [scene for scene in split_scenes("navhard") if scene.seed in (2000, 2001)]
+    return [scene for scene in split_scenes("navtrain") if scene.seed in (100000, 100001)] + hard
 
 
 def test_human_corners_stay_in_the_drivable_area(human_logs):
@@ -26,7 +28,8 @@ def test_human_corners_stay_in_the_drivable_area(human_logs):
     assert not outside
 
 
-def test_human_stays_on_the_road_in_training_scenes():
+def test_human_stays_on_the_road_in_training_and_hard_scenes():
+    assert {scene.family for scene in _extra_scenes()} == set(family_names())
     for scene in _extra_scenes():
         world = World.from_scene(scene)
         while not world.done:
