@@ -72,9 +72,13 @@ class _EgoRecord:
     rows: list[np.ndarray]
 
     def states(self, start: int | None = None, stop: int | None = None) -> EgoStates:
-        index = [i for i, s in enumerate(self.steps) if (start is None or s >= start) and (stop is None or s < stop)]
-        rows = np.array([self.rows[i] for i in index]).reshape(-1, 9)
-        time = np.array([self.steps[i] for i in index], dtype=float) * SIM_DT
+        """The states of steps in [start, stop). Steps are consecutive integers, so this is a slice (the
+        snapshot of every step reads its history here: no scan over the whole record)."""
+        first = self.steps[0]
+        lo = 0 if start is None else min(max(start - first, 0), len(self.steps))
+        hi = len(self.steps) if stop is None else min(max(stop - first, lo), len(self.steps))
+        rows = np.array(self.rows[lo:hi]).reshape(-1, 9)
+        time = np.array(self.steps[lo:hi], dtype=float) * SIM_DT
         return EgoStates(pose=rows[:, 0:3], velocity=rows[:, 3:5], acceleration=rows[:, 5:7], yaw_rate=rows[:, 7],
                          steering_angle=rows[:, 8], time=time)
 
