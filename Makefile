@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test eval bench lint baselines clean
+.PHONY: setup test eval bench lint baselines collect train clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,17 @@ baselines: setup
 	done
 	$(VENV)/bin/simdrive leaderboard runs/baselines/constant_velocity runs/baselines/human runs/baselines/pdm_closed \
 		--out tests/baselines/navtest-mini
+
+# DiffVLA's training data: the human driver on navtrain, sampled every 0.5 s (git-ignored, ~1.4 GB, ~10 min).
+DATA := data/navtrain
+collect: $(DATA)/meta.json
+$(DATA)/meta.json: | setup
+	$(VENV)/bin/simdrive collect --split navtrain --out $(DATA) --workers 2
+
+# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON): about 40 min on 2 cores.
+train: setup collect
+	$(VENV)/bin/simdrive train ego_mlp --data $(DATA) --threads 2
+	$(VENV)/bin/simdrive train diffvla --data $(DATA) --threads 2
 
 lint: setup
 	$(VENV)/bin/ruff check simdrive agents metrics scenarios tests benchmarks

@@ -4,7 +4,8 @@ An agent gets `reset(scene)` once per scene, then `plan(observation)` every repl
 returns a `Trajectory`: 8 poses (x, y, heading) at 0.5 s in the current ego frame. The observation
 is the dict of `simdrive.observe.build_observation`, restricted to what the agent declares in
 `inputs`; an agent flagged `privileged` also finds the whole `Snapshot` under the key "snapshot"
-(the human driver, PDM-Closed). Agents never import highway-env.
+(the human driver, PDM-Closed); the input "scene" gives the `Snapshot` without the human's future (for
+agents that build their own features from the scene, e.g. DiffVLA). Agents never import highway-env.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from simdrive.types import Trajectory
 
 Observation = dict[str, Any]
 
-ALL_INPUTS = frozenset({"ego_history", "objects", "map", "command", "bev"})
+ALL_INPUTS = frozenset({"ego_history", "objects", "map", "command", "bev", "scene"})
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,13 @@ BUILTIN = {
     "constant_velocity": "simdrive.agents.constant_velocity:ConstantVelocityAgent",
     "human": "simdrive.agents.human:HumanAgent",
     "pdm_closed": "simdrive.agents.pdm_closed:PDMClosedAgent",
+    "ego_mlp": "simdrive.agents.diffvla.agent:EgoMLPAgent",
+    "diffvla": "simdrive.agents.diffvla.agent:DiffVLAAgent",
+    "diffvla_no_vlm": "simdrive.agents.diffvla.agent:DiffVLANoVLM",
+    "diffvla_dense_only": "simdrive.agents.diffvla.agent:DiffVLADenseOnly",
+    "diffvla_sparse_only": "simdrive.agents.diffvla.agent:DiffVLASparseOnly",
+    "diffvla_no_decel": "simdrive.agents.diffvla.agent:DiffVLANoDecel",
+    "diffvla_oracle": "simdrive.agents.diffvla.agent:DiffVLAOracle",
 }
 ENTRY_POINT_GROUP = "simdrive.agents"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from simdrive.scenarios import ScenarioError
 
@@ -133,6 +134,40 @@ def _cmd_cache(args) -> int:
     return 0
 
 
+def _cmd_collect(args) -> int:
+    from simdrive.agents.diffvla.dataset import DiffVLADataset, collect
+
+    out = collect(args.split, args.out, workers=args.workers, limit=args.limit)
+    dataset = DiffVLADataset(out)
+    size = sum(f.stat().st_size for f in Path(out).iterdir() if f.is_file())
+    print(f"collected {len(dataset)} samples of {args.split} ({size / 1e6:.0f} MB) -> {out}")
+    return 0
+
+
+def _cmd_train(args) -> int:
+    from simdrive.agents.diffvla.checkpoint import shipped
+    from simdrive.agents.diffvla.config import DiffVLAConfig
+
+    out = args.out or shipped(args.model)
+    if args.model == "ego_mlp":
+        from simdrive.agents.diffvla.train import train_ego_mlp
+
+        path = train_ego_mlp(args.data, out, seed=args.seed, threads=args.threads)
+    else:
+        from simdrive.agents.diffvla.train import train_diffvla
+
+        overrides = {"seed": args.seed}
+        if args.planner_epochs is not None:
+            overrides["planner_epochs"] = args.planner_epochs
+        if args.vlm_epochs is not None:
+            overrides["vlm_epochs"] = args.vlm_epochs
+        if args.without:  # a separately trained ablation: the component is off in training too
+            overrides.update({f"use_{name}": False for name in args.without})
+        path = train_diffvla(args.data, out, DiffVLAConfig().replace(**overrides), threads=args.threads)
+    print(f"{args.model} -> {path} (metadata {Path(path).with_suffix('.json')})")
+    return 0
+
+
 def _forward(module: str, function: str):
     def run(args) -> int:
         import importlib
@@ -202,6 +237,25 @@ def build_parser() -> argparse.ArgumentParser:
     cache = commands.add_parser("cache", help="build the scene cache of a split (eval builds what is missing)")
     run_options(cache, with_agent=False)
     cache.set_defaults(func=_cmd_cache)
+    collect_parser = commands.add_parser("collect", help="record the human driver on a split as a training dataset")
+    collect_parser.add_argument("--split", default="navtrain", help="split name (default navtrain)")
+    collect_parser.add_argument("--out", required=True, help="dataset folder (git-ignored, e.g. data/navtrain)")
+    collect_parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    collect_parser.add_argument("--limit", type=int, default=None, help="only the first N scenes")
+    collect_parser.set_defaults(func=_cmd_collect)
+
+    train = commands.add_parser("train", help="train DiffVLA or the ego-status MLP on a collected dataset")
+    train.add_argument("model", choices=("diffvla", "ego_mlp"))
+    train.add_argument("--data", default="data/navtrain", help="dataset folder from `simdrive collect`")
+    train.add_argument("--out", default=None, help="checkpoint path (default: the shipped one in the package)")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    train.add_argument("--vlm-epochs", type=int, default=None)
+    train.add_argument("--planner-epochs", type=int, default=None)
+    train.add_argument("--without", nargs="+", choices=("vlm", "sparse", "dense"), default=(),
+                       help="train an ablation without these components")
+    train.set_defaults(func=_cmd_train)
+
     for name, module, function, text in (
             ("leaderboard", "simdrive.report.leaderboard", "leaderboard_main", "merge runs into a ranked table"),
             ("regress", "simdrive.report.regress", "regress_main", "compare scores against a baseline"),
@@ -220,12 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from simdrive.agents import AgentNotFound
+    from simdrive.agents.diffvla.checkpoint import CheckpointError
     from simdrive.world.traffic import UnknownEngine
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ScenarioError, AgentNotFound, UnknownEngine) as error:
+    except (ScenarioError, AgentNotFound, UnknownEngine, CheckpointError) as error:
         print(f"simdrive: error: {error}", file=sys.stderr)
         return 2
 

@@ -21,6 +21,7 @@ INPUT_KEYS = {
     "map": ("map_polylines", "map_features", "map_mask"),
     "command": ("command",),
     "bev": ("bev",),
+    "scene": (),  # the snapshot itself, without the human's future (agents that build their own features)
 }
 
 
@@ -28,10 +29,13 @@ def agent_observation(snapshot: Snapshot, agent: Agent, config: ObservationConfi
     config = config or ObservationConfig()
     if "bev" in agent.inputs and not config.bev:
         config = replace(config, bev=True)
-    full = build_observation(snapshot, config)
-    observation = {key: full[key] for name in agent.inputs for key in INPUT_KEYS[name]}
+    keys = [key for name in agent.inputs for key in INPUT_KEYS[name]]
+    full = build_observation(snapshot, config) if keys else {}
+    observation = {key: full[key] for key in keys}
     if agent.privileged:
         observation["snapshot"] = snapshot
+    elif "scene" in agent.inputs:
+        observation["snapshot"] = replace(snapshot, human_future=None)
     return observation
 
 

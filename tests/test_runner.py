@@ -107,7 +107,7 @@ def _rows(out):
     ("tests.test_runner:RaisingAgent", "agent raised RuntimeError: boom"),
     ("tests.test_runner:NaNAgent", "plan contains NaN or inf"),
     ("tests.test_runner:WrongShapeAgent", "plan has shape (5, 2), expected (8, 3)"),
-    ("tests.test_runner:SlowAgent", "timeout: plan took longer than 2 s"),
+    ("tests.test_runner:SlowAgent", "timeout: 2 plans took longer than 2 s each"),  # orig and prev, batched
 ])
 def test_failing_agents_make_their_scenes_invalid_and_the_run_goes_on(agent, reason, split, cache_root, tmp_path):
     summary = _evaluate(agent, split, cache_root, tmp_path / "run")

@@ -32,22 +32,53 @@ class AgentFailure(Exception):
 
 
 @contextmanager
-def _time_limit(seconds: float):
-    """Interrupt a plan call that runs longer than `seconds` (SIGALRM: main thread of a process only)."""
+def _time_limit(seconds: float, frames: int = 1):
+    """Interrupt a call planning `frames` frames that runs longer than `seconds` per frame (SIGALRM: main thread
+    of a process only)."""
     if not seconds or seconds <= 0 or signal.getsignal(signal.SIGALRM) not in (signal.SIG_DFL, None):
         yield
         return
 
     def _expired(signum, frame):
-        raise TimeoutError(f"plan took longer than {seconds:g} s")
+        what = "plan" if frames == 1 else f"{frames} plans"
+        raise TimeoutError(f"{what} took longer than {seconds:g} s" + ("" if frames == 1 else " each"))
 
     signal.signal(signal.SIGALRM, _expired)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
+    signal.setitimer(signal.ITIMER_REAL, seconds * frames)
     try:
         yield
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
+
+
+def _checked(plan) -> Trajectory:
+    """A Trajectory (or array) of shape (8, 3), finite; otherwise an AgentFailure."""
+    poses = plan.poses if isinstance(plan, Trajectory) else plan
+    try:
+        poses = np.asarray(poses, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AgentFailure(f"plan is not numeric: {type(plan).__name__}") from None
+    if poses.shape != (PLAN_POSES, 3):
+        raise AgentFailure(f"plan has shape {poses.shape}, expected ({PLAN_POSES}, 3)")
+    if not np.all(np.isfinite(poses)):
+        raise AgentFailure("plan contains NaN or inf")
+    return Trajectory(poses)
+
+
+def call_agent_batch(agent: Agent, observations: list[dict], time_limit: float) -> list[Trajectory]:
+    """Plans for several independent frames in one `plan_batch` call (batched inference), each checked; the
+    time limit is per frame."""
+    try:
+        with _time_limit(time_limit, len(observations)):
+            plans = list(agent.plan_batch(observations))
+    except TimeoutError as error:
+        raise AgentFailure(f"timeout: {error}") from None
+    except Exception as error:  # the agent's own failure, whatever it is
+        raise AgentFailure(f"agent raised {type(error).__name__}: {error}") from None
+    if len(plans) != len(observations):
+        raise AgentFailure(f"plan_batch returned {len(plans)} plans for {len(observations)} frames")
+    return [_checked(plan) for plan in plans]
 
 
 def call_agent(agent: Agent, observation: dict, time_limit: float) -> Trajectory:
@@ -59,16 +90,7 @@ def call_agent(agent: Agent, observation: dict, time_limit: float) -> Trajectory
         raise AgentFailure(f"timeout: {error}") from None
     except Exception as error:  # the agent's own failure, whatever it is
         raise AgentFailure(f"agent raised {type(error).__name__}: {error}") from None
-    poses = plan.poses if isinstance(plan, Trajectory) else plan
-    try:
-        poses = np.asarray(poses, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise AgentFailure(f"plan is not numeric: {type(plan).__name__}") from None
-    if poses.shape != (PLAN_POSES, 3):
-        raise AgentFailure(f"plan has shape {poses.shape}, expected ({PLAN_POSES}, 3)")
-    if not np.all(np.isfinite(poses)):
-        raise AgentFailure("plan contains NaN or inf")
-    return Trajectory(poses)
+    return _checked(plan)
 
 
 @dataclass(frozen=True)
@@ -88,12 +110,12 @@ def run_frame(world: World, plan: Trajectory, human_future: Trajectory | None = 
     return Frame(frame_inputs(rollout, snapshot.ego, snapshot.map, snapshot.route, final), copy)
 
 
-def plan_frame(agent: Agent, world: World, cache: SceneCache, settings: EvalSettings) -> Frame:
-    step = world.step_count
-    future = cache.human_log.future(step, world.ego.state[:3]) if agent.privileged else None
-    snapshot = world.snapshot(future)
-    plan = call_agent(agent, agent_observation(snapshot, agent), settings.plan_time_limit)
-    return run_frame(world, plan, future)
+def plan_frames(agent: Agent, worlds: list[World], cache: SceneCache, settings: EvalSettings) -> list[Frame]:
+    """Plan the frames starting from `worlds` in one batch, then execute each."""
+    futures = [cache.human_log.future(w.step_count, w.ego.state[:3]) if agent.privileged else None for w in worlds]
+    observations = [agent_observation(w.snapshot(f), agent) for w, f in zip(worlds, futures, strict=True)]
+    plans = call_agent_batch(agent, observations, settings.plan_time_limit)
+    return [run_frame(w, plan, f) for w, plan, f in zip(worlds, plans, futures, strict=True)]
 
 
 def _anchor(frame: Frame, settings: EvalSettings) -> np.ndarray:
@@ -105,27 +127,30 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings) -> m
     extra = {"scenario": cache.family, "seed": cache.seed, "agent": agent.name}
     try:
         agent.reset(SceneInfo(cache.token, cache.family, cache.seed))
-        orig = plan_frame(agent, cache.world(0), cache, settings)
-        prev = plan_frame(agent, cache.world(PREV_STEP), cache, settings)
+        orig, prev = plan_frames(agent, [cache.world(0), cache.world(PREV_STEP)], cache, settings)
         human = cache.human_scores if settings.human_filter else (None, None)
         s_orig, s_prev = metrics.score_stage_one_pair(
             orig.inputs, prev.inputs, reference_orig=cache.reference("orig"), reference_prev=cache.reference("prev"),
             human_orig=human[0], human_prev=human[1], human_filter_on=settings.human_filter)
         if settings.protocol == "closed-loop":
-            now = plan_frame(agent, orig.world_after, cache, settings)
-            later = plan_frame(agent, prev.world_after, cache, settings)
+            now, later = plan_frames(agent, [orig.world_after, prev.world_after], cache, settings)
             s_now = metrics.score_frame(now.inputs, reference=reference(orig.world_after), human_filter_on=False)
             s_later = metrics.score_frame(later.inputs, reference=reference(prev.world_after), human_filter_on=False)
             return metrics.epdms_scene(cache.token, s_orig, s_prev, [s_now], [s_later], [1.0], [1.0], extra=extra)
-        now_scores, prev_scores = [], []
-        for label, starts, scores in (("now", cache.starts_now, now_scores), ("prev", cache.starts_prev, prev_scores)):
+        # Stage two: every start point of both frames in one batch.
+        labels, worlds = [], []
+        for label, starts in (("now", cache.starts_now), ("prev", cache.starts_prev)):
             base = cache.world(FRAME_STEPS if label == "now" else FRAME_STEPS + PREV_STEP)
             for index, start in enumerate(starts):
                 world = base.copy()
                 world.place_ego(start.pose, start.speed, start.acceleration)
-                frame = plan_frame(agent, world, cache, settings)
-                scores.append(metrics.score_frame(frame.inputs, reference=cache.reference(f"{label}_{index}"),
-                                                  human_filter_on=False))
+                labels.append(f"{label}_{index}")
+                worlds.append(world)
+        frames_two = plan_frames(agent, worlds, cache, settings) if worlds else []
+        scores = {label: metrics.score_frame(frame.inputs, reference=cache.reference(label), human_filter_on=False)
+                  for label, frame in zip(labels, frames_two, strict=True)}
+        now_scores = [scores[f"now_{i}"] for i in range(len(cache.starts_now))]
+        prev_scores = [scores[f"prev_{i}"] for i in range(len(cache.starts_prev))]
         now_weights = metrics.stage_two_weights(_anchor(orig, settings), [s.pose for s in cache.starts_now])
         prev_weights = metrics.stage_two_weights(_anchor(prev, settings), [s.pose for s in cache.starts_prev])
         return metrics.epdms_scene(cache.token, s_orig, s_prev, now_scores, prev_scores, now_weights, prev_weights,

@@ -1,0 +1,132 @@
+"""The DiffVLA agent, its ablation variants, and the ego-status MLP baseline, driving from shipped checkpoints.
+
+The agents read the scene (`inputs = {"scene"}`: the snapshot without the human's future) and build their own
+features; only the oracle variant is privileged, to derive ground-truth decisions from the human's future.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from simdrive.agents.base import Agent, Observation
+from simdrive.agents.diffvla import checkpoint
+from simdrive.agents.diffvla.config import BATCH_SPEC, VARIANTS, DiffVLAConfig
+from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
+from simdrive.agents.diffvla.features import PROMPT_VOCAB, decisions_from_future, ego_status, features_from_snapshot
+from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
+from simdrive.types import Trajectory
+
+# Inference switches that one trained model may run with; everything else must match the checkpoint.
+INFERENCE_SWITCHES = ("use_vlm", "use_sparse", "use_dense", "oracle_decisions", "decelerate")
+
+
+def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConfig | None = None):
+    """The model of a checkpoint with inference `overrides` applied; `expected` (optional) is the architecture
+    the caller needs. Anything that does not fit is a `CheckpointError` naming the file and field."""
+    from simdrive.agents.diffvla.train import build_model  # training code pulls sklearn; only needed here
+
+    path = Path(path or checkpoint.shipped("diffvla"))
+    payload = checkpoint.read(path, "diffvla")
+    stored = payload["config"]
+    if expected is not None:
+        checkpoint.check_config(path, stored, expected.to_dict(), ignore=INFERENCE_SWITCHES)
+    bad_switches = sorted(set(overrides or {}) - set(INFERENCE_SWITCHES))
+    if bad_switches:
+        raise checkpoint.CheckpointError(f"{path}: {', '.join(bad_switches)} cannot change at inference")
+    config = DiffVLAConfig.from_dict(stored).replace(**(overrides or {}))
+    extra = payload["extra"]
+    anchors = extra.get("anchors")
+    if not isinstance(anchors, torch.Tensor) or tuple(anchors.shape) != (config.anchors, 8, 2):
+        shape = tuple(anchors.shape) if isinstance(anchors, torch.Tensor) else anchors
+        raise checkpoint.CheckpointError(f"{path}: field 'extra.anchors' has shape {shape}, "
+                                         f"expected ({config.anchors}, 8, 2)")
+    digest = payload["metadata"].get("anchors_digest")
+    if digest != checkpoint.array_digest(anchors.numpy()):
+        raise checkpoint.CheckpointError(f"{path}: field 'extra.anchors' does not match the anchors it was trained "
+                                         f"with (digest {digest!r})")
+    if list(extra.get("prompt_vocab", ())) != list(PROMPT_VOCAB):
+        raise checkpoint.CheckpointError(f"{path}: field 'extra.prompt_vocab' differs from this code's prompt vocabulary")
+    model = build_model(config, anchors.numpy(), TrajectoryNormaliser.from_dict(extra["normaliser"]))
+    checkpoint.load_into(path, model, payload["state_dict"])
+    return model.eval(), config
+
+
+def _stack(features: list[dict]) -> dict[str, torch.Tensor]:
+    return {key: torch.from_numpy(np.stack([f[key] for f in features]).astype(dtype, copy=False))
+            for key, (_, dtype) in BATCH_SPEC.items()}
+
+
+class DiffVLAAgent(Agent):
+    """`diffvla` and its variants (`VARIANTS`: one trained model, components switched off at inference)."""
+
+    name = "diffvla"
+    inputs = frozenset({"scene"})
+    privileged = False
+
+    def __init__(self, checkpoint_path=None, threads: int = 1, **overrides):
+        torch.set_num_threads(threads)  # eval workers are processes: one thread each
+        self.model, self.config = load_diffvla(checkpoint_path, {**VARIANTS[self.name], **overrides})
+        if self.config.oracle_decisions and not self.privileged:
+            raise ValueError("oracle decisions need the privileged agent `diffvla_oracle`")
+
+    def plan(self, observation: Observation) -> Trajectory:
+        return self.plan_batch([observation])[0]
+
+    def plan_batch(self, observations: Sequence[Observation]) -> list[Trajectory]:
+        snapshots = [observation["snapshot"] for observation in observations]
+        batch = _stack([features_from_snapshot(snapshot) for snapshot in snapshots])
+        decisions = None
+        if self.config.oracle_decisions:  # ground truth from the human's future: the upper bound, privileged
+            pairs = [decisions_from_future(s.human_future.poses, float(s.ego.speed[-1]), s.route, s.ego_pose)
+                     for s in snapshots]
+            decisions = tuple(torch.tensor(column, dtype=torch.int64) for column in zip(*pairs, strict=True))
+        with torch.no_grad():
+            poses = self.model.plan(batch, decisions)
+        return [Trajectory(p) for p in poses.double().numpy()]
+
+
+def _variant(name: str, privileged: bool = False) -> type[DiffVLAAgent]:
+    return type(f"DiffVLA_{name}", (DiffVLAAgent,), {"name": name, "privileged": privileged, "__module__": __name__})
+
+
+DiffVLANoVLM = _variant("diffvla_no_vlm")
+DiffVLADenseOnly = _variant("diffvla_dense_only")
+DiffVLASparseOnly = _variant("diffvla_sparse_only")
+DiffVLANoDecel = _variant("diffvla_no_decel")
+DiffVLAOracle = _variant("diffvla_oracle", privileged=True)
+VARIANT_CLASSES = {"diffvla": DiffVLAAgent, "diffvla_no_vlm": DiffVLANoVLM, "diffvla_dense_only": DiffVLADenseOnly,
+                   "diffvla_sparse_only": DiffVLASparseOnly, "diffvla_no_decel": DiffVLANoDecel,
+                   "diffvla_oracle": DiffVLAOracle}
+assert set(VARIANT_CLASSES) == set(VARIANTS)
+
+
+def load_ego_mlp(path=None) -> EgoStatusMLP:
+    path = Path(path or checkpoint.shipped("ego_mlp"))
+    payload = checkpoint.read(path, "ego_mlp")
+    model = EgoStatusMLP(**payload["config"])
+    checkpoint.load_into(path, model, payload["state_dict"])
+    return model.eval()
+
+
+class EgoMLPAgent(Agent):
+    """NAVSIM's ego-status MLP: ego velocity, acceleration and command only."""
+
+    name = "ego_mlp"
+    inputs = frozenset({"scene"})
+
+    def __init__(self, checkpoint_path=None, threads: int = 1):
+        torch.set_num_threads(threads)
+        self.model = load_ego_mlp(checkpoint_path)
+
+    def plan(self, observation: Observation) -> Trajectory:
+        return self.plan_batch([observation])[0]
+
+    def plan_batch(self, observations: Sequence[Observation]) -> list[Trajectory]:
+        status = np.stack([ego_status(observation["snapshot"]) for observation in observations])
+        with torch.no_grad():
+            poses = self.model(torch.from_numpy(status.astype(np.float32)))
+        return [Trajectory(p) for p in poses.double().numpy()]

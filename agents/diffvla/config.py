@@ -1,0 +1,140 @@
+"""DiffVLA's configuration and the contract between its data, model and agent (see docs/diffvla.md).
+
+Everything the feature builder produces, the dataset stores and the model consumes is named here, with
+shapes, so that collection (`features.py`, `dataset.py`), the network (`vlm.py`, `model.py`) and the agent
+(`agent.py`) agree. Frames and units: the ego frame at planning time (x forward, y left, rear axle origin,
+SI units), as everywhere in simdrive.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+# -- inputs ----------------------------------------------------------------------------------------
+HISTORY_FRAMES = 4  # t-1.5, t-1.0, t-0.5, t (2 Hz), oldest first
+EGO_STATUS_DIM = HISTORY_FRAMES * 8  # per frame: velocity (2), acceleration (2), command one-hot (4)
+
+MAX_AGENTS = 30
+AGENT_FEATURES = ("x", "y", "cos_h", "sin_h", "vx", "vy", "length", "width", "valid")
+
+MAX_MAP_ELEMENTS = 48
+MAP_POINTS = 20
+MAP_TYPES = ("centerline", "solid_line", "dashed_line", "stop_line_red", "stop_line_yellow", "stop_line_green",
+             "route")
+MAP_WINDOW = (-32.0, 64.0, -32.0, 32.0)  # [m] x_min, x_max, y_min, y_max of the map crop around the ego
+
+BEV_SIZE = 128  # cells per side
+BEV_RESOLUTION = 0.5  # [m / cell]
+BEV_BEHIND = 16.0  # [m] x from -16 to +48, y from -32 to +32
+BEV_CHANNELS = ("drivable", "solid_lines", "dashed_lines", "centerlines", "route", "red_stop_lines", "vehicles",
+                "vehicles_0.5s_ago", "vehicles_1.0s_ago", "ego_past")
+SEG_CLASSES = ("drivable", "centerlines", "vehicles", "vehicles_in_1s", "vehicles_in_2s")  # multi-label targets
+SEG_SIZE = 32  # the auxiliary head predicts at 32 x 32 (targets max-pooled from 128 x 128)
+
+CAMERA_SIZE = 64  # the mini-VLM's "camera": a 64 x 64 top-down render, palette indices (uint8)
+CAMERA_PALETTE = (  # index -> RGB
+    (56, 94, 58),  # 0 off-road
+    (88, 88, 92),  # 1 road
+    (98, 102, 120),  # 2 route
+    (228, 228, 228),  # 3 lane line
+    (70, 130, 225),  # 4 vehicle
+    (245, 200, 45),  # 5 ego
+    (235, 40, 40),  # 6 red / yellow light
+    (40, 210, 80),  # 7 green light
+)
+PROMPT_TOKENS = 12  # token ids, 0 = padding
+
+# -- decisions (Senna's vocabulary) ----------------------------------------------------------------
+LONGITUDINAL = ("KEEP", "ACCELERATE", "DECELERATE", "STOP")
+LATERAL = ("STRAIGHT", "LEFT_CHANGE", "RIGHT_CHANGE", "LEFT_TURN", "RIGHT_TURN")
+
+# -- outputs ---------------------------------------------------------------------------------------
+PLAN_POSES = 8  # 4 s at 0.5 s: (x, y, heading)
+
+# The batch the model consumes (torch, batch first). Dataset and agent both produce exactly this.
+BATCH_SPEC = {
+    "ego_status": ((EGO_STATUS_DIM,), "float32"),
+    "command": ((), "int64"),  # simdrive.types.Command
+    "agents": ((MAX_AGENTS, len(AGENT_FEATURES)), "float32"),  # rows beyond the valid ones are zero
+    "map_points": ((MAX_MAP_ELEMENTS, MAP_POINTS, 2), "float32"),
+    "map_types": ((MAX_MAP_ELEMENTS,), "int64"),  # index into MAP_TYPES
+    "map_mask": ((MAX_MAP_ELEMENTS,), "bool"),
+    "bev": ((len(BEV_CHANNELS), BEV_SIZE, BEV_SIZE), "float32"),  # {0, 1}
+    "camera": ((CAMERA_SIZE, CAMERA_SIZE), "int64"),  # palette indices
+    "prompt": ((PROMPT_TOKENS,), "int64"),
+}
+LABEL_SPEC = {
+    "target": ((PLAN_POSES, 3), "float32"),  # the human's future poses
+    "longitudinal": ((), "int64"),  # index into LONGITUDINAL
+    "lateral": ((), "int64"),  # index into LATERAL
+    "seg": ((len(SEG_CLASSES), SEG_SIZE, SEG_SIZE), "float32"),  # {0, 1}
+}
+
+
+@dataclass(frozen=True)
+class DiffVLAConfig:
+    """Model and training settings. Variants (ablations) are small overrides, see `VARIANTS`."""
+
+    # network
+    d_model: int = 128
+    heads: int = 4
+    decoder_layers: int = 2  # cascaded diffusion decoder layers
+    bev_channels: int = 64  # BEV feature map channels (at 32 x 32)
+    vlm_d_model: int = 96
+    vlm_layers: int = 3
+    # trajectory vocabulary and diffusion
+    anchors: int = 32
+    train_timesteps: int = 1000
+    truncation_train: int = 50  # t drawn from [0, 50) in training
+    truncation_infer: int = 8  # inference noises the anchors to t = 8 ...
+    infer_timesteps: tuple[int, ...] = (10, 0)  # ... and denoises in 2 DDIM steps
+    # losses
+    cls_weight: float = 10.0
+    reg_weight: float = 8.0
+    seg_weight: float = 14.0 / 12.0  # DiffusionDrive's 14 : 12 against the planner
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    # components (ablations)
+    use_vlm: bool = True  # VLM decisions enter the command encoder
+    use_sparse: bool = True  # agent and map tokens
+    use_dense: bool = True  # BEV features (grid sampling, queries)
+    oracle_decisions: bool = False  # ground-truth decisions instead of the VLM's (upper bound, privileged)
+    decelerate: float = 0.98  # trajectory re-distribution: progress scale along the path; 1.0 disables
+    # training (per stage: vlm, planner)
+    seed: int = 0
+    vlm_epochs: int = 1  # the paper trains its VLM for one epoch
+    vlm_lr: float = 5e-4
+    vlm_batch: int = 256
+    planner_epochs: int = 7
+    planner_lr: float = 1e-3
+    planner_batch: int = 64
+    weight_decay: float = 1e-4
+    branch_dropout: float = 0.15  # training drops the VLM, sparse or dense input with this probability each
+
+    def replace(self, **overrides) -> DiffVLAConfig:
+        unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ValueError(f"unknown DiffVLAConfig keys: {', '.join(unknown)}")
+        return dataclasses.replace(self, **overrides)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> DiffVLAConfig:
+        values = dict(values)
+        if "infer_timesteps" in values:
+            values["infer_timesteps"] = tuple(values["infer_timesteps"])
+        return cls().replace(**values)
+
+
+# Inference-time variants of one trained model: agent name -> config overrides.
+VARIANTS = {
+    "diffvla": {},
+    "diffvla_no_vlm": {"use_vlm": False},
+    "diffvla_dense_only": {"use_sparse": False},
+    "diffvla_sparse_only": {"use_dense": False},
+    "diffvla_no_decel": {"decelerate": 1.0},
+    "diffvla_oracle": {"oracle_decisions": True},
+}

@@ -1,0 +1,278 @@
+"""DiffVLA's training data: the human driver's drives through the scenes of a split, as memory-mappable arrays.
+
+`collect` drives every scene's ego as the human (`World.step()`), takes a snapshot every 0.5 s from t = 0 to the
+scene's end and stores the features (`features.features_from_snapshot`) and labels (the human's next 4 s, the
+Senna decisions derived from it, and where the other vehicles are 1 s and 2 s later). One `.npy` per field;
+the BEV and the seg future are bit-packed along their last axis; `meta.json` is written last, so a directory
+without it is an unfinished collection. `DiffVLADataset` reads it back as `BATCH_SPEC` / `LABEL_SPEC` arrays.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from numpy.lib import format as npy_format
+from simdrive.scenarios import SceneRef, split_scenes
+from tqdm import tqdm
+
+from simdrive.frames import poses_to_local
+from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE
+from simdrive.world import World
+
+from .config import BATCH_SPEC, BEV_SIZE, LABEL_SPEC, SEG_SIZE
+from .features import (
+    FUTURE_STEPS,
+    PerceptionNoise,
+    decisions_from_future,
+    features_from_snapshot,
+    seg_future,
+    seg_target,
+)
+
+FORMAT_VERSION = 1
+SAMPLE_EVERY = STEPS_PER_PLAN_POSE  # a sample every 0.5 s
+HORIZON = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps of future labels
+
+# Stored fields: name -> (per-sample shape, dtype). bev and seg_future are bit-packed along the last axis.
+FIELDS = {
+    "ego_status": (BATCH_SPEC["ego_status"][0], "float32"),
+    "command": ((), "int8"),
+    "agents": (BATCH_SPEC["agents"][0], "float32"),
+    "map_points": (BATCH_SPEC["map_points"][0], "float16"),
+    "map_types": (BATCH_SPEC["map_types"][0], "int8"),
+    "map_mask": (BATCH_SPEC["map_mask"][0], "bool"),
+    "bev": ((BATCH_SPEC["bev"][0][0], BEV_SIZE, BEV_SIZE // 8), "uint8"),
+    "camera": (BATCH_SPEC["camera"][0], "uint8"),
+    "prompt": (BATCH_SPEC["prompt"][0], "int16"),
+    "target": (LABEL_SPEC["target"][0], "float32"),
+    "longitudinal": ((), "int8"),
+    "lateral": ((), "int8"),
+    "seg_future": ((len(FUTURE_STEPS), SEG_SIZE, SEG_SIZE // 8), "uint8"),
+    "scene_index": ((), "int32"),
+    "step": ((), "int32"),
+}
+
+
+def _scene_rng(token: str, step: int) -> np.random.Generator:
+    return np.random.default_rng([zlib.crc32(token.encode()), step])
+
+
+def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict[str, np.ndarray]:
+    """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (scene_index left 0)."""
+    world = World.build(scene.family, scene.seed)
+    end = world.end_step
+    sample_steps = list(range(0, end + 1, SAMPLE_EVERY))
+    needed = {step + offset for step in sample_steps for offset in FUTURE_STEPS}
+    objects, rows = {}, {name: [] for name in FIELDS}
+    while True:
+        step = world.step_count
+        if step in needed:
+            objects[step] = world.objects()
+        if step >= 0 and step % SAMPLE_EVERY == 0 and step <= end:
+            snapshot = world.snapshot()
+            features = features_from_snapshot(snapshot, noise, _scene_rng(scene.token, step) if noise else None)
+            for name in ("ego_status", "command", "agents", "map_points", "map_types", "map_mask", "camera", "prompt"):
+                rows[name].append(features[name])
+            rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
+            rows["step"].append(step)
+        if step >= end + HORIZON:
+            break
+        world.step()
+    ego_steps = np.array(world.ego_record.steps)
+    ego = world.ego_record.states()
+    for step in sample_steps:
+        here = int(np.searchsorted(ego_steps, step))
+        future_rows = here + STEPS_PER_PLAN_POSE * np.arange(1, PLAN_POSES + 1)
+        pose = ego.pose[here]
+        target = poses_to_local(ego.pose[future_rows], pose)
+        longitudinal, lateral = decisions_from_future(target, ego.velocity[here, 0], world.route, pose)
+        future = seg_future(objects[step + FUTURE_STEPS[0]], objects[step + FUTURE_STEPS[1]], pose)
+        rows["target"].append(target)
+        rows["longitudinal"].append(longitudinal)
+        rows["lateral"].append(lateral)
+        rows["seg_future"].append(np.packbits(future, axis=-1))
+        rows["scene_index"].append(0)
+    return {name: np.asarray(values, dtype=FIELDS[name][1]).reshape(-1, *FIELDS[name][0])
+            for name, values in rows.items()}
+
+
+def _collect_task(scene: SceneRef, noise: PerceptionNoise | None):
+    return collect_scene(scene, noise)
+
+
+class _NpyWriter:
+    """An .npy file grown along axis 0; its header is rewritten in place at the end (numpy pads headers so that
+    axis 0 can grow), then the file is renamed from `.partial` to its name."""
+
+    def __init__(self, path: Path, shape: tuple, dtype: str):
+        self.path, self.shape, self.dtype, self.count = path, tuple(shape), np.dtype(dtype), 0
+        self.partial = path.with_name(path.name + ".partial")
+        self.file = open(self.partial, "wb")  # noqa: SIM115 - closed in finish()
+        self._header()
+
+    def _header(self) -> None:
+        self.file.seek(0)
+        npy_format.write_array_header_1_0(self.file, {"descr": npy_format.dtype_to_descr(self.dtype),
+                                                      "fortran_order": False, "shape": (self.count, *self.shape)})
+
+    def append(self, values: np.ndarray) -> None:
+        values = np.ascontiguousarray(values, dtype=self.dtype)
+        assert values.shape[1:] == self.shape, (self.path.name, values.shape, self.shape)
+        self.file.write(values.tobytes())
+        self.count += len(values)
+
+    def finish(self) -> None:
+        end = self.file.tell()
+        self._header()
+        header_end = self.file.tell()
+        if header_end + self.count * self.dtype.itemsize * int(np.prod(self.shape)) != end:
+            raise RuntimeError(f"{self.path}: the .npy header changed length while growing")
+        self.file.close()
+        os.replace(self.partial, self.path)
+
+    def abort(self) -> None:
+        self.file.close()
+        self.partial.unlink(missing_ok=True)
+
+
+def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
+            noise: PerceptionNoise | None = None) -> Path:
+    """Collect the samples of `split` (its first `limit` scenes) into `out_dir`; returns the directory. The bytes
+    written do not depend on `workers` (results are written in scene order)."""
+    scenes = split_scenes(split)
+    if limit is not None:
+        scenes = scenes[:limit]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "meta.json").unlink(missing_ok=True)  # the directory is incomplete until meta.json is back
+    writers = {name: _NpyWriter(out / f"{name}.npy", shape, dtype) for name, (shape, dtype) in FIELDS.items()}
+    tokens, steps = [], []
+    progress = tqdm(total=len(scenes), desc=f"diffvla data {split}", unit="scene", dynamic_ncols=True,
+                    disable=os.environ.get("SIMDRIVE_NO_PROGRESS") == "1")
+    try:
+        if workers <= 1:
+            results = (collect_scene(scene, noise) for scene in scenes)
+            pool = None
+        else:
+            pool = ProcessPoolExecutor(max_workers=workers)
+            results = pool.map(_collect_task, scenes, [noise] * len(scenes), chunksize=1)
+        try:
+            for index, (scene, arrays) in enumerate(zip(scenes, results, strict=True)):
+                arrays["scene_index"][:] = index
+                for name, writer in writers.items():
+                    writer.append(arrays[name])
+                tokens.extend([scene.token] * len(arrays["step"]))
+                steps.extend(int(s) for s in arrays["step"])
+                progress.update(1)
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
+        for writer in writers.values():
+            writer.finish()
+    except BaseException:
+        for writer in writers.values():
+            if not writer.file.closed:
+                writer.abort()
+        raise
+    finally:
+        progress.close()
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "split": split,
+        "limit": limit,
+        "count": len(tokens),
+        "scenes": [scene.token for scene in scenes],
+        "fields": {name: {"shape": list(shape), "dtype": dtype} for name, (shape, dtype) in FIELDS.items()},
+        "packed": {"bev": BEV_SIZE, "seg_future": SEG_SIZE},
+        "noise": (noise or PerceptionNoise()).to_dict(),
+        "tokens": tokens,
+        "steps": steps,
+    }
+    temporary = out / "meta.json.partial"
+    temporary.write_text(json.dumps(meta, indent=1))
+    os.replace(temporary, out / "meta.json")
+    return out
+
+
+class DatasetError(RuntimeError):
+    pass
+
+
+class DiffVLADataset:
+    """A collected dataset (memory-mapped). `batch(indices)` gives (inputs, labels) per BATCH_SPEC / LABEL_SPEC."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        meta_path = self.path / "meta.json"
+        if not meta_path.is_file():
+            raise DatasetError(f"{meta_path}: missing (no dataset here, or its collection did not finish)")
+        try:
+            self.meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as error:
+            raise DatasetError(f"{meta_path}: not valid JSON ({error})") from error
+        version = self.meta.get("format_version")
+        if version != FORMAT_VERSION:
+            raise DatasetError(f"{meta_path}: format version {version!r}, this code reads {FORMAT_VERSION}; "
+                               "collect the data again")
+        self.count = int(self.meta["count"])
+        self.arrays = {}
+        for name, (shape, dtype) in FIELDS.items():
+            file = self.path / f"{name}.npy"
+            expected = (self.count, *shape)
+            if not file.is_file():
+                raise DatasetError(f"{file}: missing")
+            try:
+                array = np.load(file, mmap_mode="r")
+            except (ValueError, OSError, EOFError) as error:
+                raise DatasetError(f"{file}: unreadable or truncated ({error}); expected {expected} {dtype}") \
+                    from error
+            if array.shape != expected or array.dtype != np.dtype(dtype):
+                raise DatasetError(f"{file}: holds {array.shape} {array.dtype}, meta.json says {expected} {dtype}")
+            if file.stat().st_size < array.offset + array.nbytes:
+                raise DatasetError(f"{file}: truncated")
+            self.arrays[name] = array
+        self.tokens = list(self.meta["tokens"])
+        self.steps = np.asarray(self.meta["steps"], dtype=np.int64)
+        self.scene_index = np.asarray(self.arrays["scene_index"], dtype=np.int64)
+
+    def __len__(self) -> int:
+        return self.count
+
+    def batch(self, indices, keys=None, label_keys=None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Inputs and labels of the samples `indices`, exactly per BATCH_SPEC / LABEL_SPEC; `keys` and
+        `label_keys` restrict them to some fields (only what those need is read)."""
+        keys = tuple(BATCH_SPEC) if keys is None else tuple(keys)
+        label_keys = tuple(LABEL_SPEC) if label_keys is None else tuple(label_keys)
+        stored = {key for key in keys if key != "bev"} | {key for key in label_keys if key != "seg"}
+        if "bev" in keys or "seg" in label_keys:
+            stored.add("bev")
+        if "seg" in label_keys:
+            stored.add("seg_future")
+        index = np.asarray(indices, dtype=np.int64).reshape(-1)
+        a = {name: np.asarray(self.arrays[name][index]) for name in sorted(stored)}
+        if "bev" in a:
+            a["bev"] = np.unpackbits(a["bev"], axis=-1, count=BEV_SIZE)
+        if "seg" in label_keys:
+            a["seg"] = seg_target(a["bev"], np.unpackbits(a["seg_future"], axis=-1, count=SEG_SIZE))
+        inputs = {key: a[key].astype(BATCH_SPEC[key][1], copy=False) for key in keys}
+        labels = {key: a[key].astype(LABEL_SPEC[key][1], copy=False) for key in label_keys}
+        return inputs, labels
+
+    def held_out(self, fraction: float = 0.1, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(train indices, validation indices), split by scene: about `fraction` of the scenes (at least one
+        when there are two or more) go to validation, none of them in both."""
+        scenes = np.unique(self.scene_index)
+        count = int(round(fraction * len(scenes)))
+        if fraction > 0 and len(scenes) > 1:
+            count = min(max(count, 1), len(scenes) - 1)
+        chosen = np.random.default_rng(seed).permutation(scenes)[:count]
+        val = np.isin(self.scene_index, chosen)
+        return np.flatnonzero(~val), np.flatnonzero(val)
+
+
+__all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "FIELDS", "FORMAT_VERSION"]

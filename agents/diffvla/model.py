@@ -1,0 +1,472 @@
+"""The DiffVLA network: mini-VLM guidance, hybrid sparse-dense perception and the truncated diffusion planner.
+
+Conventions (see docs/diffvla.md and config.py):
+
+- Trajectories are diffused in normalised (x, y) (`TrajectoryNormaliser`); headings are never noised.
+- Regression parametrisation: each decoder layer predicts (x, y) as *offsets in normalised units* from the
+  points it was given (layer 1: the noisy sample; layer 2: layer 1's detached output) and the heading as an
+  *absolute* normalised heading (radians / heading_scale). The layer's pose output is
+  (points + offset, heading), in normalised units; the L1 loss is computed on those normalised units.
+- Positive anchor: the clean anchor nearest the ground truth by mean L2 over the 8 (x, y) points, in metres.
+- Focal loss: summed over the 32 anchors and averaged over the batch (one positive per sample).
+- Inputs are scaled by fixed constants before the MLPs (positions / 32 m, velocities / 10 m/s, sizes / 5 m).
+- Switches are read from `self.config` at every call, so a trained model can be ablated at inference by
+  replacing `model.config` with a variant's config (`model.set_variant(use_vlm=False)`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from simdrive.agents.diffvla.config import (
+    AGENT_FEATURES,
+    BEV_BEHIND,
+    BEV_CHANNELS,
+    BEV_RESOLUTION,
+    BEV_SIZE,
+    EGO_STATUS_DIM,
+    HISTORY_FRAMES,
+    LATERAL,
+    LONGITUDINAL,
+    MAP_POINTS,
+    MAP_TYPES,
+    PLAN_POSES,
+    SEG_CLASSES,
+    DiffVLAConfig,
+)
+from simdrive.agents.diffvla.diffusion import DDIM
+from simdrive.agents.diffvla.vlm import MiniVLM
+from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
+from torch import nn
+
+COMMANDS = 4
+_BEV_HALF_WIDTH = BEV_SIZE * BEV_RESOLUTION / 2.0  # 32 m
+_BEV_X_CENTRE = BEV_SIZE * BEV_RESOLUTION / 2.0 - BEV_BEHIND  # +16 m: the raster's centre row
+# fixed input scales
+_AGENT_SCALE = (1 / 32, 1 / 32, 1.0, 1.0, 1 / 10, 1 / 10, 1 / 5, 1 / 5, 1.0)
+_EGO_FRAME_SCALE = (1 / 10, 1 / 10, 1 / 2, 1 / 2, 1.0, 1.0, 1.0, 1.0)
+_MAP_SCALE = 1 / 32
+
+
+# -- pure functions ----------------------------------------------------------------------------------
+def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0,
+                       reduction: str = "sum") -> torch.Tensor:
+    """Sigmoid focal loss (Lin et al.): -alpha_t (1 - p_t)^gamma log(p_t), elementwise; reduction sum/mean/none."""
+    p = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = p * targets + (1 - p) * (1 - targets)
+    loss = ce * (1 - p_t) ** gamma
+    if alpha >= 0:
+        loss = (alpha * targets + (1 - alpha) * (1 - targets)) * loss
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    if reduction == "none":
+        return loss
+    raise ValueError(f"unknown reduction {reduction!r}")
+
+
+def nearest_anchor(anchors: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Index of the anchor (K, 8, 2) nearest each target (B, 8, >=2) by mean L2 over the points -> (B,) long."""
+    diff = target[:, None, :, :2] - anchors[None, :, :, :2]  # (B, K, 8, 2)
+    return diff.norm(dim=-1).mean(-1).argmin(-1)
+
+
+def redistribute(poses, factor: float):
+    """Trajectory re-distribution: scale the progress along the path by `factor`.
+
+    poses (..., N, 3) (x, y, heading) in the ego frame (torch or numpy; the same type comes back). The path is
+    the polyline from the origin (heading 0) through the N points; each pose moves to `factor` times its arc
+    length along it, position and heading interpolated linearly (heading along the shortest arc).
+    """
+    is_numpy = isinstance(poses, np.ndarray)
+    p = torch.as_tensor(poses)
+    if factor == 1.0:
+        return poses.copy() if is_numpy else p.clone()
+    shape = p.shape
+    p = p.reshape(-1, shape[-2], shape[-1]).to(torch.float64)
+    start = torch.zeros_like(p[:, :1])
+    path = torch.cat([start, p], dim=1)  # (M, N+1, 3)
+    seg = (path[:, 1:, :2] - path[:, :-1, :2]).norm(dim=-1)  # (M, N)
+    cum = torch.cat([torch.zeros_like(seg[:, :1]), seg.cumsum(-1)], dim=1)  # (M, N+1)
+    query = factor * cum[:, 1:]  # (M, N)
+    idx = (torch.searchsorted(cum.contiguous(), query.contiguous(), right=True) - 1).clamp(0, shape[-2] - 1)
+    seg_len = seg.gather(1, idx)
+    frac = ((query - cum.gather(1, idx)) / seg_len.clamp(min=1e-9)).clamp(0.0, 1.0)
+    frac = torch.where(seg_len > 1e-9, frac, torch.zeros_like(frac))
+    a = path.gather(1, idx[..., None].expand(-1, -1, 3))
+    b = path.gather(1, (idx + 1)[..., None].expand(-1, -1, 3))
+    xy = a[..., :2] + frac[..., None] * (b[..., :2] - a[..., :2])
+    dh = torch.atan2(torch.sin(b[..., 2] - a[..., 2]), torch.cos(b[..., 2] - a[..., 2]))
+    heading = a[..., 2] + frac * dh
+    out = torch.cat([xy, heading[..., None]], dim=-1).reshape(shape)
+    if is_numpy:
+        return out.numpy().astype(poses.dtype)
+    return out.to(torch.as_tensor(poses).dtype)
+
+
+def bev_grid(xy: torch.Tensor) -> torch.Tensor:
+    """Ego-frame (x, y) metres (..., 2) -> grid_sample coordinates (gx, gy) of the BEV raster (align_corners
+    False): gx = -y / 32 (column 0 = y +32 m), gy = (16 - x) / 32 (row 0 = x +48 m)."""
+    gx = -xy[..., 1] / _BEV_HALF_WIDTH
+    gy = (_BEV_X_CENTRE - xy[..., 0]) / _BEV_HALF_WIDTH
+    return torch.stack([gx, gy], dim=-1)
+
+
+def sample_bev(features: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Bilinear BEV features (B, C, H, W) at ego-frame points xy (B, P, 2) metres -> (B, P, C); zero outside.
+
+    Same values as F.grid_sample(bilinear, zeros padding, align_corners=False) at `bev_grid(xy)`."""
+    b, c, h, w = features.shape
+    return sample_bev_flat(features.flatten(2).transpose(1, 2).reshape(b * h * w, c), b, h, w, xy)
+
+
+def sample_bev_flat(flat: torch.Tensor, b: int, h: int, w: int, xy: torch.Tensor) -> torch.Tensor:
+    """`sample_bev` on features already laid out as (B * H * W, C) rows (an embedding-table lookup: its backward
+    is much cheaper on CPU than grid_sample's)."""
+    grid = bev_grid(xy)
+    u = (grid[..., 0] + 1) * (w / 2) - 0.5  # continuous column, cell centres at integers
+    v = (grid[..., 1] + 1) * (h / 2) - 0.5
+    u0, v0 = u.floor(), v.floor()
+    du, dv = u - u0, v - v0
+    u0, v0 = u0.long(), v0.long()
+    base = (torch.arange(b, device=xy.device) * (h * w)).reshape(b, *([1] * (xy.ndim - 2)))
+    out = 0
+    for ou, ov, wt in ((0, 0, (1 - du) * (1 - dv)), (1, 0, du * (1 - dv)), (0, 1, (1 - du) * dv), (1, 1, du * dv)):
+        ui, vi = u0 + ou, v0 + ov
+        valid = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        idx = base + vi.clamp(0, h - 1) * w + ui.clamp(0, w - 1)
+        out = out + F.embedding(idx, flat) * (wt * valid)[..., None]
+    return out
+
+
+def sample_bev_features(bev, xy: torch.Tensor) -> torch.Tensor:
+    """Sample a `(features (B, C, H, W), rows or None)` pair at xy (B, P, 2) metres -> (B, P, C): the
+    embedding-lookup path where rows are given (training: cheaper backward), one grid_sample otherwise
+    (inference: fewer ops). Both give the same values."""
+    features, flat = bev
+    if flat is None:
+        grid = bev_grid(xy)[:, :, None, :]
+        return F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[
+            ..., 0].transpose(1, 2)
+    b, _, h, w = features.shape
+    return sample_bev_flat(flat, b, h, w, xy)
+
+
+def sine_embed(x: torch.Tensor, freqs: int = 8, temperature: float = 1000.0) -> torch.Tensor:
+    """(..., D) -> (..., D * 2 * freqs) sin/cos features at 2 pi / temperature^(k / freqs) frequencies."""
+    k = torch.arange(freqs, dtype=x.dtype, device=x.device)
+    omega = 2 * math.pi / temperature ** (k / freqs)
+    ang = x[..., None] * omega
+    return torch.cat([ang.sin(), ang.cos()], dim=-1).flatten(-2)
+
+
+def timestep_embed(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of diffusion timesteps (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
+    ang = t.float()[:, None] * freqs[None]
+    return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+
+def _token_mlp(inp: int, d: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inp, d), nn.ReLU(), nn.LayerNorm(d), nn.Linear(d, d), nn.ReLU(), nn.LayerNorm(d))
+
+
+# -- modules -----------------------------------------------------------------------------------------
+class BEVEncoder(nn.Module):
+    """(10, 128, 128) raster -> (C, 32, 32) features: a stride-4 patchify conv and a 3x3 conv (C/2 channels at
+    32 x 32), concatenated with a 16 x 16 context path (stride-2 conv, 3x3 conv, bilinear upsampling; C/2)."""
+
+    def __init__(self, in_channels: int, channels: int):
+        super().__init__()
+        half = channels // 2
+        self.stem = nn.Conv2d(in_channels, half, 4, stride=4)
+        self.conv1 = nn.Conv2d(half, half, 3, padding=1)
+        self.down = nn.Conv2d(half, channels - half, 3, stride=2, padding=1)
+        self.conv2 = nn.Conv2d(channels - half, channels - half, 3, padding=1)
+
+    def forward(self, bev: torch.Tensor) -> torch.Tensor:
+        x = F.relu(self.stem(bev))
+        x = F.relu(self.conv1(x)) + x
+        c = F.relu(self.down(x))
+        c = F.relu(self.conv2(c)) + c
+        return torch.cat([x, F.interpolate(c, scale_factor=2.0, mode="bilinear", align_corners=False)], dim=1)
+
+
+class CrossAttention(nn.Module):
+    """Multi-head cross-attention whose key/value projections are computed once per scene (`project`) and
+    reused by every denoising step."""
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.out = nn.Linear(d, d)
+
+    def project(self, keys: torch.Tensor, mask: torch.Tensor):
+        """keys (B, L, d), mask (B, L) True = ignore -> (k, v (B, h, L, d/h), attend mask (B, 1, 1, L))."""
+        b, length, d = keys.shape
+        k, v = self.kv(keys).reshape(b, length, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        return k, v, ~mask[:, None, None, :]
+
+    def forward(self, query: torch.Tensor, kv) -> torch.Tensor:
+        k, v, attend = kv
+        b, n, d = query.shape
+        q = self.q(query).reshape(b, n, self.heads, d // self.heads).transpose(1, 2)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attend)
+        return self.out(out.transpose(1, 2).reshape(b, n, d))
+
+
+KEY_SETS = ("agents", "map", "ego")
+
+
+class DecoderLayer(nn.Module):
+    """One cascaded diffusion decoder layer (DiffusionDrive's): BEV point sampling, cross-attention to agents,
+    map and ego/command tokens, FFN, FiLM time modulation, classification and regression heads."""
+
+    def __init__(self, d: int, heads: int, bev_channels: int, poses: int = PLAN_POSES):
+        super().__init__()
+        self.poses = poses
+        self.bev_pool = nn.Sequential(nn.Linear(poses * bev_channels, d), nn.ReLU(), nn.Linear(d, d))
+        self.norm_bev = nn.LayerNorm(d)
+        self.attn = nn.ModuleDict({name: CrossAttention(d, heads) for name in KEY_SETS})
+        self.norms = nn.ModuleDict({name: nn.LayerNorm(d) for name in KEY_SETS})
+        self.ffn = nn.Sequential(nn.Linear(d, 2 * d), nn.ReLU(), nn.Linear(2 * d, d))
+        self.norm_ffn = nn.LayerNorm(d)
+        self.film = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
+        nn.init.zeros_(self.film[1].weight)
+        nn.init.zeros_(self.film[1].bias)
+        self.cls_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.LayerNorm(d), nn.Linear(d, 1))
+        self.reg_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, poses * 3))
+
+    def project(self, ctx):
+        """Key/value projections of this layer for the scene's key sets."""
+        return {name: self.attn[name].project(*ctx[name]) for name in KEY_SETS}
+
+    def forward(self, query, points, bev, normaliser, kv, t_emb, classify: bool = True):
+        """query (B, K, d); points (B, K, 8, 2) normalised; bev = (features, rows or None), see
+        `sample_bev_features`;
+        -> (query, cls (B, K), poses (B, K, 8, 3) normalised)."""
+        b, k = query.shape[:2]
+        xy = normaliser.denormalise(points).reshape(b, k * self.poses, 2)
+        sampled = sample_bev_features(bev, xy).reshape(b, k, -1)  # (B, K, 8 C)
+        query = self.norm_bev(query + self.bev_pool(sampled))
+        for name in KEY_SETS:
+            query = self.norms[name](query + self.attn[name](query, kv[name]))
+        query = self.norm_ffn(query + self.ffn(query))
+        scale, shift = self.film(t_emb)[:, None].chunk(2, dim=-1)
+        query = query * (1 + scale) + shift
+        cls = self.cls_head(query)[..., 0] if classify else None
+        reg = self.reg_head(query).reshape(b, k, self.poses, 3)
+        poses = torch.cat([points + reg[..., :2], reg[..., 2:]], dim=-1)
+        return query, cls, poses
+
+
+class DiffVLA(nn.Module):
+    def __init__(self, config: DiffVLAConfig, anchors, normaliser: TrajectoryNormaliser,
+                 prompt_vocab_size: int = 64):
+        super().__init__()
+        anchors = torch.as_tensor(np.asarray(anchors), dtype=torch.float32)
+        if anchors.shape != (config.anchors, PLAN_POSES, 2):
+            raise ValueError(f"anchors must be ({config.anchors}, {PLAN_POSES}, 2), got {tuple(anchors.shape)}")
+        self.config = config
+        self.normaliser = normaliser
+        self.prompt_vocab_size = prompt_vocab_size
+        self.ddim = DDIM.from_config(config)
+        d, c = config.d_model, config.bev_channels
+        self.register_buffer("anchors", anchors)  # metres
+        self.register_buffer("anchors_norm", normaliser.normalise(anchors))
+        self.register_buffer("agent_scale", torch.tensor(_AGENT_SCALE))
+        self.register_buffer("ego_scale", torch.tensor(_EGO_FRAME_SCALE * HISTORY_FRAMES))
+
+        self.vlm = MiniVLM(prompt_vocab_size, config.vlm_d_model, config.vlm_layers, heads=4)
+        # sparse branch
+        self.agent_mlp = _token_mlp(len(AGENT_FEATURES), d)
+        self.map_mlp = _token_mlp(MAP_POINTS * 2 + len(MAP_TYPES), d)
+        self.null_tokens = nn.Parameter(torch.randn(3, d) * 0.02)  # agents, map, ego key sets
+        # dense branch
+        self.bev_encoder = BEVEncoder(len(BEV_CHANNELS), c)
+        self.seg_head = nn.Conv2d(c, len(SEG_CLASSES), 1)
+        self.agent_bev = nn.Linear(c, d)
+        self.ego_bev = nn.Linear(c, d)
+        # command encoder: one Linear over [command, longitudinal, lateral one-hots, ego status]
+        self.command_encoder = nn.Linear(COMMANDS + len(LONGITUDINAL) + len(LATERAL) + EGO_STATUS_DIM, d)
+        # planner
+        self.query_mlp = nn.Sequential(nn.Linear(PLAN_POSES * 2 * 16, d), nn.ReLU(), nn.Linear(d, d))
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.layers = nn.ModuleList(DecoderLayer(d, config.heads, c) for _ in range(config.decoder_layers))
+        prior = 1.0 / config.anchors
+        for layer in self.layers:
+            nn.init.constant_(layer.cls_head[-1].bias, -math.log((1 - prior) / prior))
+            nn.init.zeros_(layer.reg_head[-1].weight)
+            nn.init.zeros_(layer.reg_head[-1].bias)
+
+    # -- bookkeeping -----------------------------------------------------------------------------
+    def set_variant(self, **overrides) -> DiffVLA:
+        """Switch components (use_vlm, use_sparse, use_dense, oracle_decisions, decelerate) in place."""
+        self.config = self.config.replace(**overrides)
+        return self
+
+    def parameter_counts(self) -> dict[str, int]:
+        total = sum(p.numel() for p in self.parameters())
+        vlm = sum(p.numel() for p in self.vlm.parameters())
+        return {"vlm": vlm, "planner": total - vlm, "total": total}
+
+    # -- encoding --------------------------------------------------------------------------------
+    def _keep_masks(self, b: int, device, generator):
+        cfg = self.config
+        ones = torch.ones(b, dtype=torch.bool, device=device)
+        keep_vlm, keep_sparse, keep_dense = ones & cfg.use_vlm, ones & cfg.use_sparse, ones & cfg.use_dense
+        p = cfg.branch_dropout
+        if self.training and p > 0:
+            r = torch.rand((b, 4), generator=generator).to(device)
+            keep_vlm = keep_vlm & (r[:, 0] >= p)
+            if cfg.use_sparse and cfg.use_dense:  # never drop both for the same sample
+                drop_s, drop_d = r[:, 1] < p, r[:, 2] < p
+                both, coin = drop_s & drop_d, r[:, 3] < 0.5
+                keep_sparse = ~(drop_s & ~(both & coin))
+                keep_dense = ~(drop_d & ~(both & ~coin))
+        return keep_vlm, keep_sparse, keep_dense
+
+    def _encode(self, batch, decisions, generator=None):
+        """-> (per-layer key/value projections, BEV features (see `sample_bev_features`), seg logits or None)."""
+        cfg = self.config
+        ego_status = batch["ego_status"].float()
+        b, device = ego_status.shape[0], ego_status.device
+        keep_vlm, keep_sparse, keep_dense = self._keep_masks(b, device, generator)
+        null = self.null_tokens[:, None, None, :].expand(-1, b, 1, -1)  # (3, B, 1, d)
+        no_mask = torch.zeros(b, 1, dtype=torch.bool, device=device)
+
+        seg = None
+        if cfg.use_dense:
+            bev_raw = self.bev_encoder(batch["bev"].float())
+            seg = self.seg_head(bev_raw)
+            bev = bev_raw * keep_dense[:, None, None, None].to(bev_raw.dtype)
+        else:
+            bev = torch.zeros(b, cfg.bev_channels, BEV_SIZE // 4, BEV_SIZE // 4, device=device)
+        h, w = bev.shape[-2:]
+        rows = bev.flatten(2).transpose(1, 2).reshape(b * h * w, -1) if torch.is_grad_enabled() else None
+        bev_flat = (bev, rows)
+
+        if cfg.use_sparse:
+            agents = batch["agents"].float()
+            agent_tok = self.agent_mlp(agents * self.agent_scale)
+            agent_tok = agent_tok + self.agent_bev(sample_bev_features(bev_flat, agents[..., :2]))
+            agent_mask = (agents[..., 8] < 0.5) | ~keep_sparse[:, None]
+            pts = batch["map_points"].float().flatten(2) * _MAP_SCALE
+            types = F.one_hot(batch["map_types"].long().clamp(0, len(MAP_TYPES) - 1), len(MAP_TYPES)).float()
+            map_tok = self.map_mlp(torch.cat([pts, types], dim=-1))
+            map_mask = ~batch["map_mask"].bool() | ~keep_sparse[:, None]
+            agents_kv = (torch.cat([null[0], agent_tok], 1), torch.cat([no_mask, agent_mask], 1))
+            map_kv = (torch.cat([null[1], map_tok], 1), torch.cat([no_mask, map_mask], 1))
+        else:
+            agents_kv, map_kv = (null[0], no_mask), (null[1], no_mask)
+
+        long_idx, lat_idx = decisions
+        keep = keep_vlm[:, None].float()
+        onehots = [F.one_hot(batch["command"].long().clamp(0, COMMANDS - 1), COMMANDS).float(),
+                   F.one_hot(long_idx.long().to(device), len(LONGITUDINAL)).float() * keep,
+                   F.one_hot(lat_idx.long().to(device), len(LATERAL)).float() * keep,
+                   ego_status * self.ego_scale]
+        ego_tok = self.command_encoder(torch.cat(onehots, dim=-1))
+        origin = torch.zeros(b, 1, 2, device=device)
+        ego_tok = ego_tok[:, None] + self.ego_bev(sample_bev_features(bev_flat, origin))
+        ego_kv = (torch.cat([null[2], ego_tok], 1), torch.cat([no_mask, no_mask], 1))
+        ctx = {"agents": agents_kv, "map": map_kv, "ego": ego_kv}
+        kv = [layer.project(ctx) for layer in self.layers]
+        return kv, bev_flat, seg
+
+    def _decode(self, kv, bev, points, t, all_scores: bool = True):
+        """points (B, K, 8, 2) normalised noisy sample, t (B,) -> [(cls, poses)] per layer (cls None for all but
+        the last layer unless all_scores)."""
+        b, k = points.shape[:2]
+        query = self.query_mlp(sine_embed(points.reshape(b, k, -1)))
+        t_emb = self.time_mlp(timestep_embed(t, self.config.d_model))
+        outputs = []
+        last = len(self.layers) - 1
+        for i, (layer, layer_kv) in enumerate(zip(self.layers, kv, strict=True)):
+            query, cls, poses = layer(query, points, bev, self.normaliser, layer_kv, t_emb,
+                                      classify=all_scores or i == last)
+            outputs.append((cls, poses))
+            points = poses[..., :2].detach()
+        return outputs
+
+    def _decisions(self, batch, decisions):
+        b = batch["ego_status"].shape[0]
+        device = batch["ego_status"].device
+        if decisions is not None:
+            return decisions
+        if self.config.oracle_decisions:
+            raise ValueError("oracle_decisions is set: pass the ground-truth decisions to plan()")
+        if not self.config.use_vlm:
+            zero = torch.zeros(b, dtype=torch.long, device=device)
+            return zero, zero
+        return self.vlm.decide(batch["camera"], batch["prompt"])
+
+    # -- training --------------------------------------------------------------------------------
+    def loss(self, batch, labels, decisions, generator: torch.Generator | None = None):
+        """-> (total loss, {name: detached scalar}). `decisions` = (long_idx (B,), lat_idx (B,)) from the frozen
+        VLM (or the labels for the oracle upper bound); `generator` fixes timesteps, noise and branch dropout."""
+        cfg = self.config
+        kv, bev, seg = self._encode(batch, decisions, generator)
+        target = labels["target"].float()
+        b = target.shape[0]
+        positive = nearest_anchor(self.anchors, target)
+        x0 = self.anchors_norm[None].expand(b, -1, -1, -1)
+        noisy, t = self.ddim.noise_train(x0, generator)
+        outputs = self._decode(kv, bev, noisy, t.to(target.device))
+        target_norm = self.normaliser.normalise(target)
+        onehot = F.one_hot(positive, cfg.anchors).float()
+        total = target.new_zeros(())
+        parts = {}
+        for i, (cls, poses) in enumerate(outputs):
+            focal = sigmoid_focal_loss(cls, onehot, cfg.focal_alpha, cfg.focal_gamma, reduction="sum") / b
+            chosen = poses[torch.arange(b, device=poses.device), positive]
+            l1 = (chosen - target_norm).abs().mean()
+            total = total + cfg.cls_weight * focal + cfg.reg_weight * l1
+            parts[f"cls_{i}"] = focal.detach()
+            parts[f"reg_{i}"] = l1.detach()
+        if seg is not None:
+            seg_loss = F.binary_cross_entropy_with_logits(seg, labels["seg"].float())
+            total = total + cfg.seg_weight * seg_loss
+            parts["seg"] = seg_loss.detach()
+        with torch.no_grad():
+            cls, poses = outputs[-1]
+            best = poses[torch.arange(b), cls.argmax(-1), :, :2]
+            ade = (self.normaliser.denormalise(best) - target[..., :2]).norm(dim=-1).mean()
+            parts["ade_m"] = ade
+            parts["cls_acc"] = (cls.argmax(-1) == positive).float().mean()
+        parts["total"] = total.detach()
+        return total, parts
+
+    # -- inference -------------------------------------------------------------------------------
+    @torch.inference_mode()
+    def plan(self, batch, decisions=None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Plan (B, 8, 3) (x, y, heading) in metres / radians, ego frame. Deterministic by default (the
+        inference noise comes from a generator seeded with config.seed unless one is given)."""
+        was_training = self.training
+        self.eval()
+        try:
+            decisions = self._decisions(batch, decisions)
+            kv, bev, _ = self._encode(batch, decisions)
+            b = batch["ego_status"].shape[0]
+            if generator is None:
+                generator = torch.Generator().manual_seed(self.config.seed)
+            x = self.ddim.noise_infer(self.anchors_norm[None].expand(b, -1, -1, -1), generator)
+            for t, t_prev in self.ddim.schedule():
+                ts = torch.full((b,), t, dtype=torch.long, device=x.device)
+                cls, poses = self._decode(kv, bev, x, ts, all_scores=False)[-1]
+                x = self.ddim.ddim_step(x, poses[..., :2], t, t_prev).clamp(-1.0, 1.0)
+            best = poses[torch.arange(b, device=poses.device), cls.argmax(-1)]
+            out = self.normaliser.denormalise(best)
+            if self.config.decelerate != 1.0:
+                out = redistribute(out, self.config.decelerate)
+            return out
+        finally:
+            self.train(was_training)

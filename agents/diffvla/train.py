@@ -1,0 +1,270 @@
+"""Training of DiffVLA (two stages, as the paper) and of the ego-status MLP, on a `simdrive collect` dataset.
+
+Stage 1 trains the mini-VLM alone on the decision labels, then freezes it. Stage 2 trains perception and
+planner on the frozen VLM's *predicted* decisions (never the labels). AdamW with cosine decay, seeded; the
+scenes of a held-out 10 % never enter training and give the reported validation numbers.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from sklearn.metrics import f1_score
+from tqdm import tqdm
+
+from simdrive.agents.diffvla import checkpoint
+from simdrive.agents.diffvla.config import LATERAL, LONGITUDINAL, DiffVLAConfig
+from simdrive.agents.diffvla.dataset import DiffVLADataset
+from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
+from simdrive.agents.diffvla.features import PROMPT_VOCAB
+from simdrive.agents.diffvla.model import DiffVLA
+from simdrive.agents.diffvla.vlm import answer_class_weights
+from simdrive.agents.diffvla.vocab import TrajectoryNormaliser, fit_anchors
+
+HELD_OUT = 0.1
+VAL_SAMPLES = 2048  # validation after each epoch on (at most) this many held-out samples
+VLM_KEYS = ("camera", "prompt")
+
+
+def _commit() -> str:
+    try:
+        root = Path(__file__).resolve().parents[2]
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return head.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _tensors(arrays: dict) -> dict[str, torch.Tensor]:
+    return {key: torch.from_numpy(np.ascontiguousarray(value)) for key, value in arrays.items()}
+
+
+def _batches(indices: np.ndarray, size: int, rng: np.random.Generator | None):
+    order = rng.permutation(indices) if rng is not None else indices
+    for start in range(0, len(order), size):
+        yield np.sort(order[start:start + size])  # sorted: memory-mapped reads go forward
+
+
+def _cosine(optimizer, total_steps: int, warmup: int = 100):
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total_steps - warmup))))
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def _data_meta(dataset: DiffVLADataset, train: np.ndarray, val: np.ndarray, path) -> dict:
+    return {"path": str(path), "split": dataset.meta.get("split"), "samples": len(dataset),
+            "train_samples": int(len(train)), "val_samples": int(len(val)),
+            "val_scenes": int(len(np.unique(dataset.scene_index[val]))), "noise": dataset.meta.get("noise")}
+
+
+class Trainer:
+    def __init__(self, data_dir, config: DiffVLAConfig, threads: int = 2, progress: bool = True):
+        self.dataset = DiffVLADataset(data_dir)
+        self.data_dir = data_dir
+        self.config = config
+        self.progress = progress
+        torch.set_num_threads(threads)
+        self.threads = threads
+        self.train_idx, self.val_idx = self.dataset.held_out(HELD_OUT, seed=config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        torch.manual_seed(config.seed)
+
+    def _bar(self, total: int, desc: str):
+        return tqdm(total=total, desc=desc, unit="sample", dynamic_ncols=True, disable=not self.progress)
+
+    def _labels(self, key: str, indices: np.ndarray) -> np.ndarray:
+        return self.dataset.batch(indices, keys=(), label_keys=(key,))[1][key]
+
+    # -- stage 1 ---------------------------------------------------------------------------------
+    def train_vlm(self, model: DiffVLA) -> dict:
+        config, vlm = self.config, model.vlm
+        longitudinal = self._labels("longitudinal", self.train_idx)
+        lateral = self._labels("lateral", self.train_idx)
+        vlm.class_weights.copy_(answer_class_weights(longitudinal, lateral))  # rare decisions count more
+        optimizer = torch.optim.AdamW(vlm.parameters(), lr=config.vlm_lr, weight_decay=config.weight_decay)
+        steps = config.vlm_epochs * math.ceil(len(self.train_idx) / config.vlm_batch)
+        scheduler = _cosine(optimizer, steps)
+        curve = []
+        for epoch in range(config.vlm_epochs):
+            vlm.train()
+            total, count = 0.0, 0
+            with self._bar(len(self.train_idx), f"vlm epoch {epoch + 1}/{config.vlm_epochs}") as bar:
+                for indices in _batches(self.train_idx, config.vlm_batch, self.rng):
+                    inputs, labels = self.dataset.batch(indices, keys=VLM_KEYS, label_keys=("longitudinal", "lateral"))
+                    inputs, labels = _tensors(inputs), _tensors(labels)
+                    loss = vlm.loss(inputs["camera"], inputs["prompt"], labels["longitudinal"], labels["lateral"])
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(vlm.parameters(), 1.0)
+                    optimizer.step()
+                    scheduler.step()
+                    total += float(loss) * len(indices)
+                    count += len(indices)
+                    bar.update(len(indices))
+                    bar.set_postfix(loss=f"{total / count:.4f}")
+            curve.append({"epoch": epoch + 1, "train_loss": total / count})
+        for parameter in vlm.parameters():
+            parameter.requires_grad_(False)
+        vlm.eval()
+        return {"curve": curve, "val_f1": self.vlm_f1(model)}
+
+    def decisions(self, model: DiffVLA, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The frozen VLM's predicted decisions for `indices` (what stage 2 trains on)."""
+        longitudinal, lateral = [], []
+        with torch.no_grad():
+            for batch in _batches(indices, 1024, None):
+                inputs = _tensors(self.dataset.batch(batch, keys=VLM_KEYS, label_keys=())[0])
+                lon, lat = model.vlm.decide(inputs["camera"], inputs["prompt"])
+                longitudinal.append(lon.numpy())
+                lateral.append(lat.numpy())
+        return np.concatenate(longitudinal), np.concatenate(lateral)
+
+    def vlm_f1(self, model: DiffVLA) -> dict:
+        """Per-class F1 of the VLM's answers on the held-out scenes."""
+        predicted = self.decisions(model, self.val_idx)
+        result = {}
+        for name, classes, guess in (("longitudinal", LONGITUDINAL, predicted[0]), ("lateral", LATERAL, predicted[1])):
+            truth = self._labels(name, self.val_idx)
+            scores = f1_score(truth, guess, labels=list(range(len(classes))), average=None, zero_division=0)
+            support = np.bincount(truth, minlength=len(classes))
+            result[name] = {c: {"f1": round(float(s), 4), "support": int(n)}
+                            for c, s, n in zip(classes, scores, support, strict=True)}
+            result[name + "_accuracy"] = round(float(np.mean(truth == guess)), 4)
+        return result
+
+    # -- stage 2 ---------------------------------------------------------------------------------
+    def train_planner(self, model: DiffVLA) -> dict:
+        config = self.config
+        decided = np.zeros((2, len(self.dataset)), np.int64)
+        for part in (self.train_idx, self.val_idx):
+            decided[0, part], decided[1, part] = self.decisions(model, part)
+        parameters = [p for name, p in model.named_parameters() if not name.startswith("vlm.")]
+        optimizer = torch.optim.AdamW(parameters, lr=config.planner_lr, weight_decay=config.weight_decay)
+        steps = config.planner_epochs * math.ceil(len(self.train_idx) / config.planner_batch)
+        scheduler = _cosine(optimizer, steps)
+        curve = []
+        for epoch in range(config.planner_epochs):
+            model.train()
+            model.vlm.eval()
+            sums, count = {}, 0
+            with self._bar(len(self.train_idx), f"planner epoch {epoch + 1}/{config.planner_epochs}") as bar:
+                for indices in _batches(self.train_idx, config.planner_batch, self.rng):
+                    inputs, labels = (_tensors(part) for part in self.dataset.batch(indices))
+                    decisions = (torch.from_numpy(decided[0, indices]), torch.from_numpy(decided[1, indices]))
+                    loss, parts = model.loss(inputs, labels, decisions)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(parameters, 1.0)
+                    optimizer.step()
+                    scheduler.step()
+                    count += len(indices)
+                    for key, value in {"loss": loss, **parts}.items():
+                        sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
+                    bar.update(len(indices))
+                    bar.set_postfix(loss=f"{sums['loss'] / count:.3f}")
+            row = {"epoch": epoch + 1, **{f"train_{k}": v / count for k, v in sums.items()}}
+            row.update(self.validate(model, decided))
+            curve.append(row)
+            if self.progress:
+                tqdm.write(" ".join(f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+        return {"curve": curve}
+
+    def validate(self, model: DiffVLA, decided: np.ndarray) -> dict:
+        """Held-out loss and the inference plan's displacement errors (predicted decisions, 2 DDIM steps)."""
+        indices = self.val_idx[np.linspace(0, len(self.val_idx) - 1, min(VAL_SAMPLES, len(self.val_idx))).astype(int)]
+        losses, ade, fde, count = 0.0, 0.0, 0.0, 0
+        with torch.no_grad():
+            for batch in _batches(np.unique(indices), 256, None):
+                inputs, labels = (_tensors(part) for part in self.dataset.batch(batch))
+                decisions = (torch.from_numpy(decided[0, batch]), torch.from_numpy(decided[1, batch]))
+                model.train()  # the training loss (noised anchors) on held-out data
+                model.vlm.eval()
+                torch.manual_seed(self.config.seed)
+                losses += float(model.loss(inputs, labels, decisions)[0]) * len(batch)
+                model.eval()
+                plan = model.plan(inputs, decisions)
+                error = torch.linalg.norm(plan[..., :2] - labels["target"][..., :2], dim=-1)
+                ade += float(error.mean(dim=1).sum())
+                fde += float(error[:, -1].sum())
+                count += len(batch)
+        return {"val_loss": losses / count, "val_ade": ade / count, "val_fde": fde / count}
+
+    def metadata(self, extra: dict) -> dict:
+        return {"data": _data_meta(self.dataset, self.train_idx, self.val_idx, self.data_dir),
+                "seed": self.config.seed, "commit": _commit(), "torch": torch.__version__, "threads": self.threads,
+                **extra}
+
+
+def build_model(config: DiffVLAConfig, anchors: np.ndarray, normaliser: TrajectoryNormaliser) -> DiffVLA:
+    return DiffVLA(config, torch.as_tensor(anchors, dtype=torch.float32), normaliser,
+                   prompt_vocab_size=len(PROMPT_VOCAB))
+
+
+def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: int = 2, progress: bool = True) -> Path:
+    config = config or DiffVLAConfig()
+    trainer = Trainer(data_dir, config, threads, progress)
+    started = time.time()
+    targets = trainer._labels("target", trainer.train_idx)
+    anchors = fit_anchors(targets, k=config.anchors, seed=config.seed)
+    normaliser = TrajectoryNormaliser.fit(targets)
+    model = build_model(config, anchors, normaliser)
+    vlm = trainer.train_vlm(model)
+    vlm_seconds = time.time() - started
+    planner = trainer.train_planner(model)
+    final = planner["curve"][-1]
+    metadata = trainer.metadata({
+        "parameters": {"total": sum(p.numel() for p in model.parameters()),
+                       "vlm": sum(p.numel() for p in model.vlm.parameters())},
+        "anchors_digest": checkpoint.array_digest(anchors),
+        "seconds": {"vlm": round(vlm_seconds, 1), "planner": round(time.time() - started - vlm_seconds, 1)},
+        "vlm": vlm, "planner": planner, "final": {k: v for k, v in final.items() if k != "epoch"},
+    })
+    extra = {"anchors": torch.as_tensor(anchors, dtype=torch.float32), "normaliser": normaliser.to_dict(),
+             "prompt_vocab": list(PROMPT_VOCAB)}
+    return checkpoint.save(out, "diffvla", config.to_dict(), model, extra, metadata)
+
+
+def train_ego_mlp(data_dir, out, seed: int = 0, epochs: int = 20, batch: int = 256, lr: float = 1e-3,
+                  threads: int = 2, progress: bool = True) -> Path:
+    config = DiffVLAConfig(seed=seed)
+    trainer = Trainer(data_dir, config, threads, progress)
+    model = EgoStatusMLP()
+    load = trainer.dataset.batch
+    train_status, train_target = (_tensors(d) for d in load(trainer.train_idx, keys=("ego_status",),
+                                                            label_keys=("target",)))
+    val_status, val_target = (_tensors(d) for d in load(trainer.val_idx, keys=("ego_status",), label_keys=("target",)))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=config.weight_decay)
+    scheduler = _cosine(optimizer, epochs * math.ceil(len(trainer.train_idx) / batch))
+    positions = np.arange(len(trainer.train_idx))
+    curve = []
+    started = time.time()
+    for epoch in tqdm(range(epochs), desc="ego_mlp", unit="epoch", disable=not progress):
+        model.train()
+        total = 0.0
+        for rows in _batches(positions, batch, trainer.rng):
+            loss = model.loss(train_status["ego_status"][rows], train_target["target"][rows])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            total += float(loss) * len(rows)
+        model.eval()
+        with torch.no_grad():
+            plan = model(val_status["ego_status"])
+            error = torch.linalg.norm(plan[..., :2] - val_target["target"][..., :2], dim=-1)
+            val = float(torch.nn.functional.l1_loss(plan, val_target["target"]))
+        curve.append({"epoch": epoch + 1, "train_loss": total / len(positions), "val_loss": val,
+                      "val_ade": float(error.mean()), "val_fde": float(error[:, -1].mean())})
+    metadata = trainer.metadata({"parameters": {"total": sum(p.numel() for p in model.parameters())},
+                                 "seconds": round(time.time() - started, 1), "epochs": epochs, "batch": batch,
+                                 "lr": lr, "curve": curve, "final": curve[-1]})
+    return checkpoint.save(out, "ego_mlp", {"hidden": 512}, model, {}, metadata)

@@ -1,0 +1,316 @@
+"""DiffVLA network pieces: vocabulary, DDIM schedule, mini-VLM, planner model, losses and post-processing."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from simdrive.agents.diffvla.config import BATCH_SPEC, LATERAL, LONGITUDINAL, DiffVLAConfig
+from simdrive.agents.diffvla.diffusion import DDIM
+from simdrive.agents.diffvla.model import (
+    DiffVLA,
+    nearest_anchor,
+    redistribute,
+    sample_bev,
+    sigmoid_focal_loss,
+)
+from simdrive.agents.diffvla.vlm import (
+    CAMERA_PALETTE,
+    MiniVLM,
+    MiniVLMAdapter,
+    answer_class_weights,
+    format_answer,
+    parse_answer,
+)
+from simdrive.agents.diffvla.vocab import TrajectoryNormaliser, fit_anchors
+
+HIGH = {"command": 4, "map_types": 7, "camera": 8, "prompt": 64}
+
+
+def _targets(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    speed = rng.uniform(0, 30, n)[:, None]
+    lateral = rng.normal(0, 1.0, n)[:, None]
+    t = np.arange(1, 9)[None] * 0.5
+    x = speed * t
+    y = lateral * (t / 4) ** 2 * 4
+    h = np.arctan2(np.gradient(y, axis=1), np.maximum(np.gradient(x, axis=1), 1e-3))
+    return np.stack([x, y, h], axis=-1).astype(np.float32)
+
+
+def _batch(b, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for key, (shape, dtype) in BATCH_SPEC.items():
+        size = (b, *shape)
+        if dtype == "float32":
+            out[key] = torch.rand(size, generator=g)
+        elif dtype == "bool":
+            out[key] = torch.rand(size, generator=g) < 0.5
+        else:
+            out[key] = torch.randint(0, HIGH[key], size, generator=g)
+    out["bev"] = (out["bev"] < 0.2).float()
+    out["agents"][..., :2] = out["agents"][..., :2] * 60 - 30
+    out["agents"][..., 8] = (out["agents"][..., 8] < 0.5).float()
+    out["map_points"] = out["map_points"] * 60 - 30
+    out["ego_status"] = out["ego_status"] * 20
+    return out
+
+
+def _labels(b, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"target": torch.as_tensor(_targets(b, seed)),
+            "longitudinal": torch.randint(0, 4, (b,), generator=g),
+            "lateral": torch.randint(0, 5, (b,), generator=g),
+            "seg": (torch.rand((b, 5, 32, 32), generator=g) < 0.3).float()}
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    targets = _targets(300)
+    return fit_anchors(targets, k=32, seed=0), TrajectoryNormaliser.fit(targets)
+
+
+def _model(fitted, perturb=False, **overrides):
+    torch.manual_seed(0)
+    anchors, normaliser = fitted
+    model = DiffVLA(DiffVLAConfig().replace(**overrides), anchors, normaliser, prompt_vocab_size=64)
+    if perturb:  # the regression heads start at zero (output = the denoised sample): make plans input-dependent
+        for layer in model.layers:
+            torch.nn.init.normal_(layer.reg_head[-1].weight, std=0.05)
+    return model
+
+
+def _decisions(b, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 4, (b,), generator=g), torch.randint(0, 5, (b,), generator=g)
+
+
+# -- vocabulary ------------------------------------------------------------------------------------
+def test_fit_anchors_deterministic_and_shaped():
+    targets = _targets(300)
+    a, b = fit_anchors(targets, k=32, seed=0), fit_anchors(targets, k=32, seed=0)
+    assert a.shape == (32, 8, 2) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError):
+        fit_anchors(targets[:10], k=32)
+
+
+def test_normaliser_round_trip_and_range():
+    targets = _targets(300)
+    norm = TrajectoryNormaliser.fit(targets, margin=0.1)
+    poses = torch.as_tensor(targets)
+    n = norm.normalise(poses)
+    assert n[..., :2].abs().max() <= 1.0 / 1.1 + 1e-5
+    torch.testing.assert_close(norm.denormalise(n), poses, atol=1e-4, rtol=1e-5)
+    again = TrajectoryNormaliser.from_dict(norm.to_dict())
+    torch.testing.assert_close(again.normalise(poses[..., :2]), n[..., :2])
+
+
+# -- diffusion -------------------------------------------------------------------------------------
+def test_ddim_truncation_schedule():
+    ddim = DDIM.from_config(DiffVLAConfig())
+    assert ddim.truncation_infer == 8 and ddim.infer_timesteps == (10, 0)
+    assert ddim.schedule() == [(10, 0), (0, -1)]
+    x0, noise = torch.zeros(4, 32, 8, 2), torch.ones(4, 32, 8, 2)
+    level8 = ddim.add_noise(x0, noise, 8)[0, 0, 0, 0].item()
+    level49 = ddim.add_noise(x0, noise, 49)[0, 0, 0, 0].item()
+    betas = np.linspace(math.sqrt(0.00085), math.sqrt(0.012), 1000) ** 2
+    abar = np.cumprod(1 - betas)
+    assert level8 == pytest.approx(math.sqrt(1 - abar[8]), rel=1e-4)
+    assert level49 == pytest.approx(math.sqrt(1 - abar[49]), rel=1e-4)
+    assert 0 < level8 < level49 < 0.5  # truncated: the anchors stay recognisable
+    sample, pred = torch.randn(2, 32, 8, 2), torch.randn(2, 32, 8, 2)
+    torch.testing.assert_close(ddim.ddim_step(sample, pred, 0, -1), pred)
+    # a perfect x0 prediction of a noised sample steps to the same x0 noised at the lower level
+    x_t = ddim.add_noise(pred, sample, 10)
+    torch.testing.assert_close(ddim.ddim_step(x_t, pred, 10, 0), ddim.add_noise(pred, sample, 0))
+    t = ddim.sample_train_timesteps(10000, generator=torch.Generator().manual_seed(0))
+    assert int(t.min()) == 0 and int(t.max()) == 49
+    noisy, _ = ddim.noise_train(torch.full((64, 32, 8, 2), 0.99), torch.Generator().manual_seed(0))
+    assert noisy.abs().max() <= 1.0
+
+
+# -- losses and post-processing --------------------------------------------------------------------
+def test_nearest_anchor_mean_l2():
+    anchors = torch.zeros(3, 8, 2)
+    anchors[1, :, 0] = torch.arange(1, 9) * 2.0  # straight at 4 m/s
+    anchors[2, :, 1] = 5.0  # 5 m to the left throughout
+    target = torch.zeros(2, 8, 3)
+    target[0, :, 0] = torch.arange(1, 9) * 2.2
+    target[1, :, 1] = 4.0
+    target[1, :4, 0] = 1.0
+    assert nearest_anchor(anchors, target).tolist() == [1, 2]
+
+
+def test_focal_loss_hand_value():
+    logits = torch.tensor([0.0, 2.0, -1.0])
+    targets = torch.tensor([1.0, 0.0, 0.0])
+    expected = 0.0
+    for z, y in zip(logits.tolist(), targets.tolist(), strict=True):
+        p = 1 / (1 + math.exp(-z))
+        if y == 1:
+            expected += -0.25 * (1 - p) ** 2 * math.log(p)
+        else:
+            expected += -0.75 * p ** 2 * math.log(1 - p)
+    got = sigmoid_focal_loss(logits, targets, 0.25, 2.0, reduction="sum").item()
+    assert got == pytest.approx(expected, rel=1e-5)
+    assert sigmoid_focal_loss(logits, targets, reduction="mean").item() == pytest.approx(expected / 3, rel=1e-5)
+
+
+def test_redistribute_straight_constant_speed():
+    poses = np.zeros((8, 3), dtype=np.float32)
+    poses[:, 0] = np.arange(1, 9) * 5.0
+    out = redistribute(poses, 0.98)
+    np.testing.assert_allclose(out[:, 0], poses[:, 0] * 0.98, rtol=1e-5)
+    np.testing.assert_allclose(out[:, 1:], 0.0, atol=1e-6)
+    # torch in, torch out; batched; headings kept along a constant-heading diagonal
+    h = math.atan2(1, 2)
+    diag = torch.zeros(2, 8, 3)
+    diag[:, :, 0] = torch.arange(1, 9) * 2.0
+    diag[:, :, 1] = torch.arange(1, 9) * 1.0
+    diag[:, :, 2] = h
+    got = redistribute(diag, 0.98)
+    assert isinstance(got, torch.Tensor)
+    torch.testing.assert_close(got[..., :2], diag[..., :2] * 0.98)
+    torch.testing.assert_close(got[:, 1:, 2], torch.full((2, 7), h))
+    torch.testing.assert_close(redistribute(diag, 1.0), diag)
+    still = torch.zeros(1, 8, 3)  # standing still: nothing moves, no NaN
+    torch.testing.assert_close(redistribute(still, 0.98), still)
+
+
+def test_sample_bev_matches_grid_sample_and_pixel_convention():
+    feats = torch.randn(2, 3, 32, 32)
+    xy = torch.rand(2, 17, 2) * torch.tensor([70.0, 70.0]) - torch.tensor([20.0, 35.0])
+    from simdrive.agents.diffvla.model import bev_grid
+    ref = torch.nn.functional.grid_sample(feats, bev_grid(xy)[:, :, None], align_corners=False)[..., 0]
+    torch.testing.assert_close(sample_bev(feats, xy), ref.transpose(1, 2), atol=1e-5, rtol=1e-5)
+    # the centre of cell (row 0, column 0) is x = 48 - 1, y = 32 - 1 at 2 m cells of the 32 x 32 map
+    one = torch.zeros(1, 1, 32, 32)
+    one[0, 0, 0, 0] = 1.0
+    assert sample_bev(one, torch.tensor([[[47.0, 31.0]]])).item() == pytest.approx(1.0)
+
+
+# -- the model -------------------------------------------------------------------------------------
+def test_shapes_losses_and_budget(fitted):
+    model = _model(fitted)
+    counts = model.parameter_counts()
+    assert 1_000_000 <= counts["total"] <= 3_000_000
+    assert 300_000 <= counts["vlm"] <= 600_000
+    batch, labels = _batch(3), _labels(3)
+    total, parts = model.loss(batch, labels, _decisions(3))
+    assert torch.isfinite(total)
+    assert {"cls_0", "reg_0", "cls_1", "reg_1", "seg"} <= set(parts)
+    assert all(torch.isfinite(v) for v in parts.values())
+    plan = model.plan(batch)
+    assert plan.shape == (3, 8, 3) and torch.isfinite(plan).all()
+    torch.testing.assert_close(model.plan(batch), plan)  # deterministic inference
+
+
+def test_optimisation_lowers_loss(fitted):
+    model = _model(fitted, branch_dropout=0.0)
+    batch, labels, decisions = _batch(8), _labels(8), _decisions(8)
+
+    def loss():
+        return model.loss(batch, labels, decisions, generator=torch.Generator().manual_seed(3))[0]
+
+    before = loss().item()
+    opt = torch.optim.AdamW(model.parameters(), lr=5e-4)
+    for _ in range(8):
+        opt.zero_grad()
+        loss().backward()
+        opt.step()
+    after = loss().item()
+    assert after < 0.8 * before, (before, after)
+
+
+def test_use_sparse_off_ignores_agents_and_map(fitted):
+    model = _model(fitted, perturb=True, use_sparse=False)
+    batch = _batch(2)
+    other = dict(batch, agents=_batch(2, seed=5)["agents"], map_points=_batch(2, seed=5)["map_points"])
+    decisions = _decisions(2)
+    torch.testing.assert_close(model.plan(batch, decisions), model.plan(other, decisions))
+    model.set_variant(use_sparse=True)  # the same weights see them when switched on
+    assert not torch.allclose(model.plan(batch, decisions), model.plan(other, decisions))
+
+
+def test_use_vlm_off_ignores_decisions(fitted):
+    model = _model(fitted, perturb=True, use_vlm=False)
+    batch = _batch(2)
+    a = model.plan(batch, (torch.tensor([0, 1]), torch.tensor([0, 2])))
+    b = model.plan(batch, (torch.tensor([3, 2]), torch.tensor([4, 1])))
+    torch.testing.assert_close(a, b)
+    torch.testing.assert_close(model.plan(batch), a)
+    model.set_variant(use_vlm=True)
+    assert not torch.allclose(model.plan(batch, (torch.tensor([0, 1]), torch.tensor([0, 2]))),
+                              model.plan(batch, (torch.tensor([3, 2]), torch.tensor([4, 1]))))
+
+
+def test_use_dense_off_has_no_seg_loss(fitted):
+    model = _model(fitted, perturb=True, use_dense=False)
+    batch = _batch(2)
+    other = dict(batch, bev=_batch(2, seed=7)["bev"])
+    _, parts = model.loss(batch, _labels(2), _decisions(2))
+    assert "seg" not in parts
+    torch.testing.assert_close(model.plan(batch, _decisions(2)), model.plan(other, _decisions(2)))
+    model.set_variant(use_dense=True)
+    assert not torch.allclose(model.plan(batch, _decisions(2)), model.plan(other, _decisions(2)))
+
+
+def test_no_nan_without_agents_or_map(fitted):
+    model = _model(fitted, branch_dropout=0.5)
+    batch = _batch(4)
+    batch["agents"] = torch.zeros_like(batch["agents"])
+    batch["map_points"] = torch.zeros_like(batch["map_points"])
+    batch["map_mask"] = torch.zeros_like(batch["map_mask"])
+    total, _ = model.loss(batch, _labels(4), _decisions(4))
+    total.backward()
+    assert torch.isfinite(total)
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    assert torch.isfinite(model.plan(batch)).all()
+
+
+def test_branch_dropout_never_drops_sparse_and_dense_together(fitted):
+    model = _model(fitted, branch_dropout=0.9)
+    model.train()
+    keep_vlm, keep_sparse, keep_dense = model._keep_masks(5000, "cpu", torch.Generator().manual_seed(0))
+    assert (keep_sparse | keep_dense).all()
+    assert 0.05 < keep_vlm.float().mean() < 0.15
+    model.eval()
+    assert all(m.all() for m in model._keep_masks(10, "cpu", None))
+
+
+def test_oracle_requires_decisions(fitted):
+    model = _model(fitted, oracle_decisions=True)
+    with pytest.raises(ValueError, match="oracle"):
+        model.plan(_batch(1))
+    assert model.plan(_batch(1), (torch.tensor([2]), torch.tensor([1]))).shape == (1, 8, 3)
+
+
+# -- the mini-VLM ----------------------------------------------------------------------------------
+def test_parse_answer_round_trip_and_errors():
+    for i in range(len(LONGITUDINAL)):
+        for j in range(len(LATERAL)):
+            assert parse_answer(format_answer(i, j)) == (i, j)
+    assert parse_answer("  decelerate ,left_change. ") == (2, 1)
+    for bad in ("", "KEEP", "KEEP STRAIGHT", "FAST, STRAIGHT", "KEEP, UP", "KEEP, STRAIGHT, STOP"):
+        with pytest.raises(ValueError, match="unparseable"):
+            parse_answer(bad)
+
+
+def test_minivlm_loss_decide_and_adapter():
+    torch.manual_seed(0)
+    weights = answer_class_weights(np.array([0] * 90 + [1] * 5 + [2] * 5), np.array([0] * 95 + [1] * 5))
+    vlm = MiniVLM(prompt_vocab_size=64, d_model=96, layers=3, class_weights=weights)
+    assert weights[list(range(3, 7))].tolist()[0] < weights[4].item()  # rare classes weigh more
+    batch = _batch(4)
+    loss = vlm.loss(batch["camera"], batch["prompt"], torch.tensor([0, 1, 2, 3]), torch.tensor([0, 1, 2, 4]))
+    assert torch.isfinite(loss)
+    long_idx, lat_idx = vlm.decide(batch["camera"], batch["prompt"])
+    assert long_idx.shape == (4,) and lat_idx.shape == (4,)
+    assert 0 <= long_idx.min() and long_idx.max() < 4 and 0 <= lat_idx.min() and lat_idx.max() < 5
+    palette = np.asarray(CAMERA_PALETTE, dtype=np.uint8)
+    image = palette[batch["camera"][0].numpy()]
+    adapter = MiniVLMAdapter(vlm, lambda text: batch["prompt"][0].numpy())
+    text = adapter.answer([image], "take the exit on the right")
+    assert parse_answer(text) == (int(long_idx[0]), int(lat_idx[0]))
