@@ -201,3 +201,31 @@ def test_the_cache_key_follows_the_code_and_the_settings(tmp_path, monkeypatch):
     assert base != cache_dir(tmp_path, "navtest-mini", scenes, EvalSettings(max_start_points=5, traffic="stock"))
     monkeypatch.setattr(settings_module, "code_version", lambda: "other code")
     assert base != cache_dir(tmp_path, "navtest-mini", scenes, SETTINGS)
+
+
+class BatchCountingAgent(Agent):
+    """Records the size of every batch it is asked for; plans like constant velocity."""
+
+    name = "batch_counting"
+    inputs = frozenset({"ego_history"})
+    batches: list[int] = []
+
+    def plan(self, observation):
+        raise AssertionError("the protocol plans in batches")
+
+    def plan_batch(self, observations):
+        type(self).batches.append(len(observations))
+        speed = [float(o["ego_history"][-1, 3]) for o in observations]
+        return [np.column_stack([v * 0.5 * np.arange(1, 9), np.zeros(8), np.zeros(8)]) for v in speed]
+
+
+def test_the_protocol_plans_stage_one_and_stage_two_frames_in_batches(split, cache_root):
+    from simdrive.eval.cache import build_scene_cache
+    from simdrive.eval.protocol import evaluate_scene
+
+    cache = build_scene_cache(split_scenes(split)[0], SETTINGS)
+    BatchCountingAgent.batches = []
+    result = evaluate_scene(BatchCountingAgent(), cache, SETTINGS)
+    assert result.valid
+    # orig and prev together, then every stage-two start point of both frames in one batch
+    assert BatchCountingAgent.batches == [2, len(cache.starts_now) + len(cache.starts_prev)]

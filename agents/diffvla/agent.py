@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from simdrive.agents.base import Agent, Observation
 from simdrive.agents.diffvla import checkpoint
 from simdrive.agents.diffvla.config import BATCH_SPEC, VARIANTS, DiffVLAConfig
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import PROMPT_VOCAB, decisions_from_future, ego_status, features_from_snapshot
 from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
+
 from simdrive.types import Trajectory
 
 # Inference switches that one trained model may run with; everything else must match the checkpoint.
@@ -49,7 +49,7 @@ def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConf
         raise checkpoint.CheckpointError(f"{path}: field 'extra.anchors' does not match the anchors it was trained "
                                          f"with (digest {digest!r})")
     if list(extra.get("prompt_vocab", ())) != list(PROMPT_VOCAB):
-        raise checkpoint.CheckpointError(f"{path}: field 'extra.prompt_vocab' differs from this code's prompt vocabulary")
+        raise checkpoint.CheckpointError(f"{path}: field 'extra.prompt_vocab' differs from this code's vocabulary")
     model = build_model(config, anchors.numpy(), TrajectoryNormaliser.from_dict(extra["normaliser"]))
     checkpoint.load_into(path, model, payload["state_dict"])
     return model.eval(), config

@@ -5,9 +5,8 @@ which is the point: it measures how far ego status alone gets."""
 from __future__ import annotations
 
 import torch
-from torch import nn
-
 from simdrive.agents.diffvla.config import EGO_STATUS_DIM, PLAN_POSES
+from torch import nn
 
 CURRENT_STATUS = slice(EGO_STATUS_DIM - 8, EGO_STATUS_DIM)  # the last frame of `ego_status`: v (2), a (2), command (4)
 

@@ -449,7 +449,8 @@ class DiffVLA(nn.Module):
     @torch.inference_mode()
     def plan(self, batch, decisions=None, generator: torch.Generator | None = None) -> torch.Tensor:
         """Plan (B, 8, 3) (x, y, heading) in metres / radians, ego frame. Deterministic by default (the
-        inference noise comes from a generator seeded with config.seed unless one is given)."""
+        inference noise comes from a generator seeded with config.seed unless one is given, the same for every
+        sample of the batch)."""
         was_training = self.training
         self.eval()
         try:
@@ -458,7 +459,8 @@ class DiffVLA(nn.Module):
             b = batch["ego_status"].shape[0]
             if generator is None:
                 generator = torch.Generator().manual_seed(self.config.seed)
-            x = self.ddim.noise_infer(self.anchors_norm[None].expand(b, -1, -1, -1), generator)
+            # one noise draw shared by every sample: a frame's plan does not depend on the batch it is in
+            x = self.ddim.noise_infer(self.anchors_norm[None], generator).expand(b, -1, -1, -1)
             for t, t_prev in self.ddim.schedule():
                 ts = torch.full((b,), t, dtype=torch.long, device=x.device)
                 cls, poses = self._decode(kv, bev, x, ts, all_scores=False)[-1]

@@ -14,9 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from sklearn.metrics import f1_score
-from tqdm import tqdm
-
 from simdrive.agents.diffvla import checkpoint
 from simdrive.agents.diffvla.config import LATERAL, LONGITUDINAL, DiffVLAConfig
 from simdrive.agents.diffvla.dataset import DiffVLADataset
@@ -25,6 +22,8 @@ from simdrive.agents.diffvla.features import PROMPT_VOCAB
 from simdrive.agents.diffvla.model import DiffVLA
 from simdrive.agents.diffvla.vlm import answer_class_weights
 from simdrive.agents.diffvla.vocab import TrajectoryNormaliser, fit_anchors
+from sklearn.metrics import f1_score
+from tqdm import tqdm
 
 HELD_OUT = 0.1
 VAL_SAMPLES = 2048  # validation after each epoch on (at most) this many held-out samples

@@ -55,7 +55,9 @@ class EvalSettings:
 _CACHE_SOURCES = {
     "simdrive": ("types.py", "frames.py", "tracker.py", "rollout.py", "observe.py", "world", "eval/adapter.py",
                  "eval/cache.py", "eval/startpoints.py", "eval/protocol.py", "eval/settings.py"),
-    "simdrive.metrics": ("",), "simdrive.agents": ("",), "simdrive.scenarios": ("",),
+    # the references are PDM-Closed's plans; learned agents (diffvla/) do not enter the cache
+    "simdrive.metrics": ("",), "simdrive.agents": ("base.py", "registry.py", "pdm_closed.py"),
+    "simdrive.scenarios": ("",),
 }
 
 

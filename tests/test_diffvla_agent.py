@@ -1,0 +1,198 @@
+"""DiffVLA's checkpoints and agents: strict loading, the shipped models driving closed loop, no ground-truth
+decisions at evaluation (except the oracle), batched inference equal to single plans."""
+
+import numpy as np
+import pytest
+import torch
+from simdrive.agents import load_agent
+from simdrive.agents.diffvla import checkpoint
+from simdrive.agents.diffvla.agent import (
+    VARIANT_CLASSES,
+    DiffVLAAgent,
+    DiffVLANoVLM,
+    DiffVLAOracle,
+    EgoMLPAgent,
+    load_diffvla,
+)
+from simdrive.agents.diffvla.config import DiffVLAConfig
+from simdrive.agents.diffvla.features import PROMPT_VOCAB, decisions_from_future
+from simdrive.agents.diffvla.train import build_model
+from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
+from simdrive.scenarios import split_scenes
+
+from simdrive.rollout import agent_observation, run_closed_loop
+from simdrive.world import World
+from simdrive.world.human import record_human
+
+TINY = DiffVLAConfig(d_model=32, heads=2, bev_channels=16, vlm_d_model=32, vlm_layers=1)
+
+
+def _tiny_checkpoint(path, config=TINY, seed=0):
+    rng = np.random.default_rng(seed)
+    targets = np.cumsum(rng.uniform(0, 12, (200, 8, 3)), axis=1) * [1.0, 0.05, 0.01]
+    anchors = targets[: config.anchors, :, :2].astype(np.float32)
+    normaliser = TrajectoryNormaliser.fit(targets)
+    torch.manual_seed(seed)
+    model = build_model(config, anchors, normaliser)
+    extra = {"anchors": torch.as_tensor(anchors), "normaliser": normaliser.to_dict(),
+             "prompt_vocab": list(PROMPT_VOCAB)}
+    return checkpoint.save(path, "diffvla", config.to_dict(), model, extra,
+                           {"anchors_digest": checkpoint.array_digest(anchors)})
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return _tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def scene_snapshots():
+    """Snapshots with the human's future of two navtest-mini scenes (t = 0 and t = 2 s)."""
+    snapshots = []
+    for scene in split_scenes("navtest-mini")[:2]:
+        world = World.from_scene(scene)
+        log = record_human(world)
+        snapshots.append(world.snapshot(log.future(world.step_count)))
+        for _ in range(20):
+            world.step()
+        snapshots.append(world.snapshot(log.future(world.step_count)))
+    return snapshots
+
+
+# -- checkpoints -------------------------------------------------------------------------------------
+def test_a_saved_checkpoint_loads_back_to_the_same_weights(tiny):
+    model, config = load_diffvla(tiny)
+    assert config == TINY
+    payload = torch.load(tiny, weights_only=True)
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(tensor, payload["state_dict"][name]), name
+
+
+def test_a_missing_checkpoint_names_the_file(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match="missing.pt: checkpoint not found"):
+        load_diffvla(tmp_path / "missing.pt")
+
+
+def test_a_truncated_checkpoint_is_a_clear_error(tiny, tmp_path):
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(tiny.read_bytes()[: tiny.stat().st_size // 2])
+    with pytest.raises(checkpoint.CheckpointError, match="cut.pt: not a readable checkpoint"):
+        load_diffvla(cut)
+
+
+def test_a_checkpoint_of_another_kind_is_refused(tiny):
+    with pytest.raises(checkpoint.CheckpointError, match="field 'kind' is 'diffvla', expected 'ego_mlp'"):
+        checkpoint.read(tiny, "ego_mlp")
+
+
+def test_a_checkpoint_of_another_architecture_is_refused(tiny):
+    with pytest.raises(checkpoint.CheckpointError, match="field 'config' does not match: d_model: checkpoint 32"):
+        load_diffvla(tiny, expected=TINY.replace(d_model=64))
+    # inference switches may differ from the trained configuration
+    load_diffvla(tiny, expected=TINY.replace(use_vlm=False))
+    with pytest.raises(checkpoint.CheckpointError, match="d_model cannot change at inference"):
+        load_diffvla(tiny, overrides={"d_model": 64})
+
+
+def test_weights_of_another_shape_never_load_partially(tiny, tmp_path):
+    payload = torch.load(tiny, weights_only=True)
+    name = next(n for n in payload["state_dict"] if n.startswith("agent_mlp"))
+    payload["state_dict"][name] = torch.zeros(3, 3)
+    del payload["state_dict"][next(n for n in payload["state_dict"] if n.startswith("map_mlp"))]
+    broken = tmp_path / "broken.pt"
+    torch.save(payload, broken)
+    with pytest.raises(checkpoint.CheckpointError, match=r"'state_dict' does not fit the model: missing map_mlp"):
+        load_diffvla(broken)
+
+
+def test_other_anchors_are_refused(tiny, tmp_path):
+    payload = torch.load(tiny, weights_only=True)
+    payload["extra"]["anchors"] = payload["extra"]["anchors"] + 1.0
+    other = tmp_path / "other_anchors.pt"
+    torch.save(payload, other)
+    with pytest.raises(checkpoint.CheckpointError, match="does not match the anchors it was trained with"):
+        load_diffvla(other)
+    payload["extra"]["anchors"] = payload["extra"]["anchors"][:20]
+    torch.save(payload, other)
+    with pytest.raises(checkpoint.CheckpointError, match=r"has shape \(20, 8, 2\), expected \(32, 8, 2\)"):
+        load_diffvla(other)
+
+
+def test_the_shipped_checkpoints_load_weights_only_with_their_metadata():
+    for kind in ("diffvla", "ego_mlp"):
+        path = checkpoint.shipped(kind)
+        assert path.stat().st_size < 20e6
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        meta = payload["metadata"]
+        assert meta["data"]["split"] == "navtrain" and meta["seed"] == 0 and meta["commit"]
+        curve = meta["curve"] if kind == "ego_mlp" else meta["planner"]["curve"]
+        assert curve[-1]["val_ade"] < curve[0]["val_ade"]  # it learned
+    meta = torch.load(checkpoint.shipped("diffvla"), weights_only=True)["metadata"]
+    assert set(meta["vlm"]["val_f1"]["lateral"]) == {"STRAIGHT", "LEFT_CHANGE", "RIGHT_CHANGE", "LEFT_TURN",
+                                                     "RIGHT_TURN"}
+
+
+# -- agents ------------------------------------------------------------------------------------------
+def test_every_variant_and_ego_mlp_is_registered():
+    for name in [*VARIANT_CLASSES, "ego_mlp"]:
+        agent = load_agent(name)
+        assert agent.name == name
+    assert load_agent("diffvla_sparse_only").config.use_dense is False
+    assert load_agent("diffvla_dense_only").config.use_sparse is False
+    assert load_agent("diffvla_no_decel").config.decelerate == 1.0
+
+
+def test_the_shipped_diffvla_drives_two_scenes_closed_loop():
+    agent = DiffVLAAgent()
+    for scene in split_scenes("navtest-mini")[:2]:
+        result = run_closed_loop(scene, agent)
+        assert len(result.plans) >= 20
+        assert all(np.isfinite(plan.poses).all() for plan in result.plans)
+        assert result.collision_step is None and result.offroad_step is None, scene.token
+        assert result.progress > 0.5 * result.route_length or result.progress > 100.0, scene.token
+
+
+def test_evaluation_never_feeds_ground_truth_decisions(tiny, scene_snapshots, monkeypatch):
+    seen = []
+    for cls in (DiffVLAAgent, DiffVLANoVLM, DiffVLAOracle):
+        agent = cls(checkpoint_path=tiny)
+        observations = [agent_observation(snapshot, agent) for snapshot in scene_snapshots]
+        if cls is not DiffVLAOracle:  # the scene an ordinary agent sees holds no human future
+            assert all(o["snapshot"].human_future is None for o in observations)
+        plan = agent.model.plan
+        monkeypatch.setattr(agent.model, "plan", lambda batch, decisions=None, _plan=plan: (
+            seen.append(decisions), _plan(batch, decisions))[1])
+        agent.plan_batch(observations)
+        if cls is DiffVLAOracle:
+            truth = [decisions_from_future(s.human_future.poses, s.ego.speed[-1], s.route, s.ego_pose)
+                     for s in scene_snapshots]
+            assert [tuple(int(d[i]) for d in seen[-1]) for i in range(len(truth))] == truth
+        else:
+            assert seen[-1] is None  # the model decides with its own VLM (or without decisions)
+
+
+def test_the_oracle_alone_is_privileged():
+    others = [cls for name, cls in VARIANT_CLASSES.items() if name != "diffvla_oracle"]
+    assert DiffVLAOracle.privileged and not any(cls.privileged for cls in others)
+    assert not EgoMLPAgent.privileged
+
+
+def test_batched_plans_equal_single_plans(tiny, scene_snapshots):
+    agent = DiffVLAAgent(checkpoint_path=tiny)
+    observations = [agent_observation(snapshot, agent) for snapshot in scene_snapshots]
+    batched = agent.plan_batch(observations)
+    for observation, plan in zip(observations, batched, strict=True):
+        np.testing.assert_allclose(agent.plan(observation).poses, plan.poses, atol=1e-4)
+
+
+def test_ego_mlp_plans_from_ego_status_alone(scene_snapshots):
+    from dataclasses import replace
+
+    from simdrive.types import ObjectStates
+
+    agent = EgoMLPAgent()
+    snapshot = scene_snapshots[0]
+    alone = replace(snapshot, objects=ObjectStates.empty())
+    with_traffic, without = agent.plan_batch([{"snapshot": snapshot}, {"snapshot": alone}])
+    np.testing.assert_array_equal(with_traffic.poses, without.poses)
+    assert with_traffic.poses[-1, 0] > 20.0  # at highway speed it plans well ahead
