@@ -28,14 +28,16 @@ bench: setup
 	$(PY) benchmarks/bench_metrics.py
 	$(VENV)/bin/simdrive bench traffic --vehicles 10 25 50 100 200
 	$(PY) benchmarks/bench_eval.py
+	$(PY) benchmarks/bench_diffvla.py
+
+BASELINE_AGENTS := constant_velocity human pdm_closed ego_mlp diffvla
 
 # After an intended change of scores: re-evaluate navtest-mini and rewrite the committed baselines.
 baselines: setup
-	for agent in constant_velocity human pdm_closed; do \
+	for agent in $(BASELINE_AGENTS); do \
 		$(VENV)/bin/simdrive eval --agent $$agent --split navtest-mini --workers 2 --out runs/baselines/$$agent || exit 1; \
 	done
-	$(VENV)/bin/simdrive leaderboard runs/baselines/constant_velocity runs/baselines/human runs/baselines/pdm_closed \
-		--out tests/baselines/navtest-mini
+	$(VENV)/bin/simdrive leaderboard $(addprefix runs/baselines/,$(BASELINE_AGENTS)) --out tests/baselines/navtest-mini
 
 # DiffVLA's training data: the human driver on navtrain, sampled every 0.5 s (git-ignored, ~1.4 GB, ~10 min).
 DATA := data/navtrain

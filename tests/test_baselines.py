@@ -9,7 +9,7 @@ from simdrive.report.leaderboard import write_leaderboard
 from simdrive.report.regress import regress_main
 
 BASELINE = os.path.join(os.path.dirname(__file__), "baselines", "navtest-mini.csv")
-AGENTS = ("constant_velocity", "human", "pdm_closed")
+AGENTS = ("constant_velocity", "human", "pdm_closed", "ego_mlp", "diffvla")  # as `make baselines`
 TOLERANCE = "1e-4"  # identical code gives identical scores; this only absorbs float noise across machines
 
 
