@@ -19,9 +19,9 @@ $(STAMP): pyproject.toml
 test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
-# The main job: the two-stage EPDMS of the shipped default agent on navtest-mini (runs/navtest-mini/pdm_closed).
+# The main job: the two-stage EPDMS of the shipped DiffVLA checkpoint on navtest-mini (runs/navtest-mini/diffvla).
 eval: setup
-	$(VENV)/bin/simdrive eval --agent pdm_closed --split navtest-mini --workers 2
+	$(VENV)/bin/simdrive eval --agent diffvla --split navtest-mini --workers 2
 
 bench: setup
 	$(PY) benchmarks/bench_env.py

@@ -272,12 +272,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+FORWARDED = ("leaderboard", "regress", "render", "bench", "score")  # their own parsers take the arguments
+
+
 def main(argv: list[str] | None = None) -> int:
     from simdrive.agents import AgentNotFound
     from simdrive.agents.diffvla.checkpoint import CheckpointError
     from simdrive.world.traffic import UnknownEngine
 
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    if argv and argv[0] in FORWARDED:  # argparse's REMAINDER would not take a leading option such as --help
+        args = parser.parse_args([argv[0]])
+        args.rest = argv[1:]
+    else:
+        args = parser.parse_args(argv)
     try:
         return args.func(args)
     except (ScenarioError, AgentNotFound, UnknownEngine, CheckpointError) as error:

@@ -54,3 +54,11 @@ def test_stock_traffic_is_selectable_and_drives_the_same(capsys):
     assert capsys.readouterr().out == stock
     assert main(["sim", "--scenario", "merge-001001", "--agent", "constant_velocity", "--traffic", "warp"]) == 2
     assert "unknown traffic engine 'warp'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["leaderboard", "regress", "score"])
+def test_forwarded_commands_show_their_own_help(command, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main([command, "--help"])
+    assert stop.value.code == 0
+    assert capsys.readouterr().out.startswith(f"usage: simdrive {command}")

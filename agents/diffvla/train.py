@@ -76,6 +76,7 @@ class Trainer:
         self.train_idx, self.val_idx = self.dataset.held_out(HELD_OUT, seed=config.seed)
         self.rng = np.random.default_rng(config.seed)
         torch.manual_seed(config.seed)
+        self.commit = _commit()  # the code at the start: the tree may change during a long run
 
     def _bar(self, total: int, desc: str):
         return tqdm(total=total, desc=desc, unit="sample", dynamic_ncols=True, disable=not self.progress)
@@ -106,7 +107,7 @@ class Trainer:
                     torch.nn.utils.clip_grad_norm_(vlm.parameters(), 1.0)
                     optimizer.step()
                     scheduler.step()
-                    total += float(loss) * len(indices)
+                    total += float(loss.detach()) * len(indices)
                     count += len(indices)
                     bar.update(len(indices))
                     bar.set_postfix(loss=f"{total / count:.4f}")
@@ -199,7 +200,7 @@ class Trainer:
 
     def metadata(self, extra: dict) -> dict:
         return {"data": _data_meta(self.dataset, self.train_idx, self.val_idx, self.data_dir),
-                "seed": self.config.seed, "commit": _commit(), "torch": torch.__version__, "threads": self.threads,
+                "seed": self.config.seed, "commit": self.commit, "torch": torch.__version__, "threads": self.threads,
                 **extra}
 
 
