@@ -40,7 +40,7 @@ def test_third_party_by_path_and_entry_point(monkeypatch):
 
 
 @pytest.mark.parametrize("name, message", [
-    ("no_such_agent", "unknown agent 'no_such_agent'; known: constant_velocity, human"),
+    ("no_such_agent", "unknown agent 'no_such_agent'; known: constant_velocity, diffvla, "),
     ("tests.nowhere:Agent", "cannot import 'tests.nowhere'"),
     ("tests.test_agents:Missing", "has no 'Missing'"),
     ("tests.test_agents", "unknown agent"),
