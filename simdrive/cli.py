@@ -136,8 +136,14 @@ def _cmd_cache(args) -> int:
 
 def _cmd_collect(args) -> int:
     from simdrive.agents.diffvla.dataset import DiffVLADataset, collect
+    from simdrive.agents.diffvla.features import parse_noise
 
-    out = collect(args.split, args.out, workers=args.workers, limit=args.limit)
+    try:
+        noise = parse_noise(args.noise)
+    except ValueError as error:
+        print(f"simdrive collect: error: {error}", file=sys.stderr)
+        return 2
+    out = collect(args.split, args.out, workers=args.workers, limit=args.limit, noise=noise if noise.active else None)
     dataset = DiffVLADataset(out)
     size = sum(f.stat().st_size for f in Path(out).iterdir() if f.is_file())
     print(f"collected {len(dataset)} samples of {args.split} ({size / 1e6:.0f} MB) -> {out}")
@@ -242,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--out", required=True, help="dataset folder (git-ignored, e.g. data/navtrain)")
     collect_parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     collect_parser.add_argument("--limit", type=int, default=None, help="only the first N scenes")
+    collect_parser.add_argument("--noise", nargs="+", default=(), metavar="KEY=VALUE",
+                                help="perception noise on the agent tokens (off by default): position_sigma, "
+                                     "heading_sigma, miss_probability, range_limit")
     collect_parser.set_defaults(func=_cmd_collect)
 
     train = commands.add_parser("train", help="train DiffVLA or the ego-status MLP on a collected dataset")

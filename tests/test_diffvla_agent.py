@@ -196,3 +196,24 @@ def test_ego_mlp_plans_from_ego_status_alone(scene_snapshots):
     with_traffic, without = agent.plan_batch([{"snapshot": snapshot}, {"snapshot": alone}])
     np.testing.assert_array_equal(with_traffic.poses, without.poses)
     assert with_traffic.poses[-1, 0] > 20.0  # at highway speed it plans well ahead
+
+
+def test_perception_noise_moves_the_agent_tokens_only_when_asked(scene_snapshots):
+    from simdrive.agents.diffvla.features import PerceptionNoise, features_from_snapshot, noise_rng, parse_noise
+
+    snapshot = scene_snapshots[0]
+    noise = parse_noise(["position_sigma=0.5", "miss_probability=0.2"])
+    assert noise == PerceptionNoise(position_sigma=0.5, miss_probability=0.2)
+    clean = features_from_snapshot(snapshot)
+    noisy = features_from_snapshot(snapshot, noise, noise_rng(snapshot.token, snapshot.step))
+    again = features_from_snapshot(snapshot, noise, noise_rng(snapshot.token, snapshot.step))
+    assert not np.array_equal(clean["agents"], noisy["agents"])
+    np.testing.assert_array_equal(noisy["agents"], again["agents"])  # seeded by the frame
+    np.testing.assert_array_equal(clean["bev"], noisy["bev"])  # the dense branch sees ground truth
+    default, with_noise = DiffVLAAgent(), DiffVLAAgent(noise=PerceptionNoise(position_sigma=3.0))  # shipped model
+    assert default.noise is None
+    observations = [agent_observation(s, default) for s in scene_snapshots]
+    assert any(not np.allclose(a.poses, b.poses) for a, b in zip(default.plan_batch(observations),
+                                                                  with_noise.plan_batch(observations), strict=True))
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        parse_noise(["sigma=1"])

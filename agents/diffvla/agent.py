@@ -15,7 +15,14 @@ from simdrive.agents.base import Agent, Observation
 from simdrive.agents.diffvla import checkpoint
 from simdrive.agents.diffvla.config import BATCH_SPEC, VARIANTS, DiffVLAConfig
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
-from simdrive.agents.diffvla.features import PROMPT_VOCAB, decisions_from_future, ego_status, features_from_snapshot
+from simdrive.agents.diffvla.features import (
+    PROMPT_VOCAB,
+    PerceptionNoise,
+    decisions_from_future,
+    ego_status,
+    features_from_snapshot,
+    noise_rng,
+)
 from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
 
 from simdrive.types import Trajectory
@@ -67,8 +74,11 @@ class DiffVLAAgent(Agent):
     inputs = frozenset({"scene"})
     privileged = False
 
-    def __init__(self, checkpoint_path=None, threads: int = 1, **overrides):
+    def __init__(self, checkpoint_path=None, threads: int = 1, noise: PerceptionNoise | None = None, **overrides):
+        """`noise`: the perception-noise model on the agent tokens (off by default, as in all reported results);
+        `overrides`: inference switches on top of the variant's (see `INFERENCE_SWITCHES`)."""
         torch.set_num_threads(threads)  # eval workers are processes: one thread each
+        self.noise = noise if noise is not None and noise.active else None
         self.model, self.config = load_diffvla(checkpoint_path, {**VARIANTS[self.name], **overrides})
         if self.config.oracle_decisions and not self.privileged:
             raise ValueError("oracle decisions need the privileged agent `diffvla_oracle`")
@@ -78,7 +88,8 @@ class DiffVLAAgent(Agent):
 
     def plan_batch(self, observations: Sequence[Observation]) -> list[Trajectory]:
         snapshots = [observation["snapshot"] for observation in observations]
-        batch = _stack([features_from_snapshot(snapshot) for snapshot in snapshots])
+        batch = _stack([features_from_snapshot(s, self.noise, noise_rng(s.token, s.step) if self.noise else None)
+                        for s in snapshots])
         decisions = None
         if self.config.oracle_decisions:  # ground truth from the human's future: the upper bound, privileged
             pairs = [decisions_from_future(s.human_future.poses, float(s.ego.speed[-1]), s.route, s.ego_pose)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import zlib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from .features import (
     PerceptionNoise,
     decisions_from_future,
     features_from_snapshot,
+    noise_rng,
     seg_future,
     seg_target,
 )
@@ -58,10 +58,6 @@ FIELDS = {
 }
 
 
-def _scene_rng(token: str, step: int) -> np.random.Generator:
-    return np.random.default_rng([zlib.crc32(token.encode()), step])
-
-
 def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict[str, np.ndarray]:
     """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (scene_index left 0)."""
     world = World.build(scene.family, scene.seed)
@@ -75,7 +71,7 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict
             objects[step] = world.objects()
         if step >= 0 and step % SAMPLE_EVERY == 0 and step <= end:
             snapshot = world.snapshot()
-            features = features_from_snapshot(snapshot, noise, _scene_rng(scene.token, step) if noise else None)
+            features = features_from_snapshot(snapshot, noise, noise_rng(scene.token, step) if noise else None)
             for name in ("ego_status", "command", "agents", "map_points", "map_types", "map_mask", "camera", "prompt"):
                 rows[name].append(features[name])
             rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))

@@ -16,7 +16,9 @@ What a snapshot cannot hold, and how it is filled in:
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +93,23 @@ class PerceptionNoise:
         return {"position_sigma": self.position_sigma, "heading_sigma": self.heading_sigma,
                 "miss_probability": self.miss_probability,
                 "range_limit": self.range_limit if math.isfinite(self.range_limit) else None}
+
+
+def noise_rng(token: str, step: int) -> np.random.Generator:
+    """The perception noise's generator of one frame: the same draws in collection and at evaluation."""
+    return np.random.default_rng([zlib.crc32(token.encode()), step])
+
+
+def parse_noise(items) -> PerceptionNoise:
+    """`PerceptionNoise` from KEY=VALUE strings (the CLI's `--noise position_sigma=0.3 miss_probability=0.1`)."""
+    known = {f.name for f in dataclasses.fields(PerceptionNoise)}
+    values = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in known or not value:
+            raise ValueError(f"--noise {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(known))}")
+        values[key] = float(value)
+    return PerceptionNoise(**values)
 
 
 def apply_noise(objects: ObjectStates, ego_pose, noise: PerceptionNoise | None,
