@@ -51,6 +51,7 @@ def test_training_writes_a_checkpoint_with_its_metadata_that_loads(data, tmp_pat
     assert {"val_loss", "val_ade", "val_fde", "train_loss"} <= set(meta["planner"]["curve"][-1])
     assert set(meta["vlm"]["val_f1"]["longitudinal"]) == {"KEEP", "ACCELERATE", "DECELERATE", "STOP"}
     assert meta["anchors_digest"] == checkpoint.array_digest(model.anchors.numpy())
+    assert (tmp_path / "model_training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # the curves, plotted
     # seeded: the same data, config and seed give the same weights
     again, _ = load_diffvla(train_diffvla(data, tmp_path / "again.pt", TINY, threads=1, progress=False))
     for name, tensor in model.state_dict().items():

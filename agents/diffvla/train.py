@@ -20,6 +20,7 @@ from simdrive.agents.diffvla.dataset import DiffVLADataset
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import PROMPT_VOCAB
 from simdrive.agents.diffvla.model import DiffVLA
+from simdrive.agents.diffvla.plots import plot_training
 from simdrive.agents.diffvla.vlm import answer_class_weights
 from simdrive.agents.diffvla.vocab import TrajectoryNormaliser, fit_anchors
 from sklearn.metrics import f1_score
@@ -230,7 +231,9 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
     })
     extra = {"anchors": torch.as_tensor(anchors, dtype=torch.float32), "normaliser": normaliser.to_dict(),
              "prompt_vocab": list(PROMPT_VOCAB)}
-    return checkpoint.save(out, "diffvla", config.to_dict(), model, extra, metadata)
+    path = checkpoint.save(out, "diffvla", config.to_dict(), model, extra, metadata)
+    plot_training(path.with_suffix(".json"))
+    return path
 
 
 def train_ego_mlp(data_dir, out, seed: int = 0, epochs: int = 20, batch: int = 256, lr: float = 1e-3,
@@ -267,4 +270,6 @@ def train_ego_mlp(data_dir, out, seed: int = 0, epochs: int = 20, batch: int = 2
     metadata = trainer.metadata({"parameters": {"total": sum(p.numel() for p in model.parameters())},
                                  "seconds": round(time.time() - started, 1), "epochs": epochs, "batch": batch,
                                  "lr": lr, "curve": curve, "final": curve[-1]})
-    return checkpoint.save(out, "ego_mlp", {"hidden": 512}, model, {}, metadata)
+    path = checkpoint.save(out, "ego_mlp", {"hidden": 512}, model, {}, metadata)
+    plot_training(path.with_suffix(".json"))
+    return path
