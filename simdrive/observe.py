@@ -224,10 +224,9 @@ def nearby_objects(snapshot: Snapshot, config: ObservationConfig) -> np.ndarray:
     ])
 
 
-def _disc_pieces(points: np.ndarray, radius: float) -> list[np.ndarray]:
-    """The runs of a polyline (P, 2) inside the disc |p| <= radius, each extended to the exact crossings.
-    (A segment whose both ends lie outside but that cuts the disc is missed: lanes are sampled at 1 m.)"""
-    inside = np.hypot(points[:, 0], points[:, 1]) <= radius
+def polyline_runs(points: np.ndarray, inside: np.ndarray, crossing) -> list[np.ndarray]:
+    """The runs of a polyline (P, 2) where `inside` (P,) holds, each extended to the region's boundary on the
+    segments that cross it: `crossing(outside_point, inside_point)` gives that boundary point."""
     if not inside.any():
         return []
     edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
@@ -236,13 +235,20 @@ def _disc_pieces(points: np.ndarray, radius: float) -> list[np.ndarray]:
     for start, stop in zip(starts, stops, strict=True):
         run = [points[start:stop]]
         if start > 0:
-            run.insert(0, _crossing(points[start - 1], points[start], radius)[None])
+            run.insert(0, crossing(points[start - 1], points[start])[None])
         if stop < len(points):
-            run.append(_crossing(points[stop], points[stop - 1], radius)[None])
+            run.append(crossing(points[stop], points[stop - 1])[None])
         piece = np.concatenate(run)
         if len(piece) >= 2:
             pieces.append(piece)
     return pieces
+
+
+def _disc_pieces(points: np.ndarray, radius: float) -> list[np.ndarray]:
+    """The runs of a polyline (P, 2) inside the disc |p| <= radius, each extended to the exact crossings.
+    (A segment whose both ends lie outside but that cuts the disc is missed: lanes are sampled at 1 m.)"""
+    inside = np.hypot(points[:, 0], points[:, 1]) <= radius
+    return polyline_runs(points, inside, lambda outside, point: _crossing(outside, point, radius))
 
 
 def _crossing(outside: np.ndarray, inside: np.ndarray, radius: float) -> np.ndarray:
@@ -255,7 +261,8 @@ def _crossing(outside: np.ndarray, inside: np.ndarray, radius: float) -> np.ndar
     return outside + np.clip(t, 0.0, 1.0) * d
 
 
-def _resample(piece: np.ndarray, count: int) -> np.ndarray:
+def resample_polyline(piece: np.ndarray, count: int) -> np.ndarray:
+    """`count` points evenly spaced along the arc length of a polyline (P, 2)."""
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(piece, axis=0).T))])
     if arc[-1] <= 0:
         return np.repeat(piece[:1], count, axis=0)
@@ -295,7 +302,7 @@ def map_polylines(snapshot: Snapshot, config: ObservationConfig) -> tuple[np.nda
     points = np.zeros((len(entries), config.polyline_points, 2))
     features = np.zeros((len(entries), len(MAP_FEATURES)))
     for row, (_, piece, lane) in enumerate(entries):
-        points[row] = _resample(piece, config.polyline_points)
+        points[row] = resample_polyline(piece, config.polyline_points)
         features[row] = [float(lane.on_route), float(lane.in_intersection), lane.speed_limit, signals.get(lane.id, 0.0)]
     return points, features
 

@@ -26,7 +26,7 @@ import shapely
 from PIL import Image, ImageDraw
 
 from simdrive.frames import to_local, wrap_angle
-from simdrive.observe import BevFrame, _fill, _fill_area
+from simdrive.observe import BevFrame, _fill, _fill_area, polyline_runs, resample_polyline
 from simdrive.types import Command, MapGeometry, ObjectStates, Route, Snapshot
 
 from .config import (
@@ -171,21 +171,7 @@ def _rect_pieces(points: np.ndarray, window) -> list[np.ndarray]:
     each extended to the rectangle's edge on the segments that cross it (Liang-Barsky)."""
     x0, x1, y0, y1 = window
     inside = (points[:, 0] >= x0) & (points[:, 0] <= x1) & (points[:, 1] >= y0) & (points[:, 1] <= y1)
-    if not inside.any():
-        return []
-    edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
-    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    pieces = []
-    for start, stop in zip(starts, stops, strict=True):
-        run = [points[start:stop]]
-        if start > 0:
-            run.insert(0, _enter(points[start - 1], points[start], window)[None])
-        if stop < len(points):
-            run.append(_enter(points[stop], points[stop - 1], window)[None])
-        piece = np.concatenate(run)
-        if len(piece) >= 2:
-            pieces.append(piece)
-    return pieces
+    return polyline_runs(points, inside, lambda outside, point: _enter(outside, point, window))
 
 
 def _enter(outside: np.ndarray, inside: np.ndarray, window) -> np.ndarray:
@@ -198,14 +184,6 @@ def _enter(outside: np.ndarray, inside: np.ndarray, window) -> np.ndarray:
         if p < 0:
             t = max(t, q / p)
     return outside + min(t, 1.0) * d
-
-
-def _resample(piece: np.ndarray, count: int = MAP_POINTS) -> np.ndarray:
-    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(piece, axis=0).T))])
-    if arc[-1] <= 0:
-        return np.repeat(piece[:1], count, axis=0)
-    stations = np.linspace(0.0, arc[-1], count)
-    return np.stack([np.interp(stations, arc, piece[:, 0]), np.interp(stations, arc, piece[:, 1])], axis=-1)
 
 
 def _near(points: np.ndarray, pose, radius: float) -> np.ndarray:
@@ -425,7 +403,7 @@ def features_from_snapshot(snapshot: Snapshot, noise: PerceptionNoise | None = N
     map_types = np.zeros(MAX_MAP_ELEMENTS, np.int64)
     map_mask = np.zeros(MAX_MAP_ELEMENTS, bool)
     for row, (_, kind, piece) in enumerate(pieces[:MAX_MAP_ELEMENTS]):
-        map_points[row] = _resample(piece)
+        map_points[row] = resample_polyline(piece, MAP_POINTS)
         map_types[row] = TYPE_INDEX[kind]
         map_mask[row] = True
     bev, camera = _rasters(snapshot, pieces)
