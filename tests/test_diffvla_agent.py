@@ -13,6 +13,7 @@ from simdrive.agents.diffvla.agent import (
     DiffVLAOracle,
     EgoMLPAgent,
     load_diffvla,
+    oracle_decisions,
 )
 from simdrive.agents.diffvla.config import DiffVLAConfig
 from simdrive.agents.diffvla.features import PROMPT_VOCAB, decisions_from_future
@@ -164,11 +165,28 @@ def test_evaluation_never_feeds_ground_truth_decisions(tiny, scene_snapshots, mo
             seen.append(decisions), _plan(batch, decisions))[1])
         agent.plan_batch(observations)
         if cls is DiffVLAOracle:
-            truth = [decisions_from_future(s.human_future.poses, s.ego.speed[-1], s.route, s.ego_pose)
-                     for s in scene_snapshots]
+            truth = [oracle_decisions(s) for s in scene_snapshots]
             assert [tuple(int(d[i]) for d in seen[-1]) for i in range(len(truth))] == truth
         else:
             assert seen[-1] is None  # the model decides with its own VLM (or without decisions)
+
+
+def test_oracle_decisions_are_the_labels_on_the_log_and_ignore_the_egos_offset_from_it(scene_snapshots):
+    from dataclasses import replace
+
+    from simdrive import frames
+    from simdrive.types import Trajectory
+
+    for snapshot in scene_snapshots:  # on the log: the label function itself
+        future = snapshot.human_future.poses
+        assert oracle_decisions(snapshot) == decisions_from_future(future, snapshot.ego.speed[-1], snapshot.route,
+                                                                   snapshot.ego_pose)
+        # an ego placed 2 m to the left and 10 m behind (a stage-two start) sees the same log, the same decisions
+        moved = frames.poses_to_world(np.array([[-10.0, 2.0, 0.0]]), snapshot.ego_pose)[0]
+        logged = frames.poses_to_world(future, snapshot.ego_pose)
+        ego = replace(snapshot.ego, pose=np.vstack([snapshot.ego.pose[:-1], moved]))
+        displaced = replace(snapshot, ego=ego, human_future=Trajectory(frames.poses_to_local(logged, moved)))
+        assert oracle_decisions(displaced) == oracle_decisions(snapshot)
 
 
 def test_the_oracle_alone_is_privileged():
@@ -217,3 +235,30 @@ def test_perception_noise_moves_the_agent_tokens_only_when_asked(scene_snapshots
                                                                   with_noise.plan_batch(observations), strict=True))
     with pytest.raises(ValueError, match="expected KEY=VALUE"):
         parse_noise(["sigma=1"])
+
+
+def test_an_external_vlm_plugs_in_through_the_text_interface(scene_snapshots):
+    from simdrive.agents.diffvla.features import tokenize
+    from simdrive.agents.diffvla.vlm import MiniVLMAdapter
+
+    builtin = DiffVLAAgent()
+    observations = [agent_observation(s, builtin) for s in scene_snapshots]
+    adapted = DiffVLAAgent(vlm=MiniVLMAdapter(builtin.model.vlm, tokenize))  # the mini-VLM, through text
+    for a, b in zip(builtin.plan_batch(observations), adapted.plan_batch(observations), strict=True):
+        np.testing.assert_allclose(a.poses, b.poses, atol=1e-5)
+
+    class Asked:
+        def __init__(self, answer):
+            self.answer_text, self.prompts = answer, []
+
+        def answer(self, images, prompt):
+            assert images[0].shape == (64, 64, 3) and images[0].dtype == np.uint8
+            self.prompts.append(prompt)
+            return self.answer_text
+
+    stopping = Asked("STOP, LEFT_TURN")
+    plans = DiffVLAAgent(vlm=stopping).plan_batch(observations)
+    assert len(stopping.prompts) == len(observations) and "speed" in stopping.prompts[0]
+    assert any(not np.allclose(a.poses, b.poses) for a, b in zip(plans, builtin.plan_batch(observations), strict=True))
+    with pytest.raises(ValueError, match="unparseable"):
+        DiffVLAAgent(vlm=Asked("I would rather not say")).plan_batch(observations)

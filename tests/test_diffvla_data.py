@@ -23,7 +23,7 @@ from simdrive.agents.diffvla.config import (
     PROMPT_TOKENS,
     SEG_CLASSES,
 )
-from simdrive.agents.diffvla.dataset import FIELDS, DatasetError, DiffVLADataset, collect
+from simdrive.agents.diffvla.dataset import FIELDS, DatasetError, DiffVLADataset, collect, collect_scene
 from simdrive.scenarios import split_scenes
 
 from simdrive.frames import to_world
@@ -317,3 +317,22 @@ def test_held_out_never_shares_a_scene(collected):
     assert not set(dataset.scene_index[train].tolist()) & set(dataset.scene_index[val].tolist())
     again = dataset.held_out(fraction=0.5, seed=1)
     assert np.array_equal(again[1], val)
+
+
+def test_training_samples_are_the_features_evaluation_computes():
+    """The collected frames at t = 0 and t = 4 s equal the features of the evaluation cache's worlds there."""
+    from simdrive.eval.cache import build_scene_cache
+    from simdrive.eval.settings import EvalSettings
+
+    scene = split_scenes("navtest-mini")[6]  # a dense highway: traffic beyond the simulated radius exists
+    assert scene.family == "highway_dense"
+    samples = collect_scene(scene)
+    cache = build_scene_cache(scene, EvalSettings())
+    for step in (0, 40):
+        row = list(samples["step"]).index(step)
+        evaluated = F.features_from_snapshot(cache.world(step).snapshot())
+        for name in ("ego_status", "agents", "map_points", "map_types", "camera", "prompt"):
+            stored = samples[name][row].astype(evaluated[name].dtype)
+            np.testing.assert_allclose(stored, evaluated[name], atol=0.02 if name == "map_points" else 0,
+                                       err_msg=f"{name} at step {step}")
+        np.testing.assert_array_equal(np.unpackbits(samples["bev"][row], axis=-1), evaluated["bev"])

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from simdrive.agents.base import Agent, Observation
 from simdrive.agents.diffvla import checkpoint
-from simdrive.agents.diffvla.config import BATCH_SPEC, VARIANTS, DiffVLAConfig
+from simdrive.agents.diffvla.config import BATCH_SPEC, CAMERA_PALETTE, VARIANTS, DiffVLAConfig
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import (
     PROMPT_VOCAB,
@@ -22,10 +22,13 @@ from simdrive.agents.diffvla.features import (
     ego_status,
     features_from_snapshot,
     noise_rng,
+    prompt_text,
 )
+from simdrive.agents.diffvla.vlm import VLMAdapter, parse_answer
 from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
 
-from simdrive.types import Trajectory
+from simdrive import frames
+from simdrive.types import PLAN_DT, Trajectory
 
 # Inference switches that one trained model may run with; everything else must match the checkpoint.
 INFERENCE_SWITCHES = ("use_vlm", "use_sparse", "use_dense", "oracle_decisions", "decelerate")
@@ -62,6 +65,17 @@ def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConf
     return model.eval(), config
 
 
+def oracle_decisions(snapshot) -> tuple[int, int]:
+    """The decisions of the human's logged future, as the training labels were made. Stage two places the ego off
+    the log, and the log seen from there would read the offset as a speed or lane change; so the future is seen
+    from the human's own pose now, extrapolated back from its first two logged poses (on the log: the ego)."""
+    logged = frames.poses_to_world(snapshot.human_future.poses, snapshot.ego_pose)
+    step = logged[1, :2] - logged[0, :2]
+    human_now = np.array([*(logged[0, :2] - step), logged[0, 2]])
+    future = frames.poses_to_local(logged, human_now)
+    return decisions_from_future(future, float(np.hypot(*step)) / PLAN_DT, snapshot.route, human_now)
+
+
 def _stack(features: list[dict]) -> dict[str, torch.Tensor]:
     return {key: torch.from_numpy(np.stack([f[key] for f in features]).astype(dtype, copy=False))
             for key, (_, dtype) in BATCH_SPEC.items()}
@@ -74,11 +88,14 @@ class DiffVLAAgent(Agent):
     inputs = frozenset({"scene"})
     privileged = False
 
-    def __init__(self, checkpoint_path=None, threads: int = 1, noise: PerceptionNoise | None = None, **overrides):
+    def __init__(self, checkpoint_path=None, threads: int = 1, noise: PerceptionNoise | None = None,
+                 vlm: VLMAdapter | None = None, **overrides):
         """`noise`: the perception-noise model on the agent tokens (off by default, as in all reported results);
+        `vlm`: another VLM answering through `answer(images, prompt) -> text` instead of the shipped mini-VLM;
         `overrides`: inference switches on top of the variant's (see `INFERENCE_SWITCHES`)."""
         torch.set_num_threads(threads)  # eval workers are processes: one thread each
         self.noise = noise if noise is not None and noise.active else None
+        self.vlm = vlm
         self.model, self.config = load_diffvla(checkpoint_path, {**VARIANTS[self.name], **overrides})
         if self.config.oracle_decisions and not self.privileged:
             raise ValueError("oracle decisions need the privileged agent `diffvla_oracle`")
@@ -92,8 +109,12 @@ class DiffVLAAgent(Agent):
                         for s in snapshots])
         decisions = None
         if self.config.oracle_decisions:  # ground truth from the human's future: the upper bound, privileged
-            pairs = [decisions_from_future(s.human_future.poses, float(s.ego.speed[-1]), s.route, s.ego_pose)
-                     for s in snapshots]
+            pairs = [oracle_decisions(s) for s in snapshots]
+            decisions = tuple(torch.tensor(column, dtype=torch.int64) for column in zip(*pairs, strict=True))
+        elif self.vlm is not None and self.config.use_vlm:  # an external VLM: the camera as RGB, the prompt as text
+            palette = np.asarray(CAMERA_PALETTE, dtype=np.uint8)
+            pairs = [parse_answer(self.vlm.answer([palette[camera]], prompt_text(s.command, s.ego.speed[-1])))
+                     for s, camera in zip(snapshots, batch["camera"].numpy(), strict=True)]
             decisions = tuple(torch.tensor(column, dtype=torch.int64) for column in zip(*pairs, strict=True))
         with torch.no_grad():
             poses = self.model.plan(batch, decisions)

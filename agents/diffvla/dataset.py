@@ -19,9 +19,11 @@ from numpy.lib import format as npy_format
 from simdrive.scenarios import SceneRef, split_scenes
 from tqdm import tqdm
 
+from simdrive.eval.settings import EvalSettings
 from simdrive.frames import poses_to_local
 from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE
 from simdrive.world import World
+from simdrive.world.traffic import DEFAULT_ENGINE
 
 from .config import BATCH_SPEC, BEV_SIZE, LABEL_SPEC, SEG_SIZE
 from .features import (
@@ -60,7 +62,9 @@ FIELDS = {
 
 def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict[str, np.ndarray]:
     """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (scene_index left 0)."""
-    world = World.build(scene.family, scene.seed)
+    # the world evaluation drives in: the same traffic engine and simulated radius as the scene cache
+    settings = EvalSettings()
+    world = World.from_scene(scene, traffic=settings.traffic or DEFAULT_ENGINE, radius=settings.traffic_radius)
     end = world.end_step
     sample_steps = list(range(0, end + 1, SAMPLE_EVERY))
     needed = {step + offset for step in sample_steps for offset in FUTURE_STEPS}
@@ -95,10 +99,6 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict
         rows["scene_index"].append(0)
     return {name: np.asarray(values, dtype=FIELDS[name][1]).reshape(-1, *FIELDS[name][0])
             for name, values in rows.items()}
-
-
-def _collect_task(scene: SceneRef, noise: PerceptionNoise | None):
-    return collect_scene(scene, noise)
 
 
 class _NpyWriter:
@@ -156,7 +156,7 @@ def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
             pool = None
         else:
             pool = ProcessPoolExecutor(max_workers=workers)
-            results = pool.map(_collect_task, scenes, [noise] * len(scenes), chunksize=1)
+            results = pool.map(collect_scene, scenes, [noise] * len(scenes), chunksize=1)
         try:
             for index, (scene, arrays) in enumerate(zip(scenes, results, strict=True)):
                 arrays["scene_index"][:] = index

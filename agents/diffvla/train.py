@@ -189,8 +189,8 @@ class Trainer:
                 decisions = (torch.from_numpy(decided[0, batch]), torch.from_numpy(decided[1, batch]))
                 model.train()  # the training loss (noised anchors) on held-out data
                 model.vlm.eval()
-                torch.manual_seed(self.config.seed)
-                losses += float(model.loss(inputs, labels, decisions)[0]) * len(batch)
+                generator = torch.Generator().manual_seed(self.config.seed)  # the global one is training's
+                losses += float(model.loss(inputs, labels, decisions, generator)[0]) * len(batch)
                 model.eval()
                 plan = model.plan(inputs, decisions)
                 error = torch.linalg.norm(plan[..., :2] - labels["target"][..., :2], dim=-1)
