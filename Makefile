@@ -39,7 +39,7 @@ baselines: setup
 	done
 	$(VENV)/bin/simdrive leaderboard $(addprefix runs/baselines/,$(BASELINE_AGENTS)) --out tests/baselines/navtest-mini
 
-# DiffVLA's training data: the human driver on navtrain, sampled every 0.5 s (git-ignored, ~1.4 GB, ~10 min).
+# DiffVLA's training data: the human driver on navtrain, sampled every 0.5 s (git-ignored, 1.6 GB, ~8 min).
 DATA := data/navtrain
 collect: $(DATA)/meta.json
 $(DATA)/meta.json: | setup
