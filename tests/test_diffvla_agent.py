@@ -262,3 +262,22 @@ def test_an_external_vlm_plugs_in_through_the_text_interface(scene_snapshots):
     assert any(not np.allclose(a.poses, b.poses) for a, b in zip(plans, builtin.plan_batch(observations), strict=True))
     with pytest.raises(ValueError, match="unparseable"):
         DiffVLAAgent(vlm=Asked("I would rather not say")).plan_batch(observations)
+
+
+def test_the_protocol_hands_diffvla_no_human_future(tiny):
+    from simdrive.eval.cache import build_scene_cache
+    from simdrive.eval.protocol import evaluate_scene
+    from simdrive.eval.settings import EvalSettings
+
+    class Watched(DiffVLAAgent):
+        seen: list = []
+
+        def plan_batch(self, observations):
+            type(self).seen.extend(o["snapshot"].human_future for o in observations)
+            return super().plan_batch(observations)
+
+    settings = EvalSettings(max_start_points=5)
+    cache = build_scene_cache(split_scenes("navtest-mini")[0], settings)
+    result = evaluate_scene(Watched(checkpoint_path=tiny), cache, settings)
+    assert result.valid and len(Watched.seen) == 2 + len(cache.starts_now) + len(cache.starts_prev)
+    assert all(future is None for future in Watched.seen)
