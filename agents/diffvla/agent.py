@@ -76,6 +76,12 @@ def oracle_decisions(snapshot) -> tuple[int, int]:
     return decisions_from_future(future, float(np.hypot(*step)) / PLAN_DT, snapshot.route, human_now)
 
 
+def _decisions(pairs: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(longitudinal, lateral) index pairs per frame -> the model's two (B,) int64 tensors."""
+    longitudinal, lateral = zip(*pairs, strict=True)
+    return torch.tensor(longitudinal, dtype=torch.int64), torch.tensor(lateral, dtype=torch.int64)
+
+
 def _stack(features: list[dict]) -> dict[str, torch.Tensor]:
     return {key: torch.from_numpy(np.stack([f[key] for f in features]).astype(dtype, copy=False))
             for key, (_, dtype) in BATCH_SPEC.items()}
@@ -109,13 +115,12 @@ class DiffVLAAgent(Agent):
                         for s in snapshots])
         decisions = None
         if self.config.oracle_decisions:  # ground truth from the human's future: the upper bound, privileged
-            pairs = [oracle_decisions(s) for s in snapshots]
-            decisions = tuple(torch.tensor(column, dtype=torch.int64) for column in zip(*pairs, strict=True))
+            decisions = _decisions([oracle_decisions(s) for s in snapshots])
         elif self.vlm is not None and self.config.use_vlm:  # an external VLM: the camera as RGB, the prompt as text
             palette = np.asarray(CAMERA_PALETTE, dtype=np.uint8)
-            pairs = [parse_answer(self.vlm.answer([palette[camera]], prompt_text(s.command, s.ego.speed[-1])))
-                     for s, camera in zip(snapshots, batch["camera"].numpy(), strict=True)]
-            decisions = tuple(torch.tensor(column, dtype=torch.int64) for column in zip(*pairs, strict=True))
+            answers = [self.vlm.answer([palette[camera]], prompt_text(s.command, s.ego.speed[-1]))
+                       for s, camera in zip(snapshots, batch["camera"].numpy(), strict=True)]
+            decisions = _decisions([parse_answer(answer) for answer in answers])
         with torch.no_grad():
             poses = self.model.plan(batch, decisions)
         return [Trajectory(p) for p in poses.double().numpy()]
