@@ -33,9 +33,14 @@ from scipy.spatial import cKDTree
 from simdrive.agents.base import Agent, Observation
 from simdrive.metrics.adapter import (
     cached_map_from_world,
+    chain_centerline,
+    connects,
     history_before,
     map_from_world,
     red_from_signal_states,
+    reference_lanes,
+    simulated_ego,
+    starting_lane,
 )
 from simdrive.metrics.context import FrameContext
 from simdrive.metrics.geometry import convex_intersect
@@ -227,17 +232,6 @@ def proposal_lanes(snapshot: Snapshot) -> list[tuple[str, Lane]]:
         if neighbour is not None and neighbour in lanes and (lanes[neighbour].on_route or neighbour in route_ids):
             out.append((side, lanes[neighbour]))
     return out
-
-
-def connects(lane: Lane, successor: Lane) -> bool:
-    """Whether `successor` really continues `lane`: it starts at its end, or ahead of it and not far to the
-    side (roundabout entries and exits, 5 m gaps); highway-env also lists the lanes of a diverge or of a
-    lane drop 4-8 m to the side, which a path cannot jump to."""
-    end, start = lane.centerline[-1], successor.centerline[0]
-    if np.hypot(*(start - end)) < 0.5:
-        return True
-    forward, lateral = frames.to_local(start, [end[0], end[1], lane.direction[-1]])
-    return bool(forward >= -0.5 and abs(lateral) <= 0.5 + 0.6 * max(forward, 0.0))
 
 
 def next_lane(lane: Lane, lanes: dict[str, Lane], route_ids: set[str]) -> Lane | None:
@@ -499,12 +493,11 @@ def propose(snapshot: Snapshot, idm: IDMParams = DEFAULT_IDM, fractions=SPEED_FR
 
 
 def metric_ego(states: np.ndarray, dt: float = SIM_DT, wheelbase: float = frames.EGO_WHEELBASE) -> metrics.EgoStates:
-    """Simulated bicycle states (T, 6) as the metrics' EgoStates (as the world records the ego)."""
+    """Simulated bicycle states (T, 6) as the metrics' EgoStates, fed to comfort as NAVSIM feeds them."""
     speed, steer = states[:, 3], states[:, 5]
     rate = speed * np.tan(steer) / wheelbase
-    return metrics.EgoStates(x=states[:, 0], y=states[:, 1], heading=states[:, 2], v_lon=speed,
-                             v_lat=np.zeros(len(states)), a_lon=states[:, 4], a_lat=speed * rate, yaw_rate=rate,
-                             yaw_acc=np.gradient(rate, dt) if len(rate) > 1 else np.zeros(1))
+    return simulated_ego(states[:, 0], states[:, 1], states[:, 2], speed, np.zeros(len(states)), states[:, 4],
+                         speed * rate, rate, dt=dt)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -573,18 +566,21 @@ def scoring_map(snapshot: Snapshot) -> metrics.MapGeometry:
     """The metric map for scoring proposals: the whole map when it is small, else the map cut to a window
     around the ego's 100 m tile (cached per map, route and tile), so that the metrics' geometry queries
     (lane keeping's nearest centerline above all) stay local on 2 km highways. Within the window the
-    metrics are unchanged; progress is measured along the whole route."""
+    metrics are unchanged; progress and lane keeping are measured along NAVSIM's PDM centerline, the whole lane
+    chain from the ego's starting lane."""
     world_map, route = snapshot.map, snapshot.route
     if max(float(np.hypot(*np.diff(lane.centerline, axis=0).T).sum()) for lane in world_map.lanes[:64]) \
             < WINDOW_MIN_LANE:
-        return cached_map_from_world(world_map, route)
+        return cached_map_from_world(world_map, route, snapshot.ego_pose)
     tile = tuple(np.floor(snapshot.ego_pose[:2] / WINDOW_TILE).astype(int).tolist())
-    key = (id(world_map), id(route), tile)
+    start = starting_lane(world_map, snapshot.ego_pose)
+    key = (id(world_map), id(route), tile, start.id)
     cached = _WINDOWS.get(key)
     if cached is None or cached[0] is not world_map or cached[1] is not route:
         centre = (np.array(tile) + 0.5) * WINDOW_TILE
         box = shapely.box(*(centre - WINDOW_HALF), *(centre + WINDOW_HALF))
-        cached = (world_map, route, map_from_world(clipped_map(world_map, box), route))
+        centerline = chain_centerline(reference_lanes(world_map, route, start))
+        cached = (world_map, route, map_from_world(clipped_map(world_map, box), route, centerline))
         if len(_WINDOWS) > 256:
             _WINDOWS.clear()
         _WINDOWS[key] = cached

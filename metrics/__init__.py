@@ -31,8 +31,9 @@ from .score import (
     SubMetrics,
     frame_score,
     human_filter,
+    human_sub_metrics,
     score_frame,
-    score_stage_one_pair,
+    score_pair,
 )
 
 __all__ = [
@@ -58,13 +59,14 @@ __all__ = [
     "extended_comfort_rms",
     "frame_score",
     "human_filter",
+    "human_sub_metrics",
     "invalid_scene",
     "raw_progress",
     "reference_from_frame",
     "register",
     "report_rows",
     "score_frame",
-    "score_stage_one_pair",
+    "score_pair",
     "stage_two_weights",
     "weight_anchor",
 ]

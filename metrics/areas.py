@@ -7,9 +7,9 @@ import shapely
 
 from .context import FrameContext, register
 
-# Displacements summed per window: 10 steps = 1.0 s, as epdms.md states. (NAVSIM's code slices
-# [t - 10, t] inclusive, i.e. 11 displacements; the contract's 10 are used here.)
-DDC_WINDOW_STEPS = 10
+# Displacements summed per window: NAVSIM's slice [t - 10, t] inclusive over its 1.0 s horizon, i.e. 11
+# displacements (a NAVSIM quirk: 1.1 s of travel).
+DDC_WINDOW_STEPS = 11
 DDC_COMPLIANT_M = 2.0
 DDC_VIOLATION_M = 6.0
 
@@ -22,8 +22,9 @@ def drivable_area_compliance(ctx: FrameContext) -> float:
 
 
 def wrong_way_distance(ctx: FrameContext) -> float:
-    """Maximum over 1.0 s windows of the ego-centre travel while outside on-route lanes and
-    intersections [m]. Step t's displacement |c_t - c_(t-1)| counts when the centre at t is off-route."""
+    """Maximum over NAVSIM's 1.0 s windows (steps t-10 .. t, 11 displacements) of the ego-centre travel while
+    outside on-route lanes and intersections [m]. Step t's displacement |c_t - c_(t-1)| counts when the
+    centre at t is off-route."""
     center = ctx.ego_center
     step = np.zeros(len(center))
     step[1:] = np.hypot(*(center[1:] - center[:-1]).T)

@@ -5,10 +5,15 @@ bounding-circle prefilter leaves; NAVSIM's time-ordered bookkeeping (objects ign
 not-at-fault collision, objects TTC has passed) is resolved per object from its first hits, which
 is what that loop amounts to.
 
-As in NAVSIM, objects whose box overlaps the ego box at t = 0 (its ``collided_track_ids``) are
-ignored by NC and TTC for the whole frame. Bearings (ahead < 30 deg, behind > 150 deg) are the
-unsigned angle between the ego heading and the direction from the ego's rear axle to the object's
-box centre; in TTC the rear axle is the one at step t and the object centre the one at t + offset.
+NAVSIM quirks replicated (navsim 0a380a9, pdm_scorer.py / pdm_observation.py):
+- An object overlapping the ego at t = 0 counts like any other: NAVSIM v2 scores against the simulated
+  detections, and ``update_detections_tracks`` leaves ``collided_track_ids`` empty.
+- "Object stopped" is judged from the object as it was first seen in the frame (NAVSIM keeps each track
+  as first seen in ``unique_objects``), not at the collision step.
+- TTC's "ego in an intersection" is tested at the rear axle; DDC and LK test the box centre.
+Bearings (ahead < 30 deg, behind > 150 deg) are the unsigned angle between the ego heading and the
+direction from the ego's rear axle to the object's box centre; in TTC the rear axle is the one at step t
+and the object centre the one at t + offset.
 """
 
 from __future__ import annotations
@@ -25,9 +30,6 @@ STOPPED_SPEED_TTC = 5e-3  # m/s, NAVSIM's stopped_speed_threshold for TTC
 BEHIND_DEG = 150.0
 AHEAD_DEG = 30.0
 TTC_OFFSETS = (0, 3, 6, 9)  # look-ahead steps (0 .. 0.9 s)
-# NAVSIM's TTC starts from the observation's collided ids (objects overlapping the ego at t = 0), not
-# from NC's in-frame not-at-fault list; True would also skip those from the step NC flags them.
-TTC_SKIPS_NC_NOT_AT_FAULT = False
 
 EGO_STOPPED = "ego_stopped"
 OBJECT_STOPPED = "object_stopped"
@@ -51,7 +53,14 @@ class CollisionResult:
     value: float
     collisions: tuple[Collision, ...]
     ignored_from: dict  # object index -> step from which NC ignores it (not-at-fault collision)
-    initial: tuple[int, ...] = ()  # objects overlapping the ego at t = 0: ignored by NC and TTC
+
+
+def first_seen_speed(objects) -> np.ndarray:
+    """(N,) each object's speed at its first valid step (0 for one never valid)."""
+    if len(objects) == 0:
+        return np.zeros(0)
+    first = np.argmax(objects.valid, axis=0)
+    return objects.speed[first, np.arange(len(objects))]
 
 
 def nc_details(ctx: FrameContext) -> CollisionResult:
@@ -61,16 +70,14 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
     NAVSIM's order: ego stopped -> not at fault; object stopped or static -> at fault; object behind
     (> 150 deg) -> not at fault; front bumper on the object -> at fault; else lateral, at fault only in
     several lanes or off the drivable area. From an object's first not-at-fault hit on, NC ignores it
-    for the rest of the frame (at-fault hits do not start the ignoring, as in NAVSIM).
+    for the rest of the frame (at-fault hits do not start the ignoring, as in NAVSIM). An object is
+    "stopped" when its speed at its first valid step of the frame is <= 0.05 m/s (NAVSIM's first-seen track).
     """
     cached = ctx.__dict__.get("_nc_details")
     if cached is not None:
         return cached
     objects = ctx.inputs.objects
     hits = ctx.collision_hits
-    initial = np.flatnonzero(hits[0]) if len(hits) else np.zeros(0, int)
-    hits = hits.copy()
-    hits[:, initial] = False  # NAVSIM: objects overlapping the ego at t = 0 are ignored all frame
     steps, indices = np.nonzero(hits)  # row-major: time order, then object order
     value = 1.0
     collisions: tuple[Collision, ...] = ()
@@ -80,7 +87,7 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
         areas = ctx.areas
         static = objects.is_static[indices]
         ego_stopped = ctx.ego_speed[steps] <= STOPPED_SPEED_NC
-        object_stopped = static | (objects.speed[steps, indices] <= STOPPED_SPEED_NC)
+        object_stopped = static | (first_seen_speed(objects)[indices] <= STOPPED_SPEED_NC)
         rear_axle = np.stack([ego.x, ego.y], axis=-1)
         bearing = relative_bearing_deg(rear_axle[steps], ego.heading[steps], ctx.object_center[steps, indices])
         rear = bearing > BEHIND_DEG
@@ -112,7 +119,7 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
                 strict=True,
             )
         )
-    result = CollisionResult(value, collisions, ignored, tuple(int(n) for n in initial))
+    result = CollisionResult(value, collisions, ignored)
     ctx.__dict__["_nc_details"] = result
     return result
 
@@ -154,21 +161,9 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     s_idx, o_idx, n_idx = s_idx[keep], o_idx[keep], n_idx[keep]
     if len(s_idx) == 0:  # (s, o, n) stay in time order, then offset, then object
         return 1.0, ()
-    # NAVSIM walks the hits in this order and, for each object, only its first hit not skipped
-    # decides: a failing one ends TTC at 0, a passing one makes TTC skip the object from then on.
-    # Skipped: objects flagged before the frame starts (overlapping the ego at t = 0, NAVSIM's
-    # collided_track_ids shared with NC), and, with TTC_SKIPS_NC_NOT_AT_FAULT, objects from the
-    # step NC found them in a not-at-fault collision.
-    details = nc_details(ctx)
-    ignore_step = np.full(len(objects), np.iinfo(np.int64).max)
-    if TTC_SKIPS_NC_NOT_AT_FAULT:
-        for n, t in details.ignored_from.items():
-            ignore_step[n] = t
-    ignore_step[list(details.initial)] = -1
-    live = s_idx < ignore_step[n_idx]
-    s_idx, o_idx, n_idx = s_idx[live], o_idx[live], n_idx[live]
-    if len(s_idx) == 0:
-        return 1.0, ()
+    # NAVSIM walks the hits in this order and, for each object, only its first hit decides: a failing
+    # one ends TTC at 0, a passing one makes TTC skip the object from then on (its own
+    # temp_collided_track_ids, which starts empty: NC's not-at-fault list is not shared).
     _, first = np.unique(n_idx, return_index=True)
     s_idx, o_idx, n_idx = s_idx[first], o_idx[first], n_idx[first]
     areas = ctx.areas
@@ -176,7 +171,7 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     bearing = relative_bearing_deg(
         rear_axle[s_idx], ego.heading[s_idx], ctx.object_center[target_steps[s_idx, o_idx], n_idx]
     )
-    risky_area = (areas.multiple_lanes | areas.non_drivable | areas.in_intersection)[s_idx]
+    risky_area = (areas.multiple_lanes | areas.non_drivable | areas.rear_axle_in_intersection)[s_idx]
     fail = (bearing < AHEAD_DEG) | (risky_area & ~(bearing > BEHIND_DEG))
     if not fail.any():
         return 1.0, ()
@@ -188,7 +183,7 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
 def time_to_collision_within_bound(ctx: FrameContext) -> float:
     """TTC in {0, 1}: 0 if a constant-velocity projection of the ego box (0..0.9 s) hits an object
     ahead, or one not behind while the ego is in several lanes, off the drivable area or in an
-    intersection (centre in an intersection polygon). Step indices 0 .. T-10, offsets 0, 3, 6, 9; steps
-    with ego speed < 5e-3 m/s and objects overlapping the ego at t = 0 are skipped; an object whose first
-    projected contact does not fail is skipped from then on (NAVSIM's temp_collided_track_ids)."""
+    intersection (rear axle in an intersection polygon, as NAVSIM tests it). Step indices 0 .. T-10, offsets
+    0, 3, 6, 9; steps with ego speed < 5e-3 m/s are skipped; an object whose first projected contact does
+    not fail is skipped from then on (NAVSIM's temp_collided_track_ids)."""
     return ttc_details(ctx)[0]

@@ -4,8 +4,9 @@ How this matches nuPlan's ``ego_is_comfortable`` (as used by NAVSIM's ``pdm_comf
 
 Signals (n = number of states, dt = 0.1 s):
   * Longitudinal / lateral acceleration: the rear-axle acceleration (a_lon, a_lat) shifted to the box
-    centre with nuPlan's ``get_acceleration_shifted`` for the displacement (d, 0), d = rear axle to
-    centre: a_x += d * (yaw_rate^2 + yaw_acc), a_y unchanged (nuPlan's formula, kept as is).
+    centre with nuPlan's ``get_acceleration_shifted`` for the displacement (d, 0): a_x += d * (yaw_rate^2 +
+    yaw_acc), a_y unchanged (nuPlan's formula, kept as is), with d the Pacifica's 1.461 m as NAVSIM has it
+    (``NAVSIM_CENTER_SHIFT``), not the scored ego's rear axle to centre.
   * Acceleration magnitude: hypot of the *rear-axle* (a_lon, a_lat), as NAVSIM does.
   * Accelerations are Savitzky-Golay filtered (scipy ``savgol_filter``, mode 'interp'), polynomial
     order 2, window ``min(8, n)``, then rounded to 8 decimals. The window is passed to scipy as is,
@@ -20,7 +21,12 @@ Bounds (strict, every step must satisfy them): lon. acceleration in (-4.05, 2.40
 |lat. acceleration| < 4.89 m/s^2; |jerk| < 8.37 m/s^3; |lon. jerk| < 4.13 m/s^3;
 |yaw acceleration| < 1.93 rad/s^2; |yaw rate| < 0.95 rad/s.
 
-HC runs this over the ego's history (NAVSIM: 14 past states) followed by the 41 simulated states.
+HC runs this over the ego's past followed by the 41 simulated states, built as NAVSIM builds it
+(``PDMScorer._calculate_history_comfort``): the 2 Hz past (t = -1.5, -1.0, -0.5, 0 s) is interpolated
+like nuPlan's ``InterpolatedTrajectory`` (linear in position, velocity and acceleration, headings
+unwrapped; the interpolated states carry yaw rate and yaw acceleration 0, as ``EgoState`` rebuilt from a
+split state does) at ``arange(start, end, 0.1 s)[:-1]``, i.e. t = -1.5 .. -0.2 s (14 states), and joined
+to the simulated states as if the 0.2 s gap to t = 0 were one 0.1 s step (a NAVSIM quirk, replicated).
 
 EC (NAVSIM's ``ego_is_two_frame_extended_comfort``): the later plan's states [:-5] and the earlier
 plan's states [5:] (36 overlapping states for 41-state frames) each give four features, computed on
@@ -39,9 +45,13 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from .context import FrameContext, register
-from .inputs import EgoStates
+from .inputs import EgoStates, wrap_angle
 
 DECIMALS = 8
+# NAVSIM calls ego_is_comfortable without the vehicle, so nuPlan's rear-axle-to-centre shift of the
+# accelerations uses the default vehicle, the Chrysler Pacifica: its centre is 1.461 m ahead of the rear
+# axle (half of 4.049 + 1.127 m, less 1.127), whatever the scored ego's dimensions (a quirk, replicated).
+NAVSIM_CENTER_SHIFT = 1.461
 ACC_WINDOW = 8
 JERK_WINDOW = 15
 YAW_WINDOW = 5
@@ -103,7 +113,7 @@ def _yaw_signals(heading: np.ndarray, dt: float, accel_order: int) -> tuple[np.n
 
 def comfort_signals(ego: EgoStates, dt: float) -> dict[str, np.ndarray]:
     """The six filtered nuPlan comfort signals of a state sequence, each (n,)."""
-    d = ego.rear_axle_to_center
+    d = NAVSIM_CENTER_SHIFT
     lon_center = ego.a_lon + d * (ego.yaw_rate**2 + ego.yaw_acc)
     acc = _filter(np.stack([lon_center, ego.a_lat, np.hypot(ego.a_lon, ego.a_lat)]), ACC_WINDOW, 2)
     jerk = _filter(acc[[2, 0]], JERK_WINDOW, 2, deriv=1, dt=dt)
@@ -133,17 +143,44 @@ def comfort_bounds(ego: EgoStates, dt: float) -> dict[str, bool]:
     }
 
 
-def history_states(ctx: FrameContext) -> EgoStates:
+def interpolated_past(past: EgoStates, past_dt: float, dt: float) -> EgoStates | None:
+    """NAVSIM's history states from the ego's past ``past`` (oldest first, ``past_dt`` apart, the last at
+    t = 0): interpolated at ``dt`` from the first past time up to, not including, the last two samples of
+    ``arange(start, 0, dt)``; None for fewer than 2 past states (nuPlan cannot interpolate those)."""
+    n = len(past)
+    if n < 2:
+        return None
+    # integer microseconds, as nuPlan's TimePoints
+    times = np.round((np.arange(n) - (n - 1)) * past_dt * 1e6)
+    query = np.arange(times[0], times[-1], round(dt * 1e6), dtype=np.int64)[:-1].astype(np.float64)
+    if len(query) == 0:
+        return None
+
+    def linear(values):
+        return np.interp(query, times, values)
+
+    zeros = np.zeros(len(query))
+    return past._derived([
+        linear(past.x), linear(past.y), wrap_angle(linear(np.unwrap(past.heading))), linear(past.v_lon),
+        linear(past.v_lat), linear(past.a_lon), linear(past.a_lat), zeros, zeros,
+    ])
+
+
+def history_states(ctx: FrameContext) -> EgoStates | None:
+    """The past (see ``interpolated_past``) followed by the simulated states; None without a past."""
     history = ctx.inputs.history
-    if history is None:
-        return ctx.ego
-    return EgoStates.concatenate([history, ctx.ego])
+    past = None if history is None else interpolated_past(history, ctx.inputs.history_dt, ctx.inputs.dt)
+    return None if past is None else EgoStates.concatenate([past, ctx.ego])
 
 
 @register("history_comfort")
 def history_comfort(ctx: FrameContext) -> float:
-    """HC in {0, 1}: all six nuPlan comfort bounds hold over history + simulated states."""
-    return 1.0 if all(comfort_bounds(history_states(ctx), ctx.inputs.dt).values()) else 0.0
+    """HC in {0, 1}: all six nuPlan comfort bounds hold over the past + simulated states. Without a past it
+    is 1, as in NAVSIM (which computes it only when given the human's past trajectory)."""
+    states = history_states(ctx)
+    if states is None:
+        return 1.0
+    return 1.0 if all(comfort_bounds(states, ctx.inputs.dt).values()) else 0.0
 
 
 def _ec_features(a_lon: np.ndarray, a_lat: np.ndarray, heading: np.ndarray, dt: float) -> dict[str, np.ndarray]:

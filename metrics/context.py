@@ -40,7 +40,8 @@ class EgoAreas:
     non_drivable: at least one corner outside the drivable area.
     corner_outside: (T, 4) which corners are outside the drivable area.
     center_on_route: the box centre lies in an on-route lane polygon.
-    in_intersection: the box centre lies in an intersection polygon.
+    in_intersection: the box centre lies in an intersection polygon (DDC, LK).
+    rear_axle_in_intersection: the rear axle lies in an intersection polygon (TTC, as NAVSIM tests it).
     """
 
     multiple_lanes: np.ndarray
@@ -48,6 +49,7 @@ class EgoAreas:
     corner_outside: np.ndarray
     center_on_route: np.ndarray
     in_intersection: np.ndarray
+    rear_axle_in_intersection: np.ndarray
 
 
 class FrameContext:
@@ -102,11 +104,13 @@ class FrameContext:
         geometry = self.inputs.map.geometry
         corners = self.ego_corners  # (T, 4, 2)
         n_steps = len(corners)
-        points = np.concatenate([corners.reshape(-1, 2), self.ego_center], axis=0)  # (5T, 2)
+        rear_axle = np.stack([self.inputs.ego.x, self.inputs.ego.y], axis=-1)
+        points = np.concatenate([corners.reshape(-1, 2), self.ego_center, rear_axle], axis=0)  # (6T, 2)
         polygons = geometry["area_polygons"]
         inside = shapely.contains_xy(polygons[:, None], points[None, :, 0], points[None, :, 1])  # (P, 5T)
         corner_in = inside[:, : 4 * n_steps].reshape(len(polygons), n_steps, 4)
-        center_in = inside[:, 4 * n_steps :]
+        center_in = inside[:, 4 * n_steps : 5 * n_steps]
+        rear_axle_in = inside[:, 5 * n_steps :]
         n_lanes = geometry["n_lanes"]
         lane_corners = corner_in[:n_lanes]  # NAVSIM: lane and lane-connector polygons only
         touched = lane_corners.any(axis=-1).sum(axis=0) > 1
@@ -119,6 +123,7 @@ class FrameContext:
             corner_outside=~corner_inside_drivable,
             center_on_route=center_in[:n_lanes][on_route].any(axis=0),
             in_intersection=center_in[n_lanes:].any(axis=0),
+            rear_axle_in_intersection=rear_axle_in[n_lanes:].any(axis=0),
         )
 
     @cached_property

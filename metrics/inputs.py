@@ -16,6 +16,7 @@ import numpy as np
 import shapely
 
 DT = 0.1
+HISTORY_DT = 0.5  # NAVSIM's human past: 2 Hz
 EGO_LENGTH = 5.0
 EGO_WIDTH = 2.0
 EGO_REAR_AXLE_TO_CENTER = 1.5  # rear axle 1.0 m ahead of the rear bumper, box centre 2.5 m ahead of it
@@ -298,8 +299,8 @@ class MapGeometry:
     lanes: L polygons, each (P, 2) or shapely; centerlines: L polylines (P, 2) in driving direction;
     lane_on_route: (L,) bool, lanes of the road segments on the ego's route.
     intersections: I polygons (P, 2).
-    drivable_area: polygons (P, 2) whose union is the drivable area; None -> union of lanes and
-    intersections (the caller closes junction gaps, e.g. with explicit junction patches).
+    drivable_area: polygons (P, 2) whose union with the intersections is the drivable area; None -> union of
+    lanes and intersections (the caller closes junction gaps, e.g. with explicit junction patches).
     route_centerline: (P, 2) polyline along which ego progress is measured.
     connectors: K polygons (P, 2) of signalled lane connectors; connector_on_route: (K,) bool.
     """
@@ -326,11 +327,11 @@ class MapGeometry:
         intersections = tuple(_polygon(f"map.intersections[{i}]", p) for i, p in enumerate(self.intersections))
         if self.drivable_area is None:
             drivable = shapely.union_all(lanes + intersections)
-        else:
+        else:  # intersections count as drivable either way (NAVSIM's drivable layers include them)
             parts = tuple(_polygon(f"map.drivable_area[{i}]", p) for i, p in enumerate(self.drivable_area))
             if not parts:
                 raise InputError("map.drivable_area", "empty")
-            drivable = shapely.union_all(parts)
+            drivable = shapely.union_all(parts + intersections)
         route = _polyline("map.route_centerline", self.route_centerline)
         connectors = tuple(_polygon(f"map.connectors[{i}]", p) for i, p in enumerate(self.connectors))
         connector_on_route = _bool_array(
@@ -359,7 +360,6 @@ class MapGeometry:
             "n_lanes": len(lanes),
             "drivable": drivable,
             "centerlines": centerline_array,
-            "centerline_tree": shapely.STRtree(centerline_array),
             "route": route,
             "connectors": connector_array,
         }
@@ -384,8 +384,9 @@ class FrameInputs:
     ego: T simulated ego states (T = 41 for a stage-one frame, t = 0 .. 4.0 s).
     objects: the other objects at the same T steps.
     map: the map; red: (T, K) bool, True where connector k's signal is red at step t (None: no lights).
-    history: the ego's past states before t = 0, oldest first (NAVSIM: 14 states, t = -1.4 .. -0.1 s),
-    prepended for history comfort; None -> comfort over the T simulated states alone.
+    history: the ego's past, oldest first, ``history_dt`` apart, the last state at t = 0 (NAVSIM's 2 Hz
+    human past: t = -1.5, -1.0, -0.5, 0 s); history comfort interpolates it as NAVSIM does
+    (``comfort.interpolated_past``) and prepends it; None -> history comfort is 1 (NAVSIM without a past).
     planned_final_pose: optional (3,) planned final pose (x, y, heading) in the world frame, used
     for the stage-two weights.
     """
@@ -397,6 +398,7 @@ class FrameInputs:
     history: EgoStates | None = None
     dt: float = DT
     planned_final_pose: np.ndarray | None = None
+    history_dt: float = HISTORY_DT
 
     def __post_init__(self):
         if not isinstance(self.ego, EgoStates):
@@ -418,6 +420,9 @@ class FrameInputs:
         if not (isinstance(self.dt, (int, float)) and self.dt > 0):
             raise InputError("dt", "must be a positive number")
         object.__setattr__(self, "dt", float(self.dt))
+        if not (isinstance(self.history_dt, (int, float)) and self.history_dt > 0):
+            raise InputError("history_dt", "must be a positive number")
+        object.__setattr__(self, "history_dt", float(self.history_dt))
         if self.planned_final_pose is not None:
             pose = _float_array("planned_final_pose", self.planned_final_pose, 1)
             if pose.shape != (3,):
@@ -437,7 +442,12 @@ class FrameInputs:
             red=self.red,
             history=self.history,
             dt=self.dt,
+            history_dt=self.history_dt,
         )
+
+    def without_history(self) -> FrameInputs:
+        """The same frame with no past (NAVSIM scores the human filter's frame so)."""
+        return FrameInputs(ego=self.ego, objects=self.objects, map=self.map, red=self.red, dt=self.dt)
 
 
 @dataclass(frozen=True)

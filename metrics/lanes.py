@@ -1,4 +1,4 @@
-"""LK (lane_keeping): the ego centre must not stray from lane centerlines for 2 s."""
+"""LK (lane_keeping): the ego centre must not stray from the reference centerline for 2 s."""
 
 from __future__ import annotations
 
@@ -12,13 +12,11 @@ LK_WINDOW_STEPS = 20  # 2.0 s at 10 Hz
 
 
 def centerline_deviation(ctx: FrameContext) -> np.ndarray:
-    """(T,) distance of the box centre to the nearest lane centerline [m]."""
-    geometry = ctx.inputs.map.geometry
-    points = shapely.points(ctx.ego_center)
-    index, distance = geometry["centerline_tree"].query_nearest(points, return_distance=True, all_matches=False)
-    out = np.empty(len(points))
-    out[index[0]] = distance  # one row per input point (ties resolved to one match)
-    return out
+    """(T,) distance of the box centre to the reference centerline (``map.route_centerline``) [m].
+
+    NAVSIM measures to its single PDM centerline, the route's lane chain from the ego's starting lane
+    (the line EP measures progress on), not to the nearest lane: a lane change leaves it."""
+    return shapely.distance(ctx.inputs.map.geometry["route"], shapely.points(ctx.ego_center))
 
 
 def longest_deviation_run(ctx: FrameContext) -> int:
@@ -36,6 +34,6 @@ def longest_deviation_run(ctx: FrameContext) -> int:
 
 @register("lane_keeping")
 def lane_keeping(ctx: FrameContext) -> float:
-    """LK in {0, 1}: 0 if the centre is > 0.5 m from the nearest centerline for >= 20 consecutive
+    """LK in {0, 1}: 0 if the centre is > 0.5 m from the reference centerline for >= 20 consecutive
     (non-intersection) steps. No lane-change exception."""
     return 0.0 if longest_deviation_run(ctx) >= LK_WINDOW_STEPS else 1.0

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .inputs import DT, OBJECT_TYPES, EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
+from .inputs import DT, HISTORY_DT, OBJECT_TYPES, EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
 from .score import METRIC_NAMES, FrameScores, score_frame
 
 FORMAT = "simdrive-metric-scene/1"
@@ -252,20 +252,19 @@ def load_scene(path: str | Path) -> Scene:
         geometry, red = reader.map(reader.get(data, "map", ""), n_steps)
         history = data.get("history")
         history = None if history is None else reader.ego(history, "history", None)
-        inputs = FrameInputs(ego=ego, objects=objects, map=geometry, red=red, history=history, dt=dt)
+        history_dt = reader.scalar(data["history_dt"], "history_dt") if "history_dt" in data else HISTORY_DT
+        if history_dt <= 0:
+            reader.fail("history_dt", "must be positive")
+        inputs = FrameInputs(ego=ego, objects=objects, map=geometry, red=red, history=history, dt=dt,
+                             history_dt=history_dt)
 
         reference = None
         ref = data.get("reference")
         if ref is not None:
             if not isinstance(ref, dict):
                 reader.fail("reference", "expected an object")
-            if "ego" in ref:
-                ref_objects = (
-                    objects
-                    if ref.get("objects") is None
-                    else reader.objects(ref["objects"], "reference.objects", n_steps)
-                )
-                reference = inputs.with_ego(reader.ego(ref["ego"], "reference.ego", n_steps), ref_objects)
+            if "ego" in ref:  # scored against the frame's own objects, as NAVSIM scores the PDM-Closed proposal
+                reference = inputs.with_ego(reader.ego(ref["ego"], "reference.ego", n_steps))
             else:
                 reference = Reference(
                     reader.scalar(reader.get(ref, "progress", "reference"), "reference.progress"),

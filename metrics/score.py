@@ -28,7 +28,9 @@ WEIGHTS = {
     "history_comfort": 2.0,
     "two_frame_extended_comfort": 2.0,
 }
-# Human filter: a metric the human fails (value exactly 0) is set to 1 for the agent. EC never.
+# Human filter: a metric the human fails (value exactly 0) is set to 1 for the agent. EC never (NAVSIM
+# computes it after the filter). As NAVSIM scores the human alone (EP normalised by its own progress) and
+# without a past, its EP and HC are never 0, so in effect they are never filtered either.
 HUMAN_FILTERED = METRIC_NAMES[:8]
 
 
@@ -103,6 +105,12 @@ def evaluate(ctx: FrameContext) -> SubMetrics:
     return SubMetrics(**{name: ctx.value(name) for name in METRIC_NAMES})
 
 
+def human_sub_metrics(human: FrameInputs) -> SubMetrics:
+    """The human filter's values of a human frame: NAVSIM scores the human trajectory as the only proposal
+    (EP normalised by its own progress) and passes no past (HC over the simulated states alone)."""
+    return evaluate(FrameContext(human.without_history()))
+
+
 def _reference(reference) -> Reference | None:
     if reference is None or isinstance(reference, Reference):
         return reference
@@ -122,12 +130,12 @@ def score_frame(
 ) -> FrameScores:
     """Score one frame.
 
-    reference: the PDM-Closed reference (a Reference, or its FrameInputs to be measured); None ->
-    EP's maximum is over the agent alone. human: the human's frame (scored the same way, with the
-    same reference) or its already computed sub-metrics; applied as the human filter when
-    ``human_filter_on``. partner: the ego states of the other stage-one plan of the pair, for EC;
-    ``partner_is_earlier`` says whether it was planned 0.5 s before this one (the `prev` frame is the
-    earlier one of the pair, `orig` the later).
+    reference: the PDM-Closed reference (a Reference, or its FrameInputs to be measured: NAVSIM scores it
+    against the agent frame's objects); None -> EP's maximum is over the agent alone. human: the human's
+    frame, scored as NAVSIM does (alone, no reference, no history: ``human_sub_metrics``), or its already
+    computed sub-metrics; applied as the human filter when ``human_filter_on``. partner: the ego states of
+    the other frame of the pair (planned 0.5 s apart), for EC; ``partner_is_earlier`` says whether it was
+    planned 0.5 s before this one (`prev` is the earlier one of stage one's pair, `orig` the later).
     """
     ref = _reference(reference)
     ctx = FrameContext(inputs, ref, partner, partner_is_earlier)
@@ -135,7 +143,7 @@ def score_frame(
     human_values: SubMetrics | None = None
     if human is not None and human_filter_on:
         if isinstance(human, FrameInputs):
-            human_values = evaluate(FrameContext(human, ref, None))
+            human_values = human_sub_metrics(human)
         elif isinstance(human, SubMetrics):
             human_values = SubMetrics(**{f.name: getattr(human, f.name) for f in fields(SubMetrics)})
         else:
@@ -151,22 +159,23 @@ def score_frame(
     )
 
 
-def score_stage_one_pair(
-    orig: FrameInputs,
-    prev: FrameInputs,
+def score_pair(
+    later: FrameInputs,
+    earlier: FrameInputs,
     *,
-    reference_orig: Reference | FrameInputs | None = None,
-    reference_prev: Reference | FrameInputs | None = None,
-    human_orig: FrameInputs | SubMetrics | None = None,
-    human_prev: FrameInputs | SubMetrics | None = None,
+    reference_later: Reference | FrameInputs | None = None,
+    reference_earlier: Reference | FrameInputs | None = None,
+    human_later: FrameInputs | SubMetrics | None = None,
+    human_earlier: FrameInputs | SubMetrics | None = None,
     human_filter_on: bool = True,
 ) -> tuple[FrameScores, FrameScores]:
-    """Score the two stage-one frames of a scene as a pair: `orig` (plan at t = 0) and `prev` (plan at
-    t = -0.5 s) are each other's EC partner, so both get the same two-frame extended comfort."""
+    """Score two frames planned 0.5 s apart as a pair, each the other's EC partner (both get the same
+    two-frame extended comfort), as NAVSIM's SceneAggregator pairs them: stage one's `orig` (later, t = 0)
+    with `prev` (earlier, t = -0.5 s), and each stage-two `now_i` (t = 4 s) with its `prev_i` (3.5 s)."""
     a = score_frame(
-        orig, reference_orig, human_orig, prev.ego, partner_is_earlier=True, human_filter_on=human_filter_on
+        later, reference_later, human_later, earlier.ego, partner_is_earlier=True, human_filter_on=human_filter_on
     )
     b = score_frame(
-        prev, reference_prev, human_prev, orig.ego, partner_is_earlier=False, human_filter_on=human_filter_on
+        earlier, reference_earlier, human_earlier, later.ego, partner_is_earlier=False, human_filter_on=human_filter_on
     )
     return a, b

@@ -102,7 +102,7 @@ def _settings(args):
     from simdrive.eval.settings import EvalSettings
 
     options = {"traffic": args.traffic}
-    for name in ("protocol", "endpoint", "max_start_points"):
+    for name in ("protocol", "endpoint", "comfort_feed", "max_start_points"):
         if getattr(args, name, None) is not None:
             options[name] = getattr(args, name)
     if getattr(args, "no_human_filter", False):
@@ -236,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
             command.add_argument("--no-human-filter", action="store_true", help="score stage one unfiltered")
             command.add_argument("--endpoint", choices=("planned", "simulated"), default="planned",
                                  help="x_hat of the stage-two weights (NAVSIM's code: planned)")
+            command.add_argument("--comfort-feed", choices=("navsim", "physical"), default="navsim",
+                                 help="simulated states as HC/EC see them: NAVSIM's (lateral acceleration 0) or "
+                                      "physical (v x yaw rate)")
 
     evaluate = commands.add_parser("eval", help="EPDMS evaluation of an agent on a split (report.csv and more)")
     run_options(evaluate, with_agent=True)

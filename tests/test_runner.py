@@ -229,3 +229,22 @@ def test_the_protocol_plans_stage_one_and_stage_two_frames_in_batches(split, cac
     assert result.valid
     # orig and prev together, then every stage-two start point of both frames in one batch
     assert BatchCountingAgent.batches == [2, len(cache.starts_now) + len(cache.starts_prev)]
+
+
+def test_stage_two_pairs_now_and_prev_starts_and_scores_their_comfort(split, cache_root):
+    """NAVSIM pairs each now_i (4 s) with prev_i (3.5 s), the same offset around the human, and scores the pair's
+    two-frame extended comfort; the EP reference is scored in the agent frame's world."""
+    import math
+
+    from simdrive.eval.cache import build_scene_cache
+    from simdrive.eval.protocol import evaluate_scene, plan_frames
+
+    cache = build_scene_cache(split_scenes(split)[0], SETTINGS)
+    assert len(cache.starts_now) == len(cache.starts_prev) >= SETTINGS.min_start_points
+    assert [s.offset for s in cache.starts_now] == [s.offset for s in cache.starts_prev]
+    result = evaluate_scene(BatchCountingAgent(), cache, SETTINGS)
+    assert not math.isnan(result.stage_two["two_frame_extended_comfort"])
+    frame = plan_frames(BatchCountingAgent(), [cache.world(0)], cache, SETTINGS)[0]
+    reference = cache.reference("orig", frame.inputs)
+    assert reference.objects is frame.inputs.objects and reference.map is frame.inputs.map
+    assert np.array_equal(reference.ego.x, cache.references["orig"].x)

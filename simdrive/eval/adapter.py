@@ -16,17 +16,18 @@ from simdrive.types import EgoStates, MapGeometry, Rollout, Route
 
 
 def frame_inputs(rollout: Rollout, history: EgoStates, world_map: MapGeometry, route: Route,
-                 planned_final_pose: np.ndarray | None = None) -> metrics.FrameInputs:
-    """One EPDMS frame: the rollout's states, the objects at the same steps, and the 1.4 s of history before
-    them (`history` is the snapshot's ego history, whose last state is the rollout's first). The rollout's
-    signal states give TLC its red connectors (`red`, None without traffic lights)."""
+                 planned_final_pose: np.ndarray | None = None, comfort_feed: str = "navsim") -> metrics.FrameInputs:
+    """One EPDMS frame: the rollout's states (fed to comfort as `comfort_feed` says), the objects at the same
+    steps, NAVSIM's 2 Hz past taken from `history` (the snapshot's ego history, whose last state is the
+    rollout's first) and NAVSIM's PDM centerline from the lane the frame starts in. The rollout's signal states
+    give TLC its red connectors (`red`, None without traffic lights)."""
     red = None
     if world_map.stop_lines and rollout.signal_states:
         red = red_from_signal_states(world_map, rollout.signal_states)
     return metrics.FrameInputs(
-        ego=ego_from_states(rollout.ego),
+        ego=ego_from_states(rollout.ego, feed=comfort_feed),
         objects=objects_from_frames(rollout.objects),
-        map=cached_map_from_world(world_map, route),
+        map=cached_map_from_world(world_map, route, rollout.ego.pose[0]),
         red=red,
         history=history_before(history),
         planned_final_pose=planned_final_pose,

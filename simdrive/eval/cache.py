@@ -1,9 +1,11 @@
 """The scene cache (NAVSIM's metric cache): everything about a scene that no agent changes.
 
 Per scene: the worlds at the frame starts (t = -0.5, 0, 3.5, 4 s of the human rollout), the human log,
-the human's stage-one sub-metrics (for the filter), the stage-two start points, and the PDM-Closed
-reference of every frame start (for ego progress). A scene with fewer than `min_start_points` valid
-start points on either side is dropped, deterministically, and counted. Caches live under
+the human's stage-one sub-metrics (for the filter, scored alone as NAVSIM does), the stage-two start
+points (pairs: the same offset around the human at 4 s and at 3.5 s), and the executed PDM-Closed
+reference of every frame start (for ego progress: its ego states, which a frame scores against its own
+objects). A scene with fewer than `min_start_points` valid start-point pairs is dropped,
+deterministically, and counted. Caches live under
 `<root>/<split>-<key>/`, where the key hashes the scenario files, the code version and the settings,
 so a stale cache is never used.
 """
@@ -20,7 +22,7 @@ import numpy as np
 
 from simdrive import metrics
 from simdrive.eval.settings import EvalSettings, cache_key
-from simdrive.eval.startpoints import StartPoint, start_points
+from simdrive.eval.startpoints import StartPoint, paired_start_points, start_points
 from simdrive.scenarios import SceneRef, load_family
 from simdrive.world import World
 from simdrive.world.human import HumanLog, record_human
@@ -28,7 +30,7 @@ from simdrive.world.traffic import DEFAULT_ENGINE
 
 FRAME_STEPS = 40
 PREV_STEP = -5
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 REFERENCE_AGENT = "pdm_closed"
 
 
@@ -40,17 +42,20 @@ class SceneCache:
     worlds: dict[int, bytes]  # step -> pickled World (the human-driven world at that step)
     human_log: HumanLog
     human_scores: tuple[metrics.SubMetrics, metrics.SubMetrics]  # orig, prev: for the human filter
-    starts_now: list[StartPoint] = field(default_factory=list)
+    starts_now: list[StartPoint] = field(default_factory=list)  # starts_now[i] pairs with starts_prev[i]
     starts_prev: list[StartPoint] = field(default_factory=list)
-    references: dict[str, metrics.Reference] = field(default_factory=dict)
+    references: dict[str, metrics.EgoStates] = field(default_factory=dict)  # label -> PDM-Closed's states
     dropped: str = ""  # why the scene is left out of the split ("" if kept)
 
     def world(self, step: int) -> World:
         """A fresh copy of the human-driven world at `step`."""
         return pickle.loads(self.worlds[step])
 
-    def reference(self, label: str) -> metrics.Reference | None:
-        return self.references.get(label)
+    def reference(self, label: str, frame: metrics.FrameInputs) -> metrics.FrameInputs | None:
+        """The EP reference of the frame `label`: PDM-Closed's executed states in `frame`'s world (its objects,
+        map and lights), as NAVSIM scores the reference together with the agent's proposal."""
+        states = self.references.get(label)
+        return None if states is None else frame.with_ego(states)
 
 
 _REFERENCE_AGENT = None
@@ -65,14 +70,14 @@ def reference_agent():
     return _REFERENCE_AGENT
 
 
-def reference(world: World) -> metrics.Reference:
-    """PDM-Closed's plan from this world, executed and measured: the EP reference of a frame starting here."""
+def reference(world: World) -> metrics.EgoStates:
+    """PDM-Closed's plan from this world, executed: the ego states of the EP reference of a frame starting here."""
     from simdrive.eval.protocol import call_agent, run_frame
     from simdrive.rollout import agent_observation
 
     agent = reference_agent()
     plan = call_agent(agent, agent_observation(world.snapshot(), agent), time_limit=0)
-    return metrics.reference_from_frame(run_frame(world, plan).inputs)
+    return run_frame(world, plan).inputs.ego
 
 
 def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:
@@ -89,25 +94,26 @@ def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:
         worlds[step] = pickle.dumps(driven)
     cache = SceneCache(scene.token, scene.family, scene.seed, worlds, log, human_scores=None)  # type: ignore[arg-type]
 
-    human_frames = {label: run_frame(cache.world(step), log.future(step), log.future(step))
-                    for label, step in (("orig", 0), ("prev", PREV_STEP))}
     for label, step in (("orig", 0), ("prev", PREV_STEP)):
         cache.references[label] = reference(cache.world(step))
-    human_orig, human_prev = metrics.score_stage_one_pair(
-        human_frames["orig"].inputs, human_frames["prev"].inputs, reference_orig=cache.references["orig"],
-        reference_prev=cache.references["prev"], human_filter_on=False)
-    cache.human_scores = (human_orig.raw, human_prev.raw)
+    cache.human_scores = tuple(  # type: ignore[assignment]
+        metrics.human_sub_metrics(run_frame(cache.world(step), log.future(step), log.future(step)).inputs)
+        for step in (0, PREV_STEP))
 
     rng = np.random.default_rng([scene.seed, 4])  # start-point choice: its own stream of the scene's seed
+    candidates = {}
     for label, step in (("now", FRAME_STEPS), ("prev", FRAME_STEPS + PREV_STEP)):
         base = cache.world(step)
-        human = log.states(step - 1, step + 1)
-        starts = start_points(human, base.objects(), base.map, base.route, settings, rng)
-        setattr(cache, f"starts_{label}", starts)
-        if len(starts) < settings.min_start_points:
-            cache.dropped = f"{label}: {len(starts)} valid stage-two start points (< {settings.min_start_points})"
-            return cache
-        for index, start in enumerate(starts):
+        candidates[label] = start_points(log.states(step - 1, step + 1), base.objects(), base.map, base.route,
+                                         settings)
+    cache.starts_now, cache.starts_prev = paired_start_points(candidates["now"], candidates["prev"],
+                                                              settings.max_start_points, rng)
+    if len(cache.starts_now) < settings.min_start_points:
+        cache.dropped = f"{len(cache.starts_now)} valid stage-two start-point pairs (< {settings.min_start_points})"
+        return cache
+    for label, step in (("now", FRAME_STEPS), ("prev", FRAME_STEPS + PREV_STEP)):
+        base = cache.world(step)
+        for index, start in enumerate(getattr(cache, f"starts_{label}")):
             placed = base.copy()
             placed.place_ego(start.pose, start.speed, start.acceleration)
             cache.references[f"{label}_{index}"] = reference(placed)

@@ -101,13 +101,14 @@ class Frame:
     world_after: World
 
 
-def run_frame(world: World, plan: Trajectory, human_future: Trajectory | None = None) -> Frame:
+def run_frame(world: World, plan: Trajectory, human_future: Trajectory | None = None,
+              comfort_feed: str = "navsim") -> Frame:
     """Execute `plan` from a copy of `world` for 4 s; the planned final pose goes with the frame (x_hat)."""
     snapshot = world.snapshot(human_future)
     copy = world.copy()
     rollout = copy.rollout(plan, FRAME_STEPS)
     final = frames.poses_to_world(plan.poses[-1], snapshot.ego_pose)
-    return Frame(frame_inputs(rollout, snapshot.ego, snapshot.map, snapshot.route, final), copy)
+    return Frame(frame_inputs(rollout, snapshot.ego, snapshot.map, snapshot.route, final, comfort_feed), copy)
 
 
 def plan_frames(agent: Agent, worlds: list[World], cache: SceneCache, settings: EvalSettings) -> list[Frame]:
@@ -115,7 +116,7 @@ def plan_frames(agent: Agent, worlds: list[World], cache: SceneCache, settings: 
     futures = [cache.human_log.future(w.step_count, w.ego.state[:3]) if agent.privileged else None for w in worlds]
     observations = [agent_observation(w.snapshot(f), agent) for w, f in zip(worlds, futures, strict=True)]
     plans = call_agent_batch(agent, observations, settings.plan_time_limit)
-    return [run_frame(w, plan, f) for w, plan, f in zip(worlds, plans, futures, strict=True)]
+    return [run_frame(w, plan, f, settings.comfort_feed) for w, plan, f in zip(worlds, plans, futures, strict=True)]
 
 
 def _anchor(frame: Frame, settings: EvalSettings) -> np.ndarray:
@@ -129,32 +130,35 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings) -> m
         agent.reset(SceneInfo(cache.token, cache.family, cache.seed))
         orig, prev = plan_frames(agent, [cache.world(0), cache.world(PREV_STEP)], cache, settings)
         human = cache.human_scores if settings.human_filter else (None, None)
-        s_orig, s_prev = metrics.score_stage_one_pair(
-            orig.inputs, prev.inputs, reference_orig=cache.reference("orig"), reference_prev=cache.reference("prev"),
-            human_orig=human[0], human_prev=human[1], human_filter_on=settings.human_filter)
+        s_orig, s_prev = metrics.score_pair(
+            orig.inputs, prev.inputs, reference_later=cache.reference("orig", orig.inputs),
+            reference_earlier=cache.reference("prev", prev.inputs), human_later=human[0], human_earlier=human[1],
+            human_filter_on=settings.human_filter)
         if settings.protocol == "closed-loop":
-            now, later = plan_frames(agent, [orig.world_after, prev.world_after], cache, settings)
-            s_now = metrics.score_frame(now.inputs, reference=reference(orig.world_after), human_filter_on=False)
-            s_later = metrics.score_frame(later.inputs, reference=reference(prev.world_after), human_filter_on=False)
-            return metrics.epdms_scene(cache.token, s_orig, s_prev, [s_now], [s_later], [1.0], [1.0], extra=extra)
-        # Stage two: every start point of both frames in one batch.
-        labels, worlds = [], []
+            # stage two from where the agent got: 4 s after `orig`, 3.5 s after `prev` (a pair, like now_i, prev_i)
+            now, before = plan_frames(agent, [orig.world_after, prev.world_after], cache, settings)
+            s_now, s_before = metrics.score_pair(
+                now.inputs, before.inputs, reference_later=now.inputs.with_ego(reference(orig.world_after)),
+                reference_earlier=before.inputs.with_ego(reference(prev.world_after)), human_filter_on=False)
+            return metrics.epdms_scene(cache.token, s_orig, s_prev, [s_now], [s_before], [1.0], [1.0], extra=extra)
+        # Stage two: every start point of both times in one batch; now_i and prev_i are scored as a pair (EC).
+        worlds = []
         for label, starts in (("now", cache.starts_now), ("prev", cache.starts_prev)):
             base = cache.world(FRAME_STEPS if label == "now" else FRAME_STEPS + PREV_STEP)
-            for index, start in enumerate(starts):
+            for start in starts:
                 world = base.copy()
                 world.place_ego(start.pose, start.speed, start.acceleration)
-                labels.append(f"{label}_{index}")
                 worlds.append(world)
         frames_two = plan_frames(agent, worlds, cache, settings) if worlds else []
-        scores = {label: metrics.score_frame(frame.inputs, reference=cache.reference(label), human_filter_on=False)
-                  for label, frame in zip(labels, frames_two, strict=True)}
-        now_scores = [scores[f"now_{i}"] for i in range(len(cache.starts_now))]
-        prev_scores = [scores[f"prev_{i}"] for i in range(len(cache.starts_prev))]
+        n = len(cache.starts_now)
+        pairs = [metrics.score_pair(
+            now.inputs, before.inputs, reference_later=cache.reference(f"now_{i}", now.inputs),
+            reference_earlier=cache.reference(f"prev_{i}", before.inputs), human_filter_on=False)
+            for i, (now, before) in enumerate(zip(frames_two[:n], frames_two[n:], strict=True))]
         now_weights = metrics.stage_two_weights(_anchor(orig, settings), [s.pose for s in cache.starts_now])
         prev_weights = metrics.stage_two_weights(_anchor(prev, settings), [s.pose for s in cache.starts_prev])
-        return metrics.epdms_scene(cache.token, s_orig, s_prev, now_scores, prev_scores, now_weights, prev_weights,
-                                   extra=extra)
+        return metrics.epdms_scene(cache.token, s_orig, s_prev, [a for a, _ in pairs], [b for _, b in pairs],
+                                   now_weights, prev_weights, extra=extra)
     except AgentFailure as failure:
         return metrics.invalid_scene(cache.token, str(failure), extra=extra)
 

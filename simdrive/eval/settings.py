@@ -10,6 +10,7 @@ from importlib import resources
 from pathlib import Path
 
 import simdrive
+from simdrive.metrics.adapter import COMFORT_FEEDS
 
 PROTOCOLS = ("two-stage", "closed-loop")
 ENDPOINTS = ("planned", "simulated")
@@ -22,6 +23,7 @@ class EvalSettings:
     protocol: str = "two-stage"
     human_filter: bool = True
     endpoint: str = "planned"  # x_hat of the stage-two weights: the planned (NAVSIM's code) or simulated end
+    comfort_feed: str = "navsim"  # simulated states as comfort sees them: NAVSIM's (a_lat 0) or "physical"
     traffic: str | None = None  # traffic engine; None: simdrive.world.traffic.DEFAULT_ENGINE
     traffic_radius: float | None = 100.0  # [m] traffic simulated around the ego (NAVSIM's 100 m)
     lateral_offsets: tuple[float, ...] = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0)  # [m]
@@ -37,6 +39,8 @@ class EvalSettings:
             raise ValueError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
         if self.endpoint not in ENDPOINTS:
             raise ValueError(f"endpoint must be one of {ENDPOINTS}, got {self.endpoint!r}")
+        if self.comfort_feed not in COMFORT_FEEDS:
+            raise ValueError(f"comfort_feed must be one of {COMFORT_FEEDS}, got {self.comfort_feed!r}")
         if not 1 <= self.min_start_points <= self.max_start_points:
             raise ValueError("need 1 <= min_start_points <= max_start_points")
 

@@ -5,7 +5,9 @@ Around the human's pose at t = 4 s (3.5 s for the `prev` partner): lateral offse
 A start takes the human's speed and acceleration and the heading of the lane under it; it is kept if
 that heading is within 20 deg of the human's and the placed ego breaks none of NC, DAC, DDC, TLC: no
 overlap with any object, inside the drivable area, in an on-route lane or an intersection, in no red
-connector. Between `min` and `max` of them are kept, chosen with the scene's own generator.
+connector. As in NAVSIM, stage two pairs each start `now_i` (at 4 s) with `prev_i` (at 3.5 s), the same
+offset around the human at the earlier time, so that the pair's two-frame comfort can be scored: only
+offsets valid at both times are kept, at most `max` pairs, chosen with the scene's own generator.
 """
 
 from __future__ import annotations
@@ -58,8 +60,8 @@ def red_connectors(world_map: MapGeometry) -> list[shapely.Polygon]:
 
 
 def start_points(human: EgoStates, objects: ObjectStates, world_map: MapGeometry, route: Route,
-                 settings: EvalSettings, rng: np.random.Generator) -> list[StartPoint]:
-    """Valid start points around the human's last state in `human`, at most `settings.max_start_points`."""
+                 settings: EvalSettings) -> list[StartPoint]:
+    """Every valid start point around the human's last state in `human`, in offset order."""
     pose = human.pose[-1]
     speed, acceleration = float(human.speed[-1]), float(human.acceleration[-1, 0])
     arc, line = route.arc_length, route.centerline
@@ -100,7 +102,14 @@ def start_points(human: EgoStates, objects: ObjectStates, world_map: MapGeometry
                 continue
             candidates.append(StartPoint((float(point[0]), float(point[1]), heading), speed, acceleration,
                                          (float(ds), float(dr))))
-    if len(candidates) <= settings.max_start_points:
-        return candidates
-    chosen = np.sort(rng.choice(len(candidates), size=settings.max_start_points, replace=False))
-    return [candidates[i] for i in chosen]
+    return candidates
+
+
+def paired_start_points(now: list[StartPoint], prev: list[StartPoint], limit: int,
+                        rng: np.random.Generator) -> tuple[list[StartPoint], list[StartPoint]]:
+    """The (now_i, prev_i) pairs of equal offset, at most `limit` of them chosen with `rng`, in offset order."""
+    earlier = {start.offset: start for start in prev}
+    pairs = [(start, earlier[start.offset]) for start in now if start.offset in earlier]
+    if len(pairs) > limit:
+        pairs = [pairs[i] for i in np.sort(rng.choice(len(pairs), size=limit, replace=False))]
+    return [a for a, _ in pairs], [b for _, b in pairs]

@@ -17,7 +17,8 @@ OUT = Path(__file__).parent / "golden"
 T = 41
 DT = 0.1
 TIMES = np.arange(T) * DT
-HIST = np.arange(-14, 0) * DT
+PAST_TIMES = np.array([-1.5, -1.0, -0.5, 0.0])  # NAVSIM's 2 Hz human past (the scene files' `history`)
+PAST_QUERY = np.round(np.arange(-15, -1) * DT, 10)  # where NAVSIM interpolates it: t = -1.5 .. -0.2 s (14 states)
 
 LANE0 = {
     "polygon": [[-100, -2], [400, -2], [400, 2], [-100, 2]],
@@ -89,6 +90,21 @@ def obj(ident, x, y, vx=0.0, vy=0.0, heading=0.0, kind="vehicle", length=4.5, wi
     return o
 
 
+def obj_track(ident, x, vx, y=0.0, heading=0.0, length=4.5, width=1.8):
+    """Vehicle with the given per-step x and vx arrays (y, heading constant)."""
+    return {
+        "id": ident,
+        "type": "vehicle",
+        "length": length,
+        "width": width,
+        "x": L(x),
+        "y": L(np.full(T, y)),
+        "heading": L(np.full(T, heading)),
+        "vx": L(vx),
+        "vy": L(np.zeros(T)),
+    }
+
+
 SCENES: dict[str, dict] = {}
 
 
@@ -110,7 +126,7 @@ def oracle_hc(a_lon, a_lat=None, yaw_rate=None, yaw_acc=None, heading=None):
     yaw_rate = z if yaw_rate is None else np.asarray(yaw_rate, float)
     yaw_acc = z if yaw_acc is None else np.asarray(yaw_acc, float)
     heading = z if heading is None else np.asarray(heading, float)
-    lon = _sg(np.asarray(a_lon) + 1.5 * (yaw_rate**2 + yaw_acc), 8, 2)
+    lon = _sg(np.asarray(a_lon) + PACIFICA_SHIFT * (yaw_rate**2 + yaw_acc), 8, 2)
     lat = _sg(a_lat, 8, 2)
     mag = _sg(np.hypot(a_lon, a_lat), 8, 2)
     return {
@@ -131,6 +147,26 @@ def oracle_ec_jerk_rms(a_later, a_earlier):
     return float(np.sqrt(np.mean((j1 - j2) ** 2))), float(np.sqrt(np.mean((a1 - a2) ** 2)))
 
 
+EC_BOUNDS = {"acceleration": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_acceleration": 0.1}
+
+
+def oracle_ec(later, earlier):
+    """RMS differences of NAVSIM's four EC features, later[:-5] against earlier[5:] (scene ego dicts)."""
+
+    def features(e, part):
+        a = np.hypot(np.asarray(e.get("a_lon", np.zeros(T)))[part], np.asarray(e.get("a_lat", np.zeros(T)))[part])
+        heading = np.unwrap(np.asarray(e["heading"])[part])
+        acc = _sg(a, 8, 2)
+        return {"acceleration": acc, "jerk": _sg(acc, 15, 2, 1), "yaw_rate": _sg(heading, 5, 2, 1),
+                "yaw_acceleration": _sg(heading, 5, 2, 2)}
+
+    f1, f2 = features(later, slice(None, -5)), features(earlier, slice(5, None))
+    return {k: float(np.sqrt(np.mean((f1[k] - f2[k]) ** 2))) for k in f1}
+
+
+# NAVSIM shifts the comfort accelerations to the centre of its default vehicle (the Pacifica: 1.461 m ahead
+# of the rear axle), whatever the ego's dimensions.
+PACIFICA_SHIFT = 1.461
 MARGIN = 1e-6  # relative distance of the "just above" / "just below" jerk scenes from their bound
 
 
@@ -145,15 +181,15 @@ def scene(name, description, expected, ego=None, objects=(), map_=None, history=
         "objects": list(objects),
         "map": base_map() if map_ is None else map_,
     }
-    if history == "default":
+    if history == "default":  # the 2 Hz past of a drive at the frame's initial speed and heading
         v0 = ego["v_lon"][0]
         h0 = ego["heading"][0]
         data["history"] = ego_const(
             v0,
-            ego["x"][0] - math.cos(h0) * v0 * 1.4,
-            ego["y"][0] - math.sin(h0) * v0 * 1.4,
+            ego["x"][0] - math.cos(h0) * v0 * 1.5,
+            ego["y"][0] - math.sin(h0) * v0 * 1.5,
             h0,
-            times=HIST + 1.4,
+            times=PAST_TIMES + 1.5,
         )
     elif history is not None:
         data["history"] = history
@@ -188,12 +224,34 @@ scene(
     objects=[obj("parked", 6.253, 0.0)],
 )
 scene(
-    "nc_initial_overlap_ignored",
-    "A stopped car already overlaps the ego's front at t = 0 (NAVSIM's collided_track_ids): NC and TTC "
-    "ignore it for the whole frame although the ego (1 m/s) keeps pushing into it.",
-    {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 1.0},
+    "nc_initial_overlap_counts",
+    "A stopped car already overlaps the ego's front at t = 0 and the ego (1 m/s) keeps pushing into it. NAVSIM v2 "
+    "scores against the simulated detections, whose update clears collided_track_ids: the contact counts, "
+    "a stopped object -> at fault, NC 0; TTC: object ahead -> 0.",
+    {"no_at_fault_collisions": 0.0, "time_to_collision_within_bound": 0.0},
     ego=ego_const(1.0),
     objects=[obj("parked", 6.2, 0.0)],
+)
+scene(
+    "nc_stopped_at_first_sight",
+    "A car stands 8 m behind the ego (centre x = -8) at t = 0, then accelerates at 6 m/s2 and rear-ends the ego "
+    "(5 m/s) at t ~ 2.34 s, at 14 m/s. NAVSIM judges 'stopped' from the track as first seen (speed 0): "
+    "STOPPED_TRACK, at fault -> NC 0 (judged at the contact it would be a rear collision, not at fault). "
+    "TTC 0, as in nc_rear_ended: at t = 1.5 s the 0.9 s projection meets the car, whose centre at t + 0.9 s "
+    "(x 9.28) lies ahead of the ego's current rear axle (x 7.5).",
+    {"no_at_fault_collisions": 0.0, "time_to_collision_within_bound": 0.0},
+    ego=ego_const(5.0),
+    objects=[obj_track("launch", -8.0 + 3.0 * TIMES**2, 6.0 * TIMES)],
+)
+_t_stop = np.minimum(TIMES, 0.5)
+scene(
+    "nc_moving_at_first_sight",
+    "The ego reverses at 1 m/s into a car behind it that moves towards it at 1 m/s at t = 0 and brakes to a stop "
+    "by t = 0.5 s (centre -6 -> -5.75); contact at t ~ 2.5 s with the car standing. First seen moving: not a "
+    "stopped track; behind (180 deg) -> rear collision, not at fault, NC 1 (judged at the contact: stopped, 0).",
+    {"no_at_fault_collisions": 1.0, "time_to_collision_within_bound": 1.0},
+    ego=ego_const(-1.0),
+    objects=[obj_track("braking", -6.0 + _t_stop - _t_stop**2, np.maximum(1.0 - 2.0 * TIMES, 0.0))],
 )
 scene(
     "nc_object_stopped",
@@ -282,11 +340,12 @@ for label, corner_y, value in (("out", -2.05, 0.0), ("in", -1.95, 1.0)):
     )
 
 # ---------------------------------------------------------------- DDC
-for v, value in ((1.9, 1.0), (5.9, 0.5), (6.1, 0.0)):
+# NAVSIM sums the displacements of steps t-10 .. t (slice [t - 10 : t + 1]): 11 of 0.1 v each, 1.1 v metres.
+for v, value in ((1.81, 1.0), (1.82, 0.5), (5.45, 0.5), (5.46, 0.0)):
     scene(
         f"ddc_{str(v).replace('.', '_')}",
-        f"Ego drives the wrong way in the oncoming lane (not on route) at {v} "
-        f"m/s for 4 s: {v} m of wrong-way travel in every 1 s window.",
+        f"Ego drives the wrong way in the oncoming lane (not on route) at {v} m/s for 4 s: NAVSIM's window "
+        f"(steps t-10 .. t, 11 displacements) holds {1.1 * v:.3f} m of wrong-way travel.",
         {"driving_direction_compliance": value},
         ego=ego_const(v, x0=50.0, y0=8.0, heading=math.pi),
         history=None,
@@ -361,6 +420,16 @@ scene(
     {"ego_progress": 1.0, "traffic_light_compliance": 0.0},
     reference={"progress": 30.0, "multiplicative": 1.0},
     map_=base_map(connectors=[{"polygon": CONNECTOR, "on_route": True, "red": [True] * T}]),
+)
+scene(
+    "ep_reference_in_agent_world",
+    "Agent in lane 1 at 5 m/s (20 m); the PDM-Closed reference drives lane 0 at 10 m/s into a car standing at "
+    "x = 30 of the agent's world. NAVSIM scores the reference against the agent frame's objects: its NC is 0, "
+    "so the maximum is the agent's own 20 m -> EP 1 (in a world without that car the reference's 40 m gave 0.5).",
+    {"ego_progress": 1.0},
+    ego=ego_const(5.0, y0=4.0),
+    objects=[obj("standing", 30.0, 0.0)],
+    reference={"ego": ego_const(10.0)},
 )
 scene(
     "ep_agent_only",
@@ -449,6 +518,22 @@ scene(
     objects=[SIDE_CAR],
     history=None,
 )
+for name, area, value, where in (
+    ("ttc_rear_axle_in_intersection", rect(-20, 0.5, -2, 10), 0.0, "holds the rear axle (x 0 .. 0.06) but not the "
+     "box centre (x 1.5 ..)"),
+    ("ttc_centre_in_intersection", rect(1.0, 20, -2, 10), 1.0, "holds the box centre (x 1.5 ..) but not the rear "
+     "axle"),
+):
+    scene(
+        name,
+        f"As ttc_lateral_in_intersection with an intersection that {where}. NAVSIM tests 'in an intersection' "
+        f"for TTC at the rear axle: TTC {value:g}.",
+        {"time_to_collision_within_bound": value, "no_at_fault_collisions": 1.0},
+        ego=decel_track(1.0, 8.0),
+        objects=[SIDE_CAR],
+        map_=base_map(intersections=[area]),
+        history=None,
+    )
 ONCOMING = obj("oncoming", 20.0, 0.0, vx=-5.0, heading=math.pi)
 scene(
     "ttc_ego_stopped",
@@ -525,20 +610,72 @@ scene(
     ego=lk_ego([*range(0, 15), *range(16, 31)]),
 )
 
+lane_change = ego_const(10.0)
+lane_change["y"] = L(np.minimum(TIMES / 1.0, 1.0) * 4.0)
+scene(
+    "lk_lane_change",
+    "Ego changes from lane 0 to lane 1 within 1 s and stays there. NAVSIM measures to its single PDM centerline "
+    "(the route's lane chain from the starting lane, y = 0): more than 0.5 m off from step 2 on -> LK 0 (to the "
+    "nearest lane's centerline it would pass).",
+    {"lane_keeping": 0.0, "driving_direction_compliance": 1.0},
+    ego=lane_change,
+)
+scene(
+    "lk_oncoming_lane",
+    "Ego drives the wrong way at 1.81 m/s on the oncoming lane's centerline (y = 8): 8 m from the PDM centerline "
+    "-> LK 0 (DDC 1: 1.99 m in a window).",
+    {"lane_keeping": 0.0, "driving_direction_compliance": 1.0},
+    ego=ego_const(1.81, x0=50.0, y0=8.0, heading=math.pi),
+    history=None,
+)
+
 # ---------------------------------------------------------------- HC
+# NAVSIM's HC sequence: its 2 Hz past interpolated at t = -1.5 .. -0.2 s (14 states, yaw rate and yaw
+# acceleration 0 there), then the 41 simulated states, the 0.2 s gap to t = 0 taken as one 0.1 s step.
+# A scene is designed as that joined 55-state sequence; its past is given as the 4 knots (t = -1.5, -1.0,
+# -0.5, 0) whose linear interpolation at the 14 times gives the designed first 14 states.
 N_ALL = 14 + T
-TAU = np.arange(N_ALL) * DT  # time over history + frame
+TAU = np.arange(N_ALL) * DT  # time along the joined sequence
+KNOTS = [0, 5, 10, 15]  # the knots' indices on that (uniform) time line: -1.5 s -> 0, ..., 0 s -> 15
 
 
-def hc_scene(name, description, value, **signals):
-    """Ego states over history + frame (55 states): straight at 10 m/s, with the given signal arrays."""
+def joined(past_knots: dict, frame: dict) -> dict:
+    """NAVSIM's joined sequence from the 4 past knots and the frame (what history comfort sees)."""
+    out = {}
+    for k, values in frame.items():
+        knots = past_knots.get(k)
+        if k in ("yaw_rate", "yaw_acc") or knots is None:
+            past = np.zeros(14)
+        else:
+            past = np.interp(PAST_QUERY, PAST_TIMES, knots)
+        out[k] = np.concatenate([past, np.asarray(values, dtype=float)])
+    return out
+
+
+def hc_scene(name, description, value, knots=None, **signals):
+    """Straight at 10 m/s with the given designed signals over the joined sequence (55 states): the frame is
+    their last 41 states, the past knots their values at indices 0, 5, 10, 15 (unless `knots` gives them;
+    either way the scene checks that NAVSIM's interpolation reproduces the designed first 14 states)."""
     fields = {k: np.asarray(v, dtype=float) for k, v in signals.items()}
     heading = fields.pop("heading", np.zeros(N_ALL))
-    x = 10.0 * (TAU - 1.4)
-    full = ego_track(x, heading=heading, v_lon=np.full(N_ALL, 10.0), **fields)
-    hist = {k: v[:14] for k, v in full.items()}
-    ego = {k: v[14:] for k, v in full.items()}
-    scene(name, description, {"history_comfort": value}, ego=ego, history=hist)
+    full = {"heading": heading, "v_lon": np.full(N_ALL, 10.0), **fields}
+    frame = {k: v[14:] for k, v in full.items()}
+    past = {k: v[KNOTS] for k, v in full.items() if k not in ("yaw_rate", "yaw_acc")}
+    past.update(knots or {})
+    seen = joined(past, frame)
+    for k, v in full.items():
+        assert np.allclose(seen[k], v, atol=1e-12), f"{name}: the past cannot reproduce {k}"
+    x_frame = 10.0 * TIMES
+    ego = ego_track(x_frame, **{k: v for k, v in frame.items()})
+    history = ego_track(10.0 * PAST_TIMES, **{k: np.asarray(v) for k, v in past.items()})
+    scene(name, description, {"history_comfort": value}, ego=ego, history=history)
+
+
+def past_polyline(values):
+    """A 55-state signal whose first 14 states are the polyline through its values at the knots."""
+    values = np.asarray(values, dtype=float).copy()
+    values[:14] = np.interp(np.arange(14), KNOTS, values[KNOTS])
+    return values
 
 
 for a, value in ((2.40, 0.0), (2.39, 1.0)):
@@ -562,24 +699,42 @@ for a, value in ((4.89, 0.0), (4.88, 1.0)):
         value,
         a_lat=np.full(N_ALL, a),
     )
-BASE = 1.0 + TAU  # a positive unit ramp
-unit = oracle_hc(BASE, yaw_acc=-BASE / 1.5)["jerk"]
+# Jerk: 0 in the past, a ramp in the frame; yaw_acc = -a_lon / 1.461 there cancels the acceleration at the
+# shifted centre (nuPlan's shift a_x += d (w^2 + yaw_acc), d the Pacifica's 1.461 m in NAVSIM), so the
+# longitudinal signals stay 0 (in the past too, where NAVSIM's interpolated states carry no yaw acceleration).
+BASE = np.where(np.arange(N_ALL) >= 14, 1.0 + TAU, 0.0)
+unit = oracle_hc(BASE, yaw_acc=-BASE / PACIFICA_SHIFT)["jerk"]
 for side, value in (("above", 0.0), ("below", 1.0)):
     k = 8.37 / unit * (1 + MARGIN if value == 0.0 else 1 - MARGIN)
     a = k * BASE
-    o = oracle_hc(a, yaw_acc=-a / 1.5)
+    o = oracle_hc(a, yaw_acc=-a / PACIFICA_SHIFT)
     assert (o["jerk"] >= 8.37) == (value == 0.0) and o["lon_jerk"] == 0.0 and o["lon_max"] < 2.4
     hc_scene(
         f"hc_jerk_{side}",
-        f"Rear-axle acceleration ramps ({k:.6f} (1 + t)), scaled so that the largest "
-        f"|jerk| of nuPlan's chain is 8.37 x (1 {'+' if value == 0 else '-'} 1e-6) ({o['jerk']:.8f}), just "
-        f"{'above' if value == 0 else 'below'} the bound; yaw_acc = -a_lon / 1.5 cancels the acceleration at "
-        "the box centre (nuPlan's shift a_x += d (w^2 + yaw_acc)), so the longitudinal signals stay 0.",
+        f"Rear-axle acceleration 0 in the past, then ramping ({k:.6f} (1 + t)) in the frame, scaled so that the "
+        f"largest |jerk| of nuPlan's chain is 8.37 x (1 {'+' if value == 0 else '-'} 1e-6) ({o['jerk']:.8f}), "
+        f"just {'above' if value == 0 else 'below'} the bound; yaw_acc = -a_lon / 1.461 cancels the acceleration "
+        "at NAVSIM's shifted centre (the Pacifica's, 1.461 m), so the longitudinal signals stay 0.",
         value,
+        knots={"a_lon": np.zeros(4)},
         a_lon=a,
-        yaw_acc=-a / 1.5,
+        yaw_acc=-a / PACIFICA_SHIFT,
     )
-PARABOLA = (TAU - 2.8) ** 2
+SHIFTED = np.where(np.arange(N_ALL) >= 14, 0.0309, 0.0)  # yaw acceleration in the frame (0 in NAVSIM's past)
+o = oracle_hc(np.full(N_ALL, 2.35), yaw_acc=SHIFTED)
+ego_centre = oracle_hc(np.full(N_ALL, 2.35), yaw_acc=SHIFTED * 1.5 / PACIFICA_SHIFT)  # the shift by 1.5 m
+assert o["lon_max"] < 2.40 <= ego_centre["lon_max"]
+hc_scene(
+    "hc_centre_shift_pacifica",
+    "Longitudinal acceleration 2.35 at the rear axle and a yaw acceleration of 0.0309 rad/s2 in the frame (0 in the "
+    "interpolated past). NAVSIM shifts the acceleration to the centre of its default vehicle (the Pacifica, "
+    f"1.461 m ahead of the rear axle), not to this ego's (1.5 m): the filtered peak is {o['lon_max']:.5f} < 2.40 "
+    f"-> HC 1 (shifted by 1.5 m it would be {ego_centre['lon_max']:.5f}).",
+    1.0,
+    a_lon=np.full(N_ALL, 2.35),
+    yaw_acc=SHIFTED,
+)
+PARABOLA = past_polyline((TAU - 2.8) ** 2)
 unit = oracle_hc(PARABOLA)["lon_jerk"]
 for side, value in (("above", 0.0), ("below", 1.0)):
     k = 4.13 / unit * (1 + MARGIN if value == 0.0 else 1 - MARGIN)
@@ -589,7 +744,7 @@ for side, value in (("above", 0.0), ("below", 1.0)):
     assert -4.05 < o["lon_min"] and o["lon_max"] < 2.4
     hc_scene(
         f"hc_lon_jerk_{side}",
-        f"Longitudinal acceleration {k:.6f} (t - 2.8)^2 - 3.9 (within "
+        f"Longitudinal acceleration {k:.6f} (t - 2.8)^2 - 3.9 (the past: its polyline through the knots; within "
         f"{o['lon_min']:.3f} .. {o['lon_max']:.3f}), scaled so that the largest |lon jerk| is 4.13 x "
         f"(1 {'+' if value == 0 else '-'} 1e-6) ({o['lon_jerk']:.8f}).",
         value,
@@ -632,6 +787,25 @@ for rate, value in ((0.95, 0.0), (0.94, 1.0)):
         value,
         heading=rate * TAU,
     )
+
+
+# The steady turn of the issue: 0.8 rad/s at 5 m/s (lateral 4 m/s2), the past on the same turn at its true
+# times. NAVSIM's join of the interpolated past (ending at -0.2 s) with the frame counts the 0.2 s of heading
+# change to t = 0 as one 0.1 s step: the yaw rate estimate there doubles past the 0.95 bound.
+turn_frame = ego_track(5.0 * TIMES, heading=0.8 * TIMES, v_lon=np.full(T, 5.0), a_lat=np.full(T, 4.0))
+turn_past = ego_track(5.0 * PAST_TIMES, heading=0.8 * PAST_TIMES, v_lon=np.full(4, 5.0), a_lat=np.full(4, 4.0))
+o = oracle_hc(np.zeros(N_ALL), a_lat=np.full(N_ALL, 4.0),
+              heading=joined({"heading": 0.8 * PAST_TIMES}, {"heading": 0.8 * TIMES})["heading"])
+assert o["yaw_rate"] >= 0.95 and o["lat"] < 4.89
+scene(
+    "hc_steady_turn_join",
+    f"A steady turn at 0.8 rad/s and 5 m/s (past on the same turn, 2 Hz). NAVSIM joins its past, interpolated up "
+    f"to t = -0.2 s, to the frame as if 0.1 s apart: the heading gains 0.16 rad in that step and the filtered "
+    f"yaw rate peaks at {o['yaw_rate']:.3f} > 0.95 -> HC 0 (every state of the drive itself is within the bounds).",
+    {"history_comfort": 0.0},
+    ego=turn_frame,
+    history=turn_past,
+)
 
 
 # ---------------------------------------------------------------- EC
@@ -702,6 +876,38 @@ for alpha, value in ((0.09, 1.0), (0.14, 0.0)):
         straight(heading=heading),
         straight(),
     )
+# NAVSIM's feed: its kinematic bicycle records a lateral acceleration of 0 for every simulated state; the
+# start state keeps the one of the ego status. A gentle turn (20 m/s, 0.05 rad/s: v w = 1 m/s2) against a
+# straight earlier plan differs by 1 m/s2 of acceleration magnitude physically, by a faded spike as NAVSIM
+# records it.
+for feed, a_lat in (("physical", np.full(T, 1.0)), ("navsim", np.r_[1.0, np.zeros(T - 1)])):
+    later = straight(heading=0.05 * TIMES, a_lat=a_lat)
+    later["x"] = L(20.0 * TIMES)
+    later["v_lon"] = L(np.full(T, 20.0))
+    earlier = ego_const(20.0)
+    rms = oracle_ec(later, earlier)
+    value = float(all(rms[k] <= bound for k, bound in EC_BOUNDS.items()))
+    assert value == (feed == "navsim")
+    ec_scene(
+        f"ec_feed_{feed}",
+        "Later plan a gentle turn (20 m/s, 0.05 rad/s), earlier straight; the turn's lateral acceleration as "
+        + ("the physics has it (v w = 1 m/s2)" if feed == "physical" else "NAVSIM records it (0 after the start)")
+        + f": RMS acceleration difference {rms['acceleration']:.3f} (bound 0.7), yaw rate {rms['yaw_rate']:.3f} -> "
+        f"EC {value:g}.",
+        value,
+        later,
+        earlier,
+    )
+scene(
+    "ec_stage_two_pair",
+    "A stage-two frame (now_i, no human filter) paired with its prev_i partner planned 0.5 s earlier, as NAVSIM "
+    "pairs them: the later plan holds 1 m/s2, the earlier 2 m/s2 -> EC 0; score (5 + 5 + 2 + 2 + 0) / 16.",
+    {"two_frame_extended_comfort": 0.0, "score": 14 / 16},
+    ego=straight(a_lon=np.full(T, 1.0)),
+    history=None,
+    human_filter=False,
+    partner={"ego": straight(a_lon=np.full(T, 2.0)), "earlier": True},
+)
 scene(
     "ec_no_partner",
     "A clean frame with EP 0.5 and no partner frame: EC is dropped with its weight, "
@@ -772,10 +978,10 @@ hf_scene(
 )
 hf_scene(
     "hf_ddc_half",
-    "Human = agent driving 5.9 m/s the wrong way: DDC 0.5 is not 0 -> kept.",
+    "Human = agent driving 5.0 m/s the wrong way (5.5 m in NAVSIM's window): DDC 0.5 is not 0 -> kept.",
     {"driving_direction_compliance": 0.5},
     {"driving_direction_compliance": 0.5},
-    ego=ego_const(5.9, x0=50.0, y0=8.0, heading=math.pi),
+    ego=ego_const(5.0, x0=50.0, y0=8.0, heading=math.pi),
     history=None,
 )
 hf_scene(
@@ -791,9 +997,10 @@ hf_scene(
 )
 hf_scene(
     "hf_ep",
-    "Reference progresses 20 m; human stands still (EP 0), agent creeps 2 m (EP 0.1): agent EP set to 1.",
+    "Reference progresses 20 m; human stands still, agent creeps 2 m (EP 0.1). NAVSIM scores the human alone, "
+    "its EP normalised by its own progress: 1 (not 0) -> the agent's EP stays 0.1.",
     {"ego_progress": 0.1},
-    {"ego_progress": 1.0},
+    {"ego_progress": 0.1},
     ego=ego_const(0.5),
     human=ego_const(0.0),
     reference={"progress": 20.0, "multiplicative": 1.0},
@@ -817,11 +1024,11 @@ hf_scene(
 e = straight(a_lon=np.full(T, 2.5))
 hf_scene(
     "hf_hc",
-    "Human = agent with longitudinal acceleration 2.5: HC 0 filtered to 1.",
+    "Human = agent accelerating at 2.5 m/s2 after a steady past: the agent's HC (with its past) is 0; NAVSIM "
+    "scores the human without a past, so the human's HC is 1 and the agent's 0 stays.",
     {"history_comfort": 0.0},
-    {"history_comfort": 1.0},
+    {"history_comfort": 0.0},
     ego=e,
-    history=None,
 )
 hf_scene(
     "hf_ec_never",
@@ -877,14 +1084,29 @@ AGG["agg_combined"] = {
 
 
 def main():
+    """Rewrite every golden file; a file's NAVSIM labels (its "navsim" block, written by navsim_reference.py
+    --write-labels) are kept when the rest of the file is unchanged, and dropped (to be relabelled) otherwise."""
     OUT.mkdir(exist_ok=True)
+    labels, stale = {}, []
     for old in OUT.glob("*.json"):
+        data = json.loads(old.read_text())
+        if "navsim" in data:
+            labels[old.stem] = (data.pop("navsim"), data)
         old.unlink()
-    for name, data in SCENES.items():
+    files = {name: data for name, data in SCENES.items()}
+    files.update({name: {"kind": "aggregation", "name": name, **data} for name, data in AGG.items()})
+    for name, data in files.items():
+        data = json.loads(json.dumps(data))  # as it reads back
+        if name in labels:
+            if labels[name][1] == data:
+                data["navsim"] = labels[name][0]
+            else:
+                stale.append(name)
         (OUT / f"{name}.json").write_text(json.dumps(data, indent=1) + "\n")
-    for name, data in AGG.items():
-        (OUT / f"{name}.json").write_text(json.dumps({"kind": "aggregation", "name": name, **data}, indent=1) + "\n")
-    print(f"wrote {len(SCENES) + len(AGG)} golden files to {OUT}")
+    print(f"wrote {len(files)} golden files to {OUT}")
+    unlabelled = sorted(set(files) - {n for n in labels if n not in stale})
+    if unlabelled:
+        print(f"without NAVSIM labels (run navsim_reference.py --write-labels on them): {', '.join(unlabelled)}")
 
 
 if __name__ == "__main__":

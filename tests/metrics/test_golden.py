@@ -54,8 +54,29 @@ def test_golden_without_human_raw_equals_filtered(path):
     )
 
 
+NAVSIM_CASES = []
+for path in golden_files("scene"):
+    labels = json.loads(path.read_text()).get("navsim")
+    if labels:
+        for which in ("raw", "filtered"):
+            for metric, v in labels[which].items():
+                NAVSIM_CASES.append(pytest.param(path, which, metric, v, id=f"{path.stem}-navsim-{which}-{metric}"))
+        NAVSIM_CASES.append(pytest.param(path, "filtered", "score", labels["score"], id=f"{path.stem}-navsim-score"))
+
+
+@pytest.mark.parametrize(("path", "which", "metric", "value"), NAVSIM_CASES)
+def test_golden_scene_gives_navsims_values(path, which, metric, value):
+    """The values NAVSIM's own scorer gave the scene (its "navsim" block, tests/metrics/navsim_reference.py)."""
+    scores = _scores(path)
+    got = scores.score if metric == "score" else getattr(scores.filtered if which == "filtered" else scores.raw, metric)
+    tolerance = 1e-9 if metric in ("ego_progress", "score") else 0.0
+    assert same(got, value, tolerance), f"{metric} ({which}): simdrive {got}, NAVSIM {value} ({path.name})"
+
+
 def test_enough_golden_files():
     assert len(golden_files("scene")) + len(golden_files("aggregation")) >= 20
+    labelled = [p for p in golden_files("scene") + golden_files("aggregation") if "navsim" in json.loads(p.read_text())]
+    assert len(labelled) >= 30
 
 
 @pytest.mark.parametrize("path", golden_files("aggregation"), ids=lambda p: p.stem)
@@ -75,3 +96,9 @@ def test_golden_aggregation(path):
             data["prev_weights"],
         )
         assert same(s, data["expected_score"])
+    labels = data.get("navsim")  # NAVSIM's SceneAggregator / compute_final_scores on the same numbers
+    if labels and "weights" in labels:
+        assert np.allclose(stage_two_weights(data["x_hat"], data["starts"]), labels["weights"], rtol=0, atol=1e-12)
+    if labels and "score" in labels:
+        assert same(combined_score(data["s1_orig"], data["now_scores"], data["now_weights"], data["s1_prev"],
+                                   data["prev_scores"], data["prev_weights"]), labels["score"])

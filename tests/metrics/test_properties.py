@@ -196,11 +196,14 @@ def test_agent_identical_to_human_gets_human_values(scene):
     inputs, partner, reference = _build(scene)
     s = score_frame(inputs, reference=reference, human=inputs, partner=partner)
     human, raw = s.human.as_dict(), s.raw.as_dict()
+    # NAVSIM scores the human alone (EP normalised by itself) and without a past (HC 1): never 0 there
+    assert human["ego_progress"] == 1.0 and human["history_comfort"] == 1.0
     for name, value in human.items():
         if name == "two_frame_extended_comfort":
             continue  # the human frame has no partner; EC is never filtered
-        assert raw[name] == value, name
-        expected_filtered = 1.0 if value == 0.0 else value
+        if name not in ("ego_progress", "history_comfort"):
+            assert raw[name] == value, name
+        expected_filtered = 1.0 if value == 0.0 else raw[name]
         assert getattr(s.filtered, name) == expected_filtered, name
     assert s.filtered.two_frame_extended_comfort == s.two_frame_extended_comfort or partner is None
     assert s.score >= s.raw_score

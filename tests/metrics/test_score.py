@@ -133,7 +133,7 @@ def test_red_connector_touch_on_boundary_counts():
 
 
 def test_stage_one_pair_shares_ec():
-    from simdrive.metrics import EgoStates, score_stage_one_pair
+    from simdrive.metrics import EgoStates, score_pair
 
     world = straight_map()
     orig_ego = const_ego(10.0)
@@ -142,8 +142,8 @@ def test_stage_one_pair_shares_ec():
     prev_ego = EgoStates(x=orig_ego.x - 5.0, y=orig_ego.y, heading=orig_ego.heading, v_lon=orig_ego.v_lon, a_lon=a)
     orig = FrameInputs(ego=orig_ego, objects=Objects.empty(T), map=world)
     prev = FrameInputs(ego=prev_ego, objects=Objects.empty(T), map=world)
-    s_orig, s_prev = score_stage_one_pair(orig, prev)
+    s_orig, s_prev = score_pair(orig, prev)
     assert s_orig.two_frame_extended_comfort == s_prev.two_frame_extended_comfort == 1.0
     # swapped roles compare prev[:-5] (with the 3 m/s2 states) against orig[5:]: both fail
-    s_prev2, s_orig2 = score_stage_one_pair(prev, orig)
+    s_prev2, s_orig2 = score_pair(prev, orig)
     assert s_prev2.two_frame_extended_comfort == s_orig2.two_frame_extended_comfort == 0.0
