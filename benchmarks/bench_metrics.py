@@ -26,6 +26,7 @@ from simdrive.metrics import (  # noqa: E402
     epdms_scene,
     report_rows,
     score_frame,
+    score_pair,
     stage_two_weights,
 )
 
@@ -68,8 +69,9 @@ def build_world(rng: np.random.Generator):
     return world, objects, red
 
 
-def ego(v0: float, acc: float, y0: float = 0.0, x0: float = 0.0, t0: float = 0.0, n: int = T) -> EgoStates:
-    t = t0 + np.arange(n) * DT
+def ego(v0: float, acc: float, y0: float = 0.0, x0: float = 0.0, t0: float = 0.0, n: int = T,
+        dt: float = DT) -> EgoStates:
+    t = t0 + np.arange(n) * dt
     v = np.maximum(v0 + acc * t, 0.0)
     x = x0 + v0 * t + 0.5 * acc * t**2
     return EgoStates(x=x, y=np.full(n, y0), heading=np.zeros(n), v_lon=v, a_lon=np.full(n, acc))
@@ -93,35 +95,42 @@ def main() -> None:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     rng = np.random.default_rng(0)
     world, objects, red = build_world(rng)
-    history = ego(8.0, 0.5, t0=-1.4, n=14)
+    history = ego(8.0, 0.5, t0=-1.5, n=4, dt=0.5)  # NAVSIM's 2 Hz past, interpolated by history comfort
     agent = FrameInputs(ego=ego(8.0, 0.5), objects=objects, map=world, red=red, history=history)
     human = agent.with_ego(ego(8.0, 0.0, y0=0.3))
     partner = ego(8.0, 0.6, x0=-4.0)
     reference = Reference(36.0, 1.0)
+    trajectory = agent.with_ego(ego(9.0, 0.5, y0=0.1))  # a reference scored against the frame's objects
 
     frame_ms = timed(lambda: score_frame(agent, reference=reference, partner=partner), args.repeat)
-    frame_h_ms = timed(lambda: score_frame(agent, reference=reference, human=human, partner=partner), args.repeat)
+    frame_r_ms = timed(lambda: score_frame(agent, reference=trajectory, partner=partner), args.repeat)
+    frame_h_ms = timed(lambda: score_frame(agent, reference=trajectory, human=human, partner=partner), args.repeat)
 
     starts = [(dx, dy) for dx in (-10.0, -5.0, 0.0, 5.0, 10.0) for dy in (-0.5, 0.0, 0.5)][:12]
-    stage_two_frames = [
-        FrameInputs(ego=ego(8.0, 0.0, y0=dy, x0=dx), objects=objects, map=world, red=red, history=history)
+    stage_two = [
+        (FrameInputs(ego=ego(8.0, 0.0, y0=dy, x0=dx), objects=objects, map=world, red=red, history=history),
+         FrameInputs(ego=ego(8.0, 0.1, y0=dy, x0=dx - 4.0), objects=objects, map=world, red=red, history=history))
         for dx, dy in starts
     ]
 
-    def scene():
-        orig = score_frame(agent, reference=reference, human=human, partner=partner, partner_is_earlier=True)
-        prev = score_frame(agent, reference=reference, human=human, partner=partner, partner_is_earlier=False)
-        now = [score_frame(f, reference=reference) for f in stage_two_frames]
-        prv = [score_frame(f, reference=reference) for f in stage_two_frames]
+    def scene():  # every frame's reference a trajectory, as `simdrive eval` scores it
+        orig, prev = score_pair(agent, agent.with_ego(partner), reference_later=trajectory,
+                                reference_earlier=trajectory, human_later=human, human_earlier=human)
+        pairs = [score_pair(now, before, reference_later=now.with_ego(trajectory.ego),
+                            reference_earlier=before.with_ego(trajectory.ego), human_filter_on=False)
+                 for now, before in stage_two]
         w = stage_two_weights([34.0, 0.0], np.array(starts) + [34.0, 0.0])
-        result = epdms_scene("bench", orig, prev, now, prv, w, w)
+        result = epdms_scene("bench", orig, prev, [a for a, _ in pairs], [b for _, b in pairs], w, w)
         return report_rows([result])
 
     scene_ms = timed(scene, max(20, args.repeat // 10))
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}, one core")
     print(f"frame (41 states, {N_OBJECTS} objects), agent only: median {frame_ms[0]:.3f} ms, best {frame_ms[1]:.3f} ms")
-    print(f"frame with human filter (agent + human scored): median {frame_h_ms[0]:.3f} ms, best {frame_h_ms[1]:.3f} ms")
-    n2 = 2 * len(stage_two_frames)
+    print(f"frame with a reference trajectory (scored against the frame's objects): median {frame_r_ms[0]:.3f} ms, "
+          f"best {frame_r_ms[1]:.3f} ms")
+    print(f"frame with reference trajectory and human filter (agent, reference, human scored): median "
+          f"{frame_h_ms[0]:.3f} ms, best {frame_h_ms[1]:.3f} ms")
+    n2 = 2 * len(stage_two)
     print(
         f"scene, both stages (2 stage-one frames with human + {n2} stage-two frames + aggregation): "
         f"median {scene_ms[0]:.2f} ms, best {scene_ms[1]:.2f} ms"
