@@ -18,7 +18,7 @@ DDC_VIOLATION_M = 6.0
 def drivable_area_compliance(ctx: FrameContext) -> float:
     """DAC in {0, 1}: 0 if any ego corner is outside the drivable area at any step (a corner on the
     boundary counts as outside, like NAVSIM's strict point-in-polygon test)."""
-    return 0.0 if ctx.areas.non_drivable.any() else 1.0
+    return 0.0 if ctx.non_drivable.any() else 1.0
 
 
 def wrong_way_distance(ctx: FrameContext) -> float:
@@ -28,9 +28,10 @@ def wrong_way_distance(ctx: FrameContext) -> float:
     center = ctx.ego_center
     step = np.zeros(len(center))
     step[1:] = np.hypot(*(center[1:] - center[:-1]).T)
-    areas = ctx.areas
-    step[areas.center_on_route | areas.in_intersection] = 0.0
+    center_on_route, in_intersection = ctx.center_areas
+    step[center_on_route | in_intersection] = 0.0
     padded = np.concatenate([np.zeros(DDC_WINDOW_STEPS - 1), step])
+    # summed per window as NAVSIM sums its slices (a running sum would round differently at the thresholds)
     windows = np.lib.stride_tricks.sliding_window_view(padded, DDC_WINDOW_STEPS).sum(axis=-1)
     return float(windows.max())
 

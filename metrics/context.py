@@ -127,6 +127,26 @@ class FrameContext:
         )
 
     @cached_property
+    def center_areas(self) -> tuple[np.ndarray, np.ndarray]:
+        """(center_on_route, in_intersection), each (T,): the centre tests alone (DDC, LK), cheaper than the
+        full ``areas`` that NC and TTC need only when something is hit."""
+        if "areas" in self.__dict__:
+            return self.areas.center_on_route, self.areas.in_intersection
+        geometry = self.inputs.map.geometry
+        center = self.ego_center
+        inside = shapely.contains_xy(geometry["area_polygons"][:, None], center[None, :, 0], center[None, :, 1])
+        n_lanes = geometry["n_lanes"]
+        return inside[:n_lanes][self.inputs.map.lane_on_route].any(axis=0), inside[n_lanes:].any(axis=0)
+
+    @cached_property
+    def non_drivable(self) -> np.ndarray:
+        """(T,) a corner lies outside the drivable area (DAC)."""
+        if "areas" in self.__dict__:
+            return self.areas.non_drivable
+        corners = self.ego_corners
+        return ~shapely.contains_xy(self.inputs.map.geometry["drivable"], corners[..., 0], corners[..., 1]).all(-1)
+
+    @cached_property
     def collision_hits(self) -> np.ndarray:
         """(T, N) bool: the ego box intersects object n at step t (valid objects only)."""
         objects = self.inputs.objects
@@ -147,6 +167,10 @@ class FrameContext:
 
     @cached_property
     def object_radius(self) -> np.ndarray:
-        """(T, N) bounding-circle radius of each object box."""
+        """(T, N) bounding-circle radius of each object box (computed once per Objects)."""
         objects = self.inputs.objects
-        return 0.5 * np.hypot(objects.length, objects.width)
+        radius = objects.__dict__.get("_radius")
+        if radius is None:
+            radius = 0.5 * np.hypot(objects.length, objects.width)
+            object.__setattr__(objects, "_radius", radius)
+        return radius

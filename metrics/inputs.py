@@ -288,8 +288,14 @@ class Objects:
         return np.where(self._static[None, :], 0.0, np.hypot(self.vx, self.vy))  # type: ignore[attr-defined]
 
     def corners(self) -> np.ndarray:
-        """(T, N, 4, 2), same corner order as ``EgoStates.corners``."""
-        return box_corners(np.stack([self.x, self.y], axis=-1), self.heading, self.length, self.width)
+        """(T, N, 4, 2), same corner order as ``EgoStates.corners``; computed once (the reference and the
+        human frames share their agent frame's objects)."""
+        corners = self.__dict__.get("_corners")
+        if corners is None:
+            corners = box_corners(np.stack([self.x, self.y], axis=-1), self.heading, self.length, self.width)
+            corners.setflags(write=False)
+            object.__setattr__(self, "_corners", corners)
+        return corners
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ def longest_deviation_run(ctx: FrameContext) -> int:
     """Longest run of consecutive steps with deviation > 0.5 m; intersection steps are skipped
     (neither counted nor resetting the run)."""
     deviating = centerline_deviation(ctx) > LK_DEVIATION_M
-    deviating = deviating[~ctx.areas.in_intersection]
+    deviating = deviating[~ctx.center_areas[1]]
     if not deviating.any():
         return 0
     padded = np.concatenate([[False], deviating, [False]]).astype(np.int8)
