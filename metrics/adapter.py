@@ -140,27 +140,22 @@ def starting_lane(map_geometry, pose):
     whose polygon holds the rear axle, the one with the smallest heading error at the closest centerline
     point; else an on-route lane holding the box centre, else the on-route lane closest to the ego box."""
     on_route = [lane for lane in map_geometry.lanes if lane.on_route] or list(map_geometry.lanes)
-    rear_axle = shapely.points(pose[:2])
+    polygons = np.array([lane.polygon for lane in on_route], dtype=object)
     best, best_error = None, np.inf
-    for lane in on_route:
-        if lane.polygon.intersects(rear_axle):  # NAVSIM: lanes the rear axle point intersects
-            index = int(np.argmin(np.sum((np.asarray(lane.centerline) - pose[:2]) ** 2, axis=1)))
-            error = abs((pose[2] - lane.direction[index] + np.pi) % (2 * np.pi) - np.pi)
-            if error < best_error:
-                best, best_error = lane, error
+    for i in np.flatnonzero(shapely.intersects(polygons, shapely.points(pose[:2]))):  # lanes under the rear axle
+        lane = on_route[i]
+        index = int(np.argmin(np.sum((np.asarray(lane.centerline) - pose[:2]) ** 2, axis=1)))
+        error = abs((pose[2] - lane.direction[index] + np.pi) % (2 * np.pi) - np.pi)
+        if error < best_error:
+            best, best_error = lane, error
     if best is not None:
         return best
-    d = EGO_REAR_AXLE_TO_CENTER
-    center = shapely.points(pose[0] + d * np.cos(pose[2]), pose[1] + d * np.sin(pose[2]))
-    box = shapely.Polygon(box_corners(np.array([center.x, center.y]), pose[2], EGO_LENGTH, EGO_WIDTH))
-    closest, distance = None, np.inf
-    for lane in on_route:
-        if lane.polygon.contains(center):
-            return lane
-        gap = lane.polygon.distance(box)
-        if gap < distance:
-            closest, distance = lane, gap
-    return closest
+    center = pose[:2] + EGO_REAR_AXLE_TO_CENTER * np.array([np.cos(pose[2]), np.sin(pose[2])])
+    holding = np.flatnonzero(shapely.contains_xy(polygons, center[0], center[1]))
+    if len(holding):
+        return on_route[holding[0]]
+    box = shapely.Polygon(box_corners(center, pose[2], EGO_LENGTH, EGO_WIDTH))
+    return on_route[int(np.argmin(shapely.distance(polygons, box)))]
 
 
 def reference_lanes(map_geometry, route, start) -> tuple:
