@@ -62,20 +62,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import shapely
+from simdrive.metrics import METRIC_NAMES
 
 NAVSIM_COMMIT = "0a380a9063d7162ec93d0f51e9990ebac585f720"
 NUPLAN_COMMIT = "e9241677997dd86bfc0bcd44817ab04fe631405b"
-METRICS = (
-    "no_at_fault_collisions",
-    "drivable_area_compliance",
-    "driving_direction_compliance",
-    "traffic_light_compliance",
-    "ego_progress",
-    "time_to_collision_within_bound",
-    "lane_keeping",
-    "history_comfort",
-    "two_frame_extended_comfort",
-)
+METRICS = METRIC_NAMES  # NAVSIM's PDMResults names, EC last
 STUBBED = (
     "geopandas",
     "pyquaternion",
