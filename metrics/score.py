@@ -107,7 +107,7 @@ def evaluate(ctx: FrameContext) -> SubMetrics:
 
 def human_sub_metrics(human: FrameInputs) -> SubMetrics:
     """The human filter's values of a human frame: NAVSIM scores the human trajectory as the only proposal
-    (EP normalised by its own progress) and passes no past (HC over the simulated states alone)."""
+    (EP normalised by its own progress) and passes no past (so its HC is 1)."""
     return evaluate(FrameContext(human.without_history()))
 
 
