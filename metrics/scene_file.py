@@ -11,11 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from .inputs import DT, HISTORY_DT, OBJECT_TYPES, EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
 from .score import METRIC_NAMES, FrameScores, score_frame
@@ -82,11 +84,18 @@ class _Reader:
         for i, v in enumerate(value):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 self.fail(f"{field}[{i}]", f"expected a number, got {json.dumps(v)}")
-        array = np.asarray(value, dtype=np.float64)
-        if not np.all(np.isfinite(array)):
-            self.fail(field, "contains NaN or infinity")
+        array = self.finite(value, field)
         if length is not None and len(array) != length:
             self.fail(field, f"length {len(array)}, expected {length}")
+        return array
+
+    def finite(self, value, field: str) -> np.ndarray:
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except OverflowError:  # a JSON integer beyond float64 (a float literal that large reads as infinity)
+            self.fail(field, "contains a number too large for a float")
+        if not np.all(np.isfinite(array)):
+            self.fail(field, "contains NaN or infinity")
         return array
 
     def bools(self, value, field: str, length: int) -> np.ndarray:
@@ -100,7 +109,11 @@ class _Reader:
         return np.asarray(value, dtype=bool)
 
     def scalar(self, value, field: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        try:
+            finite = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+        except OverflowError:  # a JSON integer beyond float64
+            self.fail(field, "a number too large for a float")
+        if not finite:
             self.fail(field, f"expected a finite number, got {json.dumps(value)}")
         return float(value)
 
@@ -119,10 +132,19 @@ class _Reader:
                 or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in p)
             ):
                 self.fail(f"{field}[{i}]", f"expected an [x, y] pair of numbers, got {json.dumps(p)}")
-        array = np.asarray(value, dtype=np.float64)
-        if not np.all(np.isfinite(array)):
-            self.fail(field, "contains NaN or infinity")
-        return array
+        return self.finite(value, field)
+
+    def valid_polygons(self, polygons: list[tuple[str, np.ndarray]]) -> None:
+        """Refuse invalid polygons (a self-intersecting bow tie, a ring of fewer than 3 distinct points):
+        the metric inputs would repair them with ``make_valid``, silently changing the map that DAC, DDC
+        and the other sub-metrics test against. ``polygons``: (field, points) pairs, checked at once
+        with shapely's vectorised functions; the first invalid one is reported."""
+        fields, rings = zip(*polygons, strict=True)
+        index = np.repeat(np.arange(len(rings)), [len(r) for r in rings])
+        geometries = shapely.polygons(shapely.linearrings(np.concatenate(rings), indices=index))
+        invalid = np.flatnonzero(~shapely.is_valid(geometries))
+        if len(invalid):
+            self.fail(fields[invalid[0]], f"invalid polygon ({shapely.is_valid_reason(geometries[invalid[0]])})")
 
     def ego(self, obj, where: str, length: int | None) -> EgoStates:
         if not isinstance(obj, dict):
@@ -210,6 +232,12 @@ class _Reader:
             connectors.append(self.points(self.get(conn, "polygon", w), f"{w}.polygon", 3))
             connector_on_route.append(self.flag(self.get(conn, "on_route", w), f"{w}.on_route"))
             red.append(self.bools(self.get(conn, "red", w), f"{w}.red", n_steps))
+        self.valid_polygons(
+            [(f"map.lanes[{i}].polygon", p) for i, p in enumerate(lanes)]
+            + [(f"map.intersections[{i}]", p) for i, p in enumerate(intersections)]
+            + [(f"map.drivable_area[{i}]", p) for i, p in enumerate(drivable or [])]
+            + [(f"map.connectors[{i}].polygon", p) for i, p in enumerate(connectors)]
+        )
         geometry = MapGeometry(
             lanes=lanes,
             centerlines=centerlines,
@@ -252,6 +280,8 @@ def load_scene(path: str | Path) -> Scene:
         geometry, red = reader.map(reader.get(data, "map", ""), n_steps)
         history = data.get("history")
         history = None if history is None else reader.ego(history, "history", None)
+        if history is not None and len(history) < 2:  # history comfort cannot interpolate one state: HC would be 1
+            reader.fail("history", f"{len(history)} state(s), at least 2 needed")
         history_dt = reader.scalar(data["history_dt"], "history_dt") if "history_dt" in data else HISTORY_DT
         if history_dt <= 0:
             reader.fail("history_dt", "must be positive")
@@ -287,8 +317,9 @@ def load_scene(path: str | Path) -> Scene:
         expected = data.get("expected") or {}
         if not isinstance(expected, dict):
             reader.fail("expected", "expected an object")
-    except InputError as exc:
-        raise SceneFileError(path, exc.field, exc.reason) from None
+    except InputError as exc:  # MapGeometry names a lane's centerline by index: give its JSON path
+        field = re.sub(r"^map\.centerlines\[(\d+)\]", r"map.lanes[\1].centerline", exc.field)
+        raise SceneFileError(path, field, exc.reason) from None
     name = str(data.get("name", Path(path).stem))
     return Scene(name, inputs, reference, human, partner, earlier, human_filter, expected)
 

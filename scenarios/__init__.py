@@ -10,11 +10,13 @@ import tomllib
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
+from itertools import pairwise
 from pathlib import Path
+from typing import NoReturn
 
 from pydantic import ValidationError
 
-from .schema import FamilySpec, SplitSpec
+from .schema import FamilySpec, FieldError, Range, SplitSpec
 
 __all__ = [
     "FamilySpec", "SplitSpec", "SceneRef", "ScenarioError", "family_names", "split_names", "load_family",
@@ -56,25 +58,99 @@ def split_names() -> list[str]:
     return sorted(p.name[:-5] for p in _data_dir("splits").iterdir() if p.name.endswith(".toml"))
 
 
+def _fail(label, field: str, message: str, value) -> NoReturn:
+    raise ScenarioError(f"{label}: field '{field}': {message} (value: {value!r})") from None
+
+
 def _read(path, model):
+    """The file checked against `model`; any bad content (not just bad fields) is a one-line ScenarioError,
+    so that one broken file cannot take down a listing with another exception type."""
     label = str(path)
     try:
-        text = Path(path).read_text() if isinstance(path, str | Path) else path.read_text()
+        # TOML is UTF-8 by definition; decoding explicitly makes a stray byte our error, not the locale's
+        text = (Path(path) if isinstance(path, str | Path) else path).read_bytes().decode("utf-8")
     except FileNotFoundError:
         raise ScenarioError(f"{label}: file not found") from None
+    except OSError as error:
+        raise ScenarioError(f"{label}: cannot be read: {error.strerror or error}") from None
+    except UnicodeDecodeError as error:
+        raise ScenarioError(f"{label}: not UTF-8 text (byte {error.start}: {error.reason})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ScenarioError(f"{label}: not valid TOML: {error}") from None
+    except RecursionError:  # tomllib recurses into nested arrays and tables
+        raise ScenarioError(f"{label}: not valid TOML: nested too deeply") from None
     try:
         return model.model_validate(data)
     except ValidationError as error:
         first = error.errors()[0]
-        where = ".".join(str(part) for part in first["loc"]) or "<root>"
-        value = first.get("input")
+        loc, message, value = first["loc"], first["msg"], first.get("input")
+        cause = first.get("ctx", {}).get("error")
+        if isinstance(cause, ValueError):  # our validators' own words, without pydantic's "Value error, "
+            message = str(cause)
+        if isinstance(cause, FieldError):  # a check across fields: name the field it blames, not the table
+            loc, value = (*loc, cause.field), cause.value
+        where = ".".join(str(part) for part in loc) or "<root>"
         shown = "" if first["type"] == "missing" else f" (value: {value!r})"
         extra = f"; and {error.error_count() - 1} more" if error.error_count() > 1 else ""
-        raise ScenarioError(f"{label}: field '{where}': {first['msg']}{shown}{extra}") from None
+        raise ScenarioError(f"{label}: field '{where}': {message}{shown}{extra}") from None
+
+
+MIN_ROUTE = 20.0  # [m] at least the route the driving command looks ahead on (world.COMMAND_LOOKAHEAD)
+
+
+def _check_on_road(spec: FamilySpec, label) -> None:
+    """What needs the road network: the ego's start edge, lane and goals exist, and the ego and the scripted
+    vehicles start on the start lane with enough route ahead. The network is built as `World` builds it (well
+    under a millisecond); its code needs highway-env, which is imported here, on the first family loaded."""
+    from simdrive.world.roads import build_layout
+
+    network, ego, traffic = build_layout(spec.road, spec.road_params).network, spec.ego, spec.traffic
+    lanes = {(a, b): len(edge_lanes) for a, tos in network.graph.items() for b, edge_lanes in tos.items()}
+    edges = ", ".join(sorted(f"{a}:{b}" for a, b in lanes))
+
+    def lane_of(field, edge, lane_id):
+        count = lanes[edge]
+        if not 0 <= lane_id < count:  # a negative id would silently pick a lane from the end
+            _fail(label, field, f"edge {edge[0]}:{edge[1]} has {count} lane{'s' * (count != 1)}", lane_id)
+        return network.get_lane((*edge, lane_id))
+
+    def on_lane(field, lane, gap: Range | None, value):  # `gap`: how far ahead of the ego (None: the ego)
+        if start.low < 0 or start.high + (gap.high if gap else 0.0) > lane.length:
+            ahead = f" ({start.high} m + a gap of {gap.high} m)" if gap else ""
+            _fail(label, field, f"must start on the start lane, within 0 to {lane.length:.1f} m{ahead}", value)
+
+    if ego.start_edge not in lanes:
+        _fail(label, "ego.start_edge", f"not an edge of the {spec.road} road (edges: {edges})", list(ego.start_edge))
+    start_lane, start = lane_of("ego.start_lane", ego.start_edge, ego.start_lane), ego.start_position
+    for key, lane_id in ego.route_lanes.items():
+        if tuple(key.split(":")) not in lanes:
+            _fail(label, f"ego.route_lanes.{key}", f"not an edge 'from:to' of the {spec.road} road (edges: {edges})",
+                  key)
+        lane_of(f"ego.route_lanes.{key}", tuple(key.split(":")), lane_id)
+    on_lane("ego.start_position", start_lane, None, [start.low, start.high])
+    if traffic.leader is not None:
+        on_lane("traffic.leader.gap", start_lane, traffic.leader.gap, [traffic.leader.gap.low, traffic.leader.gap.high])
+    if traffic.cut_in is not None:  # the world drops a cut-in that has no lane beside the ego
+        beside = ego.start_lane + (-1 if traffic.cut_in.side == "left" else 1)
+        if not 0 <= beside < lanes[ego.start_edge]:
+            _fail(label, "traffic.cut_in.side", f"no lane on that side of start lane {ego.start_lane}",
+                  traffic.cut_in.side)
+        gap = traffic.cut_in.gap
+        on_lane("traffic.cut_in.gap", network.get_lane((*ego.start_edge, beside)), gap, [gap.low, gap.high])
+    # the ego should not run out of route in the scene: it drives at about its start speed from t = -warmup
+    need = max(MIN_ROUTE, ego.speed.high * (spec.warmup + spec.duration))
+    for index, goal in enumerate(ego.goals):
+        nodes = network.shortest_path(ego.start_edge[1], goal)  # the route's nodes, as `World` finds them
+        if not nodes and goal != ego.start_edge[1]:
+            _fail(label, f"ego.goals.{index}", f"not reachable from the start edge {':'.join(ego.start_edge)}", goal)
+        # the longest lane of each later edge: never shorter than the route, so no family that fits is refused
+        ahead = start_lane.length - start.high + sum(max(lane.length for lane in network.graph[a][b])
+                                                     for a, b in pairwise(nodes))
+        if ahead < need:
+            _fail(label, "ego.start_position", f"leaves a route of {ahead:.0f} m to goal {goal!r}, less than the "
+                  f"{need:.0f} m the ego drives at its top start speed in warmup + duration", [start.low, start.high])
 
 
 def _resolve(name_or_path: str | Path, kind: str):
@@ -95,7 +171,8 @@ def load_family(name_or_path: str | Path) -> FamilySpec:
     spec = _read(path, FamilySpec)
     stem = Path(str(path)).stem
     if spec.name != stem:
-        raise ScenarioError(f"{path}: field 'name': must equal the file name {stem!r} (value: {spec.name!r})")
+        _fail(path, "name", f"must equal the file name {stem!r}", spec.name)
+    _check_on_road(spec, path)
     return spec
 
 
@@ -107,7 +184,7 @@ def load_split(name_or_path: str | Path) -> SplitSpec:
         try:
             load_family(entry.family)
         except ScenarioError as error:
-            raise ScenarioError(f"{path}: field 'scenes.{index}.family': {error} (value: {entry.family!r})") from None
+            _fail(path, f"scenes.{index}.family", str(error), entry.family)
     return spec
 
 
@@ -117,7 +194,7 @@ def split_scenes(name_or_path: str | Path) -> list[SceneRef]:
     return [
         SceneRef(make_token(entry.family, seed), entry.family, seed)
         for entry in split.scenes
-        for seed in range(entry.first_seed, entry.first_seed + entry.count)
+        for seed in entry.seeds()
     ]
 
 

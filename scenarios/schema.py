@@ -2,20 +2,42 @@
 
 A family describes a distribution of scenes (road, traffic, drivers, ego start, route); a split lists
 families with seed ranges. Every scene is named by a stable token `<family>-<seed:06d>`.
+
+Checks that need the built road (edges, lanes, goals, where the ego starts) are in `load_family`.
 """
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 RoadKind = Literal["highway", "merge", "exit", "roundabout", "intersection", "two_way"]
 SignalState = Literal["green", "yellow", "red"]
+NAME = r"^[a-z][a-z0-9_]*$"  # a family's name: its file name, and the part of a token before the seed
+MAX_SEED = 999_999  # tokens write the seed with six digits
+MAX_COUNT = 100_000  # scenes per split entry
+EXIT_LENGTH = 100.0  # [m] the exit road's auxiliary lane (`simdrive.world.roads.exit_road` builds it)
+
+# TOML gives lists; strict mode would take only tuples (the items stay strict)
+FromList = Field(strict=False)
+
+
+class FieldError(ValueError):
+    """A check across fields that blames one field (dotted, relative to the model that raises it) and its
+    value; `_read` reports those instead of the whole model's table."""
+
+    def __init__(self, field: str, message: str, value):
+        super().__init__(message)
+        self.field, self.value = field, value
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: a value has the schema's TOML type (lax mode reads `true` as 1 and "10" as 10; an int is still
+    # a float); allow_inf_nan=False: every number is finite (inf or nan would pass unbounded fields and
+    # ranges and break the world later).
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Range(_Strict):
@@ -33,7 +55,9 @@ class Range(_Strict):
             if len(value) != 2:
                 raise ValueError(f"a range is [low, high], got {list(value)}")
             return {"low": value[0], "high": value[1]}
-        return value
+        if isinstance(value, dict | Range):
+            return value
+        raise ValueError("a range is a number or [low, high]")
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -162,11 +186,11 @@ class TrafficParams(_Strict):
 
 
 class EgoParams(_Strict):
-    start_edge: tuple[str, str]  # road-network edge (from node, to node) of the start lane
+    start_edge: Annotated[tuple[str, str], FromList]  # road-network edge (from node, to node) of the start lane
     start_lane: Annotated[int, Field(ge=0)] = 0
     start_position: Range = Range(low=100.0, high=100.0)  # [m] along the start lane
     speed: Range = Range(low=20.0, high=25.0)  # [m/s]
-    goals: tuple[str, ...]  # destination nodes; each scene draws one
+    goals: Annotated[tuple[str, ...], FromList]  # destination nodes; each scene draws one
     route_lanes: dict[str, int] = {}  # "from:to" -> lane id the route must take on that edge
     lane_change: bool = True  # whether the human reference driver may change lanes (MOBIL)
 
@@ -180,7 +204,7 @@ class EgoParams(_Strict):
 
 
 class FamilySpec(_Strict):
-    name: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]*$")]
+    name: Annotated[str, Field(pattern=NAME)]
     description: str
     road: RoadKind
     road_params: RoadParams = RoadParams()
@@ -192,25 +216,61 @@ class FamilySpec(_Strict):
     signals: SignalParams | None = None  # traffic lights (intersection roads only)
 
     @model_validator(mode="after")
-    def _signals_on_intersections(self):
+    def _fields_of_the_road(self):
         if self.signals is not None:
             if self.road != "intersection":
-                raise ValueError(f"signals need road = 'intersection', not {self.road!r}")
+                raise FieldError("road", "signals need road = 'intersection'", self.road)
             unknown = sorted(set(self.signals.approaches) - {"o0", "o1", "o2", "o3"})
             if unknown:
-                raise ValueError(f"signals.approaches: unknown approach {unknown[0]!r} (known: o0, o1, o2, o3)")
+                raise FieldError(f"signals.approaches.{unknown[0]}", "unknown approach (known: o0, o1, o2, o3)",
+                                 unknown[0])
         if self.traffic.oncoming is not None and self.road != "two_way":
-            raise ValueError("traffic.oncoming needs road = 'two_way'")
+            raise FieldError("traffic.oncoming", "needs road = 'two_way'", self.traffic.oncoming)
+        params = self.road_params
+        if self.road == "exit" and params.exit_position + EXIT_LENGTH >= params.length:
+            raise FieldError("road_params.exit_position", f"the exit lane ({EXIT_LENGTH:.0f} m from exit_position) "
+                             f"must end before the road's length {params.length}", params.exit_position)
         return self
 
 
 class SplitEntry(_Strict):
-    family: str
-    first_seed: Annotated[int, Field(ge=0)]
-    count: Annotated[int, Field(ge=1)]
+    family: str  # a packaged family's name
+    first_seed: Annotated[int, Field(ge=0, le=MAX_SEED)]
+    count: Annotated[int, Field(ge=1, le=MAX_COUNT)]
+
+    @field_validator("family")
+    @classmethod
+    def _plain_name(cls, family):
+        # scenes are named `<family>-<seed>` and looked up by name, so a path could never be found again
+        if not re.fullmatch(NAME, family):
+            raise ValueError("a family is given by its plain name (scenarios/families/<name>.toml), not a path")
+        return family
+
+    @model_validator(mode="after")
+    def _seeds_fit_tokens(self):
+        if self.first_seed + self.count - 1 > MAX_SEED:
+            raise FieldError("count", f"the last seed {self.first_seed + self.count - 1} is above {MAX_SEED} (tokens "
+                             "have six digits)", self.count)
+        return self
+
+    def seeds(self) -> range:
+        return range(self.first_seed, self.first_seed + self.count)
 
 
 class SplitSpec(_Strict):
     name: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_-]*$")]
     description: str
-    scenes: tuple[SplitEntry, ...]
+    scenes: Annotated[tuple[SplitEntry, ...], FromList]
+
+    @model_validator(mode="after")
+    def _each_scene_once(self):
+        if not self.scenes:  # here, not min_length: that one also fires, misleadingly, when an entry is bad
+            raise FieldError("scenes", "a split needs at least one [[scenes]] entry", [])
+        for index, entry in enumerate(self.scenes):
+            for earlier, other in enumerate(self.scenes[:index]):
+                seeds, others = entry.seeds(), other.seeds()
+                if other.family == entry.family and seeds.start < others.stop and others.start < seeds.stop:
+                    raise FieldError(f"scenes.{index}", f"seeds {seeds.start}-{seeds.stop - 1} of {entry.family!r} "
+                                     f"overlap scenes.{earlier} (seeds {others.start}-{others.stop - 1}): "
+                                     "a scene would count twice", entry.model_dump())
+        return self

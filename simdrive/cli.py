@@ -10,21 +10,33 @@ from simdrive.scenarios import ScenarioError
 
 
 def _cmd_scenarios_list(args) -> int:
+    """Every family and split; a broken file is listed with its error (one bad file hides nothing else)."""
     from collections import Counter
 
     from simdrive.scenarios import family_names, load_family, load_split, split_names, split_scenes
 
+    broken = 0
     print("families:")
     for name in family_names():
-        family = load_family(name)
+        try:
+            family = load_family(name)
+        except ScenarioError as error:
+            broken += 1
+            print(f"  {name:<16} error: {error}")
+            continue
         print(f"  {name:<16} {family.road:<13} {family.description}")
     print("splits:")
     for name in split_names():
-        scenes = split_scenes(name)
+        try:
+            scenes = split_scenes(name)
+        except ScenarioError as error:
+            broken += 1
+            print(f"  {name:<14} error: {error}")
+            continue
         per_family = Counter(scene.family for scene in scenes)
         detail = ", ".join(f"{family} {count}" for family, count in sorted(per_family.items()))
         print(f"  {name:<14} {len(scenes):>5} scenes  ({detail})  {load_split(name).description}")
-    return 0
+    return 1 if broken else 0
 
 
 def _cmd_scenarios_show(args) -> int:
@@ -98,16 +110,40 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
 def _settings(args):
+    from simdrive.eval.runner import EvalSetupError
     from simdrive.eval.settings import EvalSettings
 
     options = {"traffic": args.traffic}
-    for name in ("protocol", "endpoint", "comfort_feed", "max_start_points"):
+    for name in ("protocol", "endpoint", "comfort_feed", "max_start_points", "plan_time_limit", "scene_time_limit"):
         if getattr(args, name, None) is not None:
             options[name] = getattr(args, name)
     if getattr(args, "no_human_filter", False):
         options["human_filter"] = False
-    return EvalSettings(**options)
+    try:
+        return EvalSettings(**options)
+    except ValueError as error:
+        raise EvalSetupError(str(error)) from None
 
 
 def _cmd_eval(args) -> int:
@@ -121,6 +157,11 @@ def _cmd_eval(args) -> int:
     print(f"{args.agent} on {args.split}: EPDMS {summary.combined:.4f} over {summary.evaluated} scenes "
           f"({summary.invalid} invalid, {summary.dropped} dropped at cache time) in {summary.seconds:.1f} s "
           f"-> {summary.out}")
+    if summary.internal:  # the score is not the agent's: simdrive itself failed on these scenes
+        print(f"simdrive eval: error: {summary.internal} of {summary.evaluated} scenes failed inside simdrive, not "
+              f"in the agent (first: {summary.first_internal_error}); tracebacks in {summary.out / 'scenes'}",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -221,18 +262,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     def run_options(command, with_agent: bool):
         command.add_argument("--split", default="navtest-mini", help="split name (default navtest-mini)")
-        command.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+        command.add_argument("--workers", type=_positive_int, default=1, help="processes (default 1)")
         command.add_argument("--backend", choices=("local", "ray"), default="local",
                              help="local process pool or a Ray cluster (install simdrive[ray])")
         command.add_argument("--ray-address", default=None, help="Ray cluster address (default: a local instance)")
         command.add_argument("--cache-dir", default="cache", help="scene cache root (default cache/)")
         command.add_argument("--traffic", default=None, help="traffic engine: fast (default) or stock")
-        command.add_argument("--max-start-points", type=int, default=None, help="stage-two start points per side")
+        command.add_argument("--max-start-points", type=_positive_int, default=None,
+                             help="stage-two start points per side (at least 5)")
         if with_agent:
             command.add_argument("--agent", required=True, help="agent name or package.module:Class")
             command.add_argument("--protocol", choices=("two-stage", "closed-loop"), default="two-stage")
             command.add_argument("--out", default=None, help="run directory (default runs/<split>/<agent>)")
-            command.add_argument("--resume", action="store_true", help="keep finished scenes of an interrupted run")
+            command.add_argument("--resume", action="store_true",
+                                 help="keep the finished scenes of an earlier run of the same agent, settings and "
+                                      "code; redo the rest")
+            command.add_argument("--plan-time-limit", type=_positive_float, default=None,
+                                 help="[s] per plan call (default 10); beyond it the scene is invalid")
+            command.add_argument("--scene-time-limit", type=_positive_float, default=None,
+                                 help="[s] per scene for the agent's reset and plans, enforced by killing its "
+                                      "worker process (default 300)")
             command.add_argument("--no-human-filter", action="store_true", help="score stage one unfiltered")
             command.add_argument("--endpoint", choices=("planned", "simulated"), default="planned",
                                  help="x_hat of the stage-two weights (NAVSIM's code: planned)")
@@ -249,8 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser = commands.add_parser("collect", help="record the human driver on a split as a training dataset")
     collect_parser.add_argument("--split", default="navtrain", help="split name (default navtrain)")
     collect_parser.add_argument("--out", required=True, help="dataset folder (git-ignored, e.g. data/navtrain)")
-    collect_parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
-    collect_parser.add_argument("--limit", type=int, default=None, help="only the first N scenes")
+    collect_parser.add_argument("--workers", type=_positive_int, default=2, help="processes (default 2)")
+    collect_parser.add_argument("--limit", type=_positive_int, default=None, help="only the first N scenes")
     collect_parser.add_argument("--noise", nargs="+", default=(), metavar="KEY=VALUE",
                                 help="perception noise on the agent tokens (off by default): position_sigma, "
                                      "heading_sigma, miss_probability, range_limit")
@@ -288,10 +337,18 @@ FORWARDED = ("leaderboard", "regress", "render", "bench", "score")  # their own 
 
 
 def main(argv: list[str] | None = None) -> int:
+    import logging
+
     from simdrive.agents import AgentNotFound
     from simdrive.agents.diffvla.checkpoint import CheckpointError
+    from simdrive.eval.runner import EvalInterrupted, EvalSetupError
     from simdrive.world.traffic import UnknownEngine
 
+    if not logging.getLogger("simdrive").handlers:  # what is not a result goes to stderr, one line each
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("simdrive: %(message)s"))
+        logging.getLogger("simdrive").addHandler(handler)
+        logging.getLogger("simdrive").setLevel(logging.INFO)
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     if argv and argv[0] in FORWARDED:  # argparse's REMAINDER would not take a leading option such as --help
@@ -301,9 +358,12 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ScenarioError, AgentNotFound, UnknownEngine, CheckpointError) as error:
+    except (ScenarioError, AgentNotFound, UnknownEngine, CheckpointError, EvalSetupError) as error:
         print(f"simdrive: error: {error}", file=sys.stderr)
         return 2
+    except EvalInterrupted as interrupted:
+        print(f"simdrive: {interrupted}", file=sys.stderr)
+        return 128 + interrupted.signal_number
 
 
 if __name__ == "__main__":

@@ -62,3 +62,26 @@ def test_forwarded_commands_show_their_own_help(command, capsys):
         main([command, "--help"])
     assert stop.value.code == 0
     assert capsys.readouterr().out.startswith(f"usage: simdrive {command}")
+
+
+def test_scenarios_list_shows_a_broken_file_and_everything_else(tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import simdrive.scenarios as scenarios
+
+    from simdrive.cli import main
+
+    for kind in ("families", "splits"):
+        shutil.copytree(scenarios._data_dir(kind), tmp_path / kind)
+    (tmp_path / "families" / "broken_family.toml").write_bytes(b'name = "broken_family"\ndescription = "caf\xe9"\n')
+    monkeypatch.setattr(scenarios, "_data_dir", lambda kind: tmp_path / kind)
+    scenarios.load_family.cache_clear()
+    scenarios.load_split.cache_clear()
+    try:
+        assert main(["scenarios", "list"]) == 1
+    finally:
+        scenarios.load_family.cache_clear()
+        scenarios.load_split.cache_clear()
+    out = capsys.readouterr().out
+    assert "broken_family    error: " in out and "not UTF-8" in out
+    assert "highway_dense" in out and "navtest-mini      32 scenes" in out

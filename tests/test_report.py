@@ -352,3 +352,54 @@ def test_regress_rejects_bad_input(tmp_path, runs, capsys):
     assert exc.value.code == 2
     assert regress_main(["--baseline", str(tmp_path / "nope.csv"), "--candidate", str(tmp_path / "board.csv")]) == 2
     assert "nope.csv" in capsys.readouterr().err
+
+
+def test_regress_rejects_a_baseline_that_compares_nothing(tmp_path, runs, capsys):
+    write_leaderboard(runs, tmp_path / "board")
+    board = tmp_path / "board.csv"
+    header_only = tmp_path / "header_only.csv"
+    header_only.write_text(board.read_text(encoding="utf-8").splitlines()[0] + "\n", encoding="utf-8")
+    keys_only = tmp_path / "keys_only.csv"
+    pd.read_csv(board)[["rank", "split", "agent", "protocol", "human_filter"]].to_csv(keys_only, index=False)
+    for baseline, missing in ((header_only, "no entries"), (keys_only, "no score columns")):
+        assert regress_main(["--baseline", str(baseline), "--candidate", str(board)]) == 2
+        captured = capsys.readouterr()
+        assert "OK" not in captured.out
+        err = captured.err.strip().splitlines()
+        assert len(err) == 1 and str(baseline) in err[0] and missing in err[0], err
+
+
+def test_regress_reports_a_malformed_cell(tmp_path, runs, capsys):
+    write_leaderboard(runs, tmp_path / "board")
+    board = pd.read_csv(tmp_path / "board.csv", dtype=str, keep_default_na=False)
+    row = board.index[board["agent"] == "human"][0]
+    for column in ("extended_pdm_score_combined", "valid_scenes"):
+        bad_board = board.copy()
+        bad_board.loc[row, column] = "abc"
+        bad_board.to_csv(tmp_path / "bad.csv", index=False)
+        for args in (["--baseline", str(tmp_path / "board.csv"), "--candidate", str(tmp_path / "bad.csv")],
+                     ["--baseline", str(tmp_path / "bad.csv"), "--candidate", str(tmp_path / "board.csv")]):
+            assert regress_main(args) == 2
+            captured = capsys.readouterr()
+            err = captured.err.strip().splitlines()
+            assert captured.out == "" and len(err) == 1, captured
+            for part in (str(tmp_path / "bad.csv"), "malformed", "'abc'", column, "agent=human",
+                         "split=navtest-mini"):
+                assert part in err[0], (part, err[0])
+    # 'nan' (the csv module's NaN) and empty cells stay NaN, not malformed
+    nan_board = board.copy()
+    nan_board.loc[row, "two_frame_extended_comfort_stage_two"] = "nan"
+    nan_board.to_csv(tmp_path / "nan.csv", index=False)
+    assert regress_main(["--baseline", str(tmp_path / "board.csv"), "--candidate", str(tmp_path / "nan.csv")]) == 0
+
+
+def test_regress_reports_a_malformed_report_cell(tmp_path, capsys):
+    base = write_run(tmp_path, "base", [scene("a", "highway", 1.0)], agent="pdm_closed")
+    cand = write_run(tmp_path, "cand", [scene("a", "highway", 1.0)], agent="pdm_closed")
+    report = pd.read_csv(cand / "report.csv", dtype=str, keep_default_na=False)
+    report.loc[report["token"] == COMBINED_TOKEN, "score"] = "abc"
+    report.to_csv(cand / "report.csv", index=False)
+    assert regress_main(["--baseline", str(base / "report.csv"), "--candidate", str(cand / "report.csv")]) == 2
+    err = capsys.readouterr().err
+    for part in (str(cand / "report.csv"), "malformed", "'abc'", "score", f"token={COMBINED_TOKEN}"):
+        assert part in err, (part, err)

@@ -1,7 +1,10 @@
-"""The evaluation runner: isolation of failing agents, resume after SIGKILL, determinism, backends."""
+"""The evaluation runner: isolation of failing agents, hard limits, checked resume, interruption, set-up
+errors, determinism, backends. The agents that misbehave live here."""
 
+import ctypes
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -103,8 +106,99 @@ def _rows(out):
         return {row["token"]: row for row in csv.DictReader(stream)}
 
 
+def _constant_velocity(observation):
+    speed = float(observation["ego_history"][-1, 3])
+    return Trajectory(np.c_[speed * 0.5 * np.arange(1, 9), np.zeros(8), np.zeros(8)])
+
+
+class OnHighway(Agent):
+    """Constant velocity, except on the highway scene, where `misbehave` runs instead."""
+
+    inputs = frozenset({"ego_history"})
+
+    def reset(self, scene):
+        self.scene = scene
+
+    def plan(self, observation):
+        if self.scene.family == "highway_sparse":
+            self.misbehave()
+        return _constant_velocity(observation)
+
+
+class NativeHangAgent(OnHighway):
+    """Hangs in C code holding the GIL, with SIGALRM blocked: no in-process limit can stop it."""
+
+    name = "native_hang"
+
+    def misbehave(self):
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+        ctypes.PyDLL(None).sleep(1000)
+
+
+class TimeoutCatchingAgent(OnHighway):
+    name = "timeout_catching"
+
+    def misbehave(self):
+        while True:
+            try:
+                time.sleep(100)
+            except TimeoutError:
+                pass
+
+
+class OwnAlarmAgent(OnHighway):
+    """Installs its own SIGALRM handler (which silently disarms the per-plan limit), then sleeps."""
+
+    name = "own_alarm"
+
+    def misbehave(self):
+        signal.signal(signal.SIGALRM, lambda *_: None)
+        time.sleep(1000)
+
+
+class ResetHangAgent(OnHighway):
+    name = "reset_hang"
+
+    def reset(self, scene):
+        super().reset(scene)
+        if scene.family == "highway_sparse":
+            TimeoutCatchingAgent.misbehave(self)
+
+    def misbehave(self):
+        pass
+
+
+class ExitingAgent(OnHighway):
+    name = "exiting"
+
+    def misbehave(self):
+        sys.exit(4)
+
+
+class InterruptingAgent(OnHighway):
+    name = "interrupting"
+
+    def misbehave(self):
+        raise KeyboardInterrupt
+
+
+class ResetRaisingAgent(Agent):
+    name = "reset_raising"
+
+    def reset(self, scene):
+        raise ValueError("no map for this scene")
+
+
+class BrokenConstructorAgent(Agent):
+    name = "broken_constructor"
+
+    def __init__(self):
+        raise RuntimeError("weights missing")
+
+
 @pytest.mark.parametrize("agent, reason", [
     ("tests.test_runner:RaisingAgent", "agent raised RuntimeError: boom"),
+    ("tests.test_runner:ResetRaisingAgent", "agent reset raised ValueError: no map for this scene"),
     ("tests.test_runner:NaNAgent", "plan contains NaN or inf"),
     ("tests.test_runner:WrongShapeAgent", "plan has shape (5, 2), expected (8, 3)"),
     ("tests.test_runner:SlowAgent", "timeout: 2 plans took longer than 2 s each"),  # orig and prev, batched
@@ -118,12 +212,37 @@ def test_failing_agents_make_their_scenes_invalid_and_the_run_goes_on(agent, rea
     assert float(rows["extended_pdm_score_combined"]["score"]) == 0.0
 
 
-def test_a_crashed_worker_fails_only_its_scene(split, cache_root, tmp_path):
-    _evaluate("tests.test_runner:HighwayCrashAgent", split, cache_root, tmp_path / "run", workers=2)
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_crashed_worker_fails_only_its_scene(workers, split, cache_root, tmp_path):
+    _evaluate("tests.test_runner:HighwayCrashAgent", split, cache_root, tmp_path / "run", workers=workers)
     rows = _rows(tmp_path / "run")
     assert rows["highway_sparse-001000"]["valid"] == "False"
-    assert "worker process died" in rows["highway_sparse-001000"]["error"]
+    assert rows["highway_sparse-001000"]["error"] == "scene worker process died (exit status 3)"
     assert rows["intersection-001000"]["valid"] == "True" and rows["roundabout-001000"]["valid"] == "True"
+
+
+HARD_LIMIT = EvalSettings(max_start_points=5, plan_time_limit=1.0, scene_time_limit=8.0)
+
+
+@pytest.mark.parametrize("agent", ["NativeHangAgent", "TimeoutCatchingAgent", "OwnAlarmAgent", "ResetHangAgent"])
+def test_a_hang_no_in_process_limit_stops_costs_only_its_scene(agent, split, cache_root, tmp_path):
+    summary = run_eval(f"tests.test_runner:{agent}", split, HARD_LIMIT, out=tmp_path / "run", cache_root=cache_root,
+                       workers=2)
+    rows = _rows(tmp_path / "run")
+    assert summary.evaluated == 3 and summary.invalid == 1 and summary.internal == 0
+    assert rows["highway_sparse-001000"]["error"] == "scene took longer than 8 s: its worker process was killed"
+    assert rows["intersection-001000"]["valid"] == "True" and rows["roundabout-001000"]["valid"] == "True"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("agent, reason", [("ExitingAgent", "agent raised SystemExit: 4"),
+                                           ("InterruptingAgent", "agent raised KeyboardInterrupt: ")])
+def test_sys_exit_and_keyboard_interrupt_in_an_agent_are_its_failures(agent, reason, workers, split, cache_root,
+                                                                       tmp_path):
+    summary = _evaluate(f"tests.test_runner:{agent}", split, cache_root, tmp_path / "run", workers=workers)
+    rows = _rows(tmp_path / "run")
+    assert summary.invalid == 1 and rows["highway_sparse-001000"]["error"] == reason
+    assert rows["roundabout-001000"]["valid"] == "True"
 
 
 def test_reports_are_byte_identical_across_workers_and_repeats(split, cache_root, tmp_path):
@@ -248,3 +367,170 @@ def test_stage_two_pairs_now_and_prev_starts_and_scores_their_comfort(split, cac
     reference = cache.reference("orig", frame.inputs)
     assert reference.objects is frame.inputs.objects and reference.map is frame.inputs.map
     assert np.array_equal(reference.ego.x, cache.references["orig"].x)
+
+
+@pytest.fixture(scope="module")
+def fresh(split, cache_root, tmp_path_factory):
+    """Reports of fresh runs, by (agent, protocol), to compare resumed runs with byte for byte."""
+    reports = {}
+
+    def report(agent, protocol="two-stage"):
+        if (agent, protocol) not in reports:
+            out = tmp_path_factory.mktemp("fresh")
+            run_eval(agent, split, EvalSettings(max_start_points=5, protocol=protocol), out=out, cache_root=cache_root)
+            reports[agent, protocol] = (out / "report.csv").read_bytes()
+        return reports[agent, protocol]
+    return report
+
+
+def _scene_identities(out):
+    return {path.stem: json.loads(path.read_text())["identity"] for path in (Path(out) / "scenes").glob("*.json")}
+
+
+@pytest.mark.parametrize("first, then", [
+    (("constant_velocity", "two-stage"), ("human", "two-stage")),  # another agent's folder
+    (("constant_velocity", "two-stage"), ("constant_velocity", "closed-loop")),  # other settings
+])
+def test_resume_redoes_what_another_agent_or_other_settings_left(first, then, split, cache_root, fresh, tmp_path):
+    out = tmp_path / "run"
+    run_eval(first[0], split, EvalSettings(max_start_points=5, protocol=first[1]), out=out, cache_root=cache_root)
+    summary = run_eval(then[0], split, EvalSettings(max_start_points=5, protocol=then[1]), out=out,
+                       cache_root=cache_root, resume=True)
+    assert summary.evaluated == 3
+    assert {(i["agent"], i["settings"]["protocol"]) for i in _scene_identities(out).values()} == {then}
+    assert (out / "report.csv").read_bytes() == fresh(*then)
+    assert json.loads((out / "metadata.json").read_text())["identity"]["agent"] == then[0]
+
+
+def test_resume_redoes_unreadable_and_internally_failed_scenes(split, cache_root, fresh, tmp_path, monkeypatch):
+    from simdrive.eval import runner
+
+    out = tmp_path / "run"
+    built = runner.get_or_build
+
+    def failing(directory, scene, settings):
+        if scene.family == "intersection":
+            raise OSError("disk went away")
+        return built(directory, scene, settings)
+
+    monkeypatch.setattr(runner, "get_or_build", failing)  # forked workers inherit it
+    summary = run_eval("constant_velocity", split, EvalSettings(max_start_points=5), out=out, cache_root=cache_root)
+    assert summary.internal == 1 and summary.first_internal_error == "internal error: OSError: disk went away"
+    failed = json.loads((out / "scenes" / "intersection-001000.json").read_text())
+    assert failed["internal"] and "Traceback" in failed["traceback"] and "disk went away" in failed["traceback"]
+    monkeypatch.setattr(runner, "get_or_build", built)  # the cause is fixed
+    truncated = out / "scenes" / "roundabout-001000.json"
+    truncated.write_text(truncated.read_text()[:40])
+    kept = (out / "scenes" / "highway_sparse-001000.json").read_bytes()
+    summary = run_eval("constant_velocity", split, EvalSettings(max_start_points=5), out=out, cache_root=cache_root,
+                       resume=True)
+    assert summary.internal == 0 and summary.invalid == 0
+    assert (out / "scenes" / "highway_sparse-001000.json").read_bytes() == kept
+    assert (out / "report.csv").read_bytes() == fresh("constant_velocity")
+
+
+def test_a_corrupt_scene_cache_entry_is_rebuilt(split, cache_root, fresh, tmp_path):
+    from simdrive.eval.cache import cache_dir, load
+
+    root = tmp_path / "cache"
+    shutil.copytree(cache_root, root)
+    directory = cache_dir(root, split, split_scenes(split), EvalSettings(max_start_points=5))
+    entries = sorted(directory.glob("*.pkl"))
+    assert len(entries) == 3
+    entries[0].write_bytes(entries[0].read_bytes()[:1000])  # truncated
+    entries[1].write_bytes(b"not a pickle at all")
+    summary = run_eval("constant_velocity", split, EvalSettings(max_start_points=5), out=tmp_path / "run",
+                       cache_root=str(root))
+    assert summary.invalid == 0
+    assert (tmp_path / "run" / "report.csv").read_bytes() == fresh("constant_velocity")
+    assert all(load(directory, path.stem) is not None for path in entries)
+
+
+def _children(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(child) for child in path.read_text().split()] if path.exists() else []
+
+
+def _alive(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "State:\tZ" not in status
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads worker pids from /proc (Linux)")
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
+def test_stopping_the_main_process_leaves_no_worker_alive(how, split, cache_root, tmp_path):
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "simdrive.cli", "eval", "--agent", "tests.test_runner:SlowButFine", "--split",
+               split, "--max-start-points", "5", "--workers", "2", "--out", str(out), "--cache-dir", cache_root]
+    root = Path(__file__).resolve().parents[1]
+    process = subprocess.Popen(command, cwd=root, stderr=subprocess.PIPE, text=True,
+                               env={**os.environ, "SIMDRIVE_NO_PROGRESS": "1", "PYTHONPATH": str(root)},
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal
+    deadline = time.time() + 240
+    while time.time() < deadline and not list((out / "scenes").glob("*.json")):
+        time.sleep(0.1)
+    workers = _children(process.pid)
+    assert len(workers) == 2
+    process.send_signal(how)
+    _, stderr = process.communicate(timeout=30)
+    time.sleep(5)
+    assert not [pid for pid in workers if _alive(pid)]
+    if how != signal.SIGKILL:
+        assert process.returncode == 128 + how
+        assert stderr.strip().splitlines()[-1].startswith("simdrive: interrupted: ")
+        assert "Traceback" not in stderr
+    assert list((out / "scenes").glob("*.json"))  # finished scenes are kept
+
+
+def test_setup_errors_stop_the_run_before_any_work(split, tmp_path, capsys, monkeypatch):
+    from simdrive.cli import main
+
+    monkeypatch.setenv("SIMDRIVE_NO_PROGRESS", "1")
+    cache = tmp_path / "cache"
+    base = ["eval", "--split", split, "--cache-dir", str(cache), "--out", str(tmp_path / "run")]
+    for arguments, message in [
+        (["--agent", "no_such_agent"], "unknown agent 'no_such_agent'; known: constant_velocity, diffvla"),
+        (["--agent", "tests.test_runner:BrokenConstructorAgent"],
+         "could not be constructed: RuntimeError: weights missing"),
+        (["--agent", "constant_velocity", "--traffic", "bogus"], "unknown traffic engine 'bogus'; known: fast, stock"),
+        (["--agent", "constant_velocity", "--max-start-points", "2"], "max_start_points must be at least"),
+    ]:
+        assert main(base + arguments) == 2
+        error = capsys.readouterr().err.strip()
+        assert message in error and len(error.splitlines()) == 1
+    assert not list(cache.rglob("*.pkl")) and not list(tmp_path.rglob("scenes/*.json"))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert main(["eval", "--agent", "constant_velocity", "--split", split, "--cache-dir", str(blocker / "c")]) == 2
+    assert f"--cache-dir {blocker / 'c'} is not writable: Not a directory" in capsys.readouterr().err
+    assert main(base[:-1] + [str(blocker), "--agent", "constant_velocity"]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_a_second_evaluation_into_the_same_folder_is_refused(split, cache_root, tmp_path):
+    from simdrive.eval.runner import EvalSetupError
+
+    out = tmp_path / "run"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
+                               "from simdrive.eval.runner import _run_lock\n"
+                               f"with _run_lock(Path({str(out)!r})):\n print('held', flush=True); time.sleep(60)"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(EvalSetupError, match=f"in use by another evaluation \\(pid {holder.pid}\\)"):
+            _evaluate("constant_velocity", split, cache_root, out)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert _evaluate("constant_velocity", split, cache_root, out).evaluated == 3  # free again once it is gone
+
+
+def test_an_unreachable_ray_address_fails_at_once(split, cache_root, tmp_path):
+    from simdrive.eval.runner import EvalSetupError
+
+    with pytest.raises(EvalSetupError, match="--ray-address 127.0.0.1:9: cannot connect"):
+        _evaluate("constant_velocity", split, cache_root, tmp_path / "run", backend="ray", ray_address="127.0.0.1:9")

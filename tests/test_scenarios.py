@@ -123,3 +123,182 @@ def test_wheel_ships_scenario_files(tmp_path):
     assert "simdrive/scenarios/splits/navtest-mini.toml" in names
     assert {"simdrive/agents/registry.py", "simdrive/world/world.py"} <= names
     assert "simdrive/metrics/__init__.py" in names
+
+
+def _error(path, loader=load_family) -> str:
+    """The one-line ScenarioError that loading `path` gives."""
+    with pytest.raises(ScenarioError) as caught:
+        loader(str(path))
+    message = str(caught.value)
+    assert "\n" not in message and str(path) in message
+    return message
+
+
+def _family(tmp_path, edit, name="highway_sparse"):
+    text = (ROOT / "scenarios" / "families" / f"{name}.toml").read_text()
+    changed = edit(text)
+    assert changed != text, "the edit must change the file"
+    return _write(tmp_path, changed, f"{name}.toml")
+
+
+START = "start_position = [150.0, 250.0]"
+
+
+@pytest.mark.parametrize("name, edit, field, value, says", [
+    # names the road does not have
+    ("highway_sparse", lambda t: t.replace('start_edge = ["0", "1"]', 'start_edge = ["0", "9"]'),
+     "ego.start_edge", "['0', '9']", "not an edge"),
+    ("highway_sparse", lambda t: t.replace("start_lane = 1", "start_lane = 3"), "ego.start_lane", "3", "3 lanes"),
+    ("highway_sparse", lambda t: t.replace('goals = ["1"]', 'goals = ["1", "2"]'), "ego.goals.1", "'2'",
+     "not reachable"),
+    ("roundabout", lambda t: t.replace('"wxr"]', '"nowhere"]'), "ego.goals.2", "'nowhere'", "not reachable"),
+    ("intersection", lambda t: t.replace('start_edge = ["o0", "ir0"]', 'start_edge = ["o0", "ir1"]'),
+     "ego.start_edge", "['o0', 'ir1']", "not an edge"),
+    ("exit", lambda t: t.replace('"1:2" = 3', '"1:2" = 4'), "ego.route_lanes.1:2", "4", "4 lanes"),
+    ("exit", lambda t: t.replace('"1:2" = 3', '"1:2" = -1'), "ego.route_lanes.1:2", "-1", "4 lanes"),
+    ("exit", lambda t: t.replace('"1:2" = 3', '"1:9" = 3'), "ego.route_lanes.1:9", "'1:9'", "not an edge"),
+    # starts off the road, or too close to the route's end
+    ("highway_sparse", lambda t: t.replace(START, "start_position = [150.0, 2500.0]"), "ego.start_position",
+     "2500.0", "on the start lane"),
+    ("highway_sparse", lambda t: t.replace(START, "start_position = -5.0"), "ego.start_position", "-5.0",
+     "on the start lane"),
+    ("highway_sparse", lambda t: t.replace(START, "start_position = [1900.0, 1990.0]"), "ego.start_position",
+     "1990.0", "route"),
+    ("intersection", lambda t: t.replace("start_position = [30.0, 50.0]", "start_position = 95.0"),
+     "ego.start_position", "95.0", "route"),
+    ("two_way", lambda t: t.replace("gap = [30.0, 45.0]", "gap = [30.0, 2900.0]"), "traffic.leader.gap", "2900.0",
+     "on the start lane"),
+    ("highway_hard", lambda t: t.replace("start_lane = 1", "start_lane = 0"), "traffic.cut_in.side", "'left'",
+     "no lane"),
+    # an exit lane that does not fit on the road
+    ("exit", lambda t: t.replace("exit_position = 400.0", "exit_position = 1450.0"), "road_params.exit_position",
+     "1450.0", "length"),
+])
+def test_family_must_fit_its_road(tmp_path, name, edit, field, value, says):
+    message = _error(_family(tmp_path, edit, name))
+    assert f"field '{field}'" in message and value in message and says in message, message
+
+
+@pytest.mark.parametrize("edit, field, value", [
+    (lambda t: t.replace("speed = [22.0, 28.0]", "speed = [22.0, inf]"), "traffic.speed.high", "inf"),
+    (lambda t: t.replace("speed = [22.0, 28.0]", "speed = nan"), "traffic.speed.low", "nan"),
+    (lambda t: t.replace("speed = [22.0, 27.0]", "speed = [-inf, 27.0]"), "ego.speed.low", "-inf"),
+    (lambda t: t.replace(START, "start_position = [150.0, inf]"), "ego.start_position.high", "inf"),
+    (lambda t: t.replace("density = 10.0", "density = nan"), "traffic.density", "nan"),
+    (lambda t: t.replace("spawn_ahead = 100.0", "spawn_ahead = inf"), "traffic.spawn_ahead", "inf"),
+    (lambda t: t.replace("length = 2000.0", "length = nan"), "road_params.length", "nan"),
+    (lambda t: t.replace("duration = 12.0", "duration = nan"), "duration", "nan"),
+    (lambda t: t.replace("politeness = [0.0, 0.5]", "politeness = [nan, 0.5]"), "traffic.mobil.politeness.low",
+     "nan"),
+])
+def test_every_number_is_finite(tmp_path, edit, field, value):
+    message = _error(_family(tmp_path, edit))
+    assert f"field '{field}'" in message and f"(value: {value})" in message and "finite" in message, message
+    assert "below" not in message  # not the misleading "range high nan is below low nan"
+
+
+@pytest.mark.parametrize("edit, field, value", [
+    (lambda t: t.replace("density = 10.0", "density = true"), "traffic.density", "True"),
+    (lambda t: t.replace("density = 10.0", 'density = "10"'), "traffic.density", "'10'"),
+    (lambda t: t.replace("lanes = 3", "lanes = true"), "road_params.lanes", "True"),
+    (lambda t: t.replace("lanes = 3", "lanes = 3.5"), "road_params.lanes", "3.5"),
+    (lambda t: t.replace("start_lane = 1", "start_lane = false"), "ego.start_lane", "False"),
+    (lambda t: t.replace("speed = [22.0, 28.0]", "speed = [true, 28.0]"), "traffic.speed.low", "True"),
+    (lambda t: t.replace("speed = [22.0, 28.0]", "speed = true"), "traffic.speed", "True"),
+    (lambda t: t + "lane_change = 1\n", "ego.lane_change", "1"),
+])
+def test_numbers_and_booleans_are_not_mixed_up(tmp_path, edit, field, value):
+    message = _error(_family(tmp_path, edit))
+    assert f"field '{field}'" in message and f"(value: {value})" in message, message
+
+
+def test_integers_are_numbers(tmp_path):
+    path = _family(tmp_path, lambda t: t.replace("density = 10.0", "density = 10").replace(START,
+                                                                                          "start_position = 200"))
+    family = load_family(str(path))
+    assert family.traffic.density == 10.0 and family.ego.start_position.high == 200.0
+
+
+SPLIT_HEAD = 'name = "x"\ndescription = ""\n'
+
+
+def _entry(family='"highway_sparse"', first_seed="1000", count="5"):
+    return f"[[scenes]]\nfamily = {family}\nfirst_seed = {first_seed}\ncount = {count}\n"
+
+
+@pytest.mark.parametrize("body, field, value, says", [
+    (_entry(count="1e8"), "scenes.0.count", "100000000.0", "integer"),
+    (_entry(count="100000000"), "scenes.0.count", "100000000", "100000"),
+    (_entry(count="0"), "scenes.0.count", "0", "1"),
+    (_entry(first_seed="-1"), "scenes.0.first_seed", "-1", "0"),
+    (_entry(first_seed="1000000"), "scenes.0.first_seed", "1000000", "999999"),
+    (_entry(first_seed="999998", count="5"), "scenes.0.count", "5", "999999"),
+    (_entry(count="true"), "scenes.0.count", "True", "integer"),
+    (_entry(first_seed="1000.0"), "scenes.0.first_seed", "1000.0", "integer"),
+    (_entry('"families/highway_sparse.toml"'), "scenes.0.family", "'families/highway_sparse.toml'", "plain"),
+    (_entry('"highway_sparse.toml"'), "scenes.0.family", "'highway_sparse.toml'", "plain"),
+    (_entry('"/tmp/highway_sparse"'), "scenes.0.family", "'/tmp/highway_sparse'", "plain"),
+    ("scenes = []\n", "scenes", "[]", "at least one"),
+    (_entry() + _entry('"merge"') + _entry(first_seed="1004", count="10"), "scenes.2", "1004", "scenes.0"),
+    (_entry(first_seed="1000", count="50") + _entry(first_seed="1010", count="1"), "scenes.1", "1010", "scenes.0"),
+])
+def test_bad_splits_give_one_clear_line(tmp_path, body, field, value, says):
+    message = _error(_write(tmp_path, SPLIT_HEAD + body, "x.toml"), load_split)
+    assert f"field '{field}'" in message and value in message and says in message, message
+    assert "more" not in message  # one mistake, one error (no knock-on "at least one entry")
+
+
+def test_split_may_list_a_family_twice_with_disjoint_seeds(tmp_path):
+    path = _write(tmp_path, SPLIT_HEAD + _entry(count="5") + _entry('"merge"') + _entry(first_seed="1005"), "x.toml")
+    assert [s.seed for s in split_scenes(str(path)) if s.family == "highway_sparse"] == list(range(1000, 1010))
+
+
+@pytest.mark.parametrize("loader", [load_family, load_split])
+def test_unreadable_files_give_a_scenario_error(tmp_path, loader):
+    path = tmp_path / "highway_sparse.toml"
+    path.write_bytes(GOOD.encode().replace(b"Three-lane", b"Three\xff-lane"))
+    assert "UTF-8" in _error(path, loader)
+    folder = tmp_path / "folder" / "highway_sparse.toml"
+    folder.mkdir(parents=True)
+    assert "cannot be read" in _error(folder, loader)
+    deep = _write(tmp_path / "folder", "a = " + "[" * 5000 + "]" * 5000, "deep.toml")
+    assert "not valid TOML" in _error(deep, loader)
+
+
+def test_any_file_content_gives_a_scenario_error_or_a_family(tmp_path):
+    """Truncations and byte noise: the loaders raise ScenarioError, never another exception type."""
+    import random
+
+    rng = random.Random(0)
+    cuts = [GOOD[:end] for end in range(0, len(GOOD), 17)]
+    noise = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 80))) for _ in range(40)]
+    for index, content in enumerate([c.encode() for c in cuts] + noise):
+        path = tmp_path / str(index) / "highway_sparse.toml"
+        path.parent.mkdir()
+        path.write_bytes(content)
+        try:
+            load_family(str(path))
+        except ScenarioError as error:
+            assert str(path) in str(error) and "\n" not in str(error)
+
+
+def test_shipped_scenes_are_unchanged():
+    assert {name: len(split_scenes(name)) for name in split_names()} == {
+        "navhard": 200, "navtest": 300, "navtest-mini": 32, "navtrain": 2100}
+
+
+def test_a_broken_packaged_file_is_named(tmp_path, monkeypatch):
+    """Listing goes through names: a broken packaged family is a ScenarioError naming it, also via a split."""
+    import simdrive.scenarios as scenarios
+
+    for kind in ("families", "splits"):
+        (tmp_path / kind).mkdir()
+    broken = tmp_path / "families" / "broken_family.toml"
+    broken.write_bytes(b"name = \"broken_family\"\ndescription = \"caf\xe9\"\n")
+    (tmp_path / "splits" / "uses_broken.toml").write_text(SPLIT_HEAD + _entry('"broken_family"'))
+    monkeypatch.setattr(scenarios, "_data_dir", lambda kind: tmp_path / kind)
+    assert scenarios.family_names() == ["broken_family"]
+    with pytest.raises(ScenarioError, match=f"^{broken}: not UTF-8"):
+        scenarios.load_family("broken_family")
+    with pytest.raises(ScenarioError, match=r"uses_broken.toml: field 'scenes.0.family': .*broken_family.toml: not"):
+        scenarios.load_split("uses_broken")

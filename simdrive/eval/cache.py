@@ -12,6 +12,7 @@ so a stale cache is never used.
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
 import tempfile
@@ -32,6 +33,7 @@ FRAME_STEPS = 40
 PREV_STEP = -5
 CACHE_FORMAT = 2
 REFERENCE_AGENT = "pdm_closed"
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -145,14 +147,19 @@ def save(cache: SceneCache, directory: Path) -> None:
 
 
 def load(directory: Path, token: str) -> SceneCache | None:
+    """The cached scene, or None if there is none usable: missing, of another format, or unreadable (a
+    truncated or corrupt file is a miss, rebuilt and overwritten)."""
     path = Path(directory) / f"{token}.pkl"
     if not path.is_file():
         return None
-    with path.open("rb") as stream:
-        payload = pickle.load(stream)
-    if payload.get("format") != CACHE_FORMAT:
+    try:
+        with path.open("rb") as stream:
+            payload = pickle.load(stream)
+        cache = payload["cache"] if payload.get("format") == CACHE_FORMAT else None
+    except Exception as error:  # noqa: BLE001 - unpickling garbage can raise almost anything
+        log.warning("scene cache %s is unreadable (%s: %s): rebuilding it", path, type(error).__name__, error)
         return None
-    return payload["cache"]
+    return cache if isinstance(cache, SceneCache) and cache.token == token else None
 
 
 def get_or_build(directory: Path, scene: SceneRef, settings: EvalSettings) -> SceneCache:

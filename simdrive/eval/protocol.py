@@ -66,16 +66,33 @@ def _checked(plan) -> Trajectory:
     return Trajectory(poses)
 
 
+def _agent_errors() -> tuple[type[BaseException], ...]:
+    """What counts as the agent's own failure. `sys.exit()` never means "stop the benchmark"; KeyboardInterrupt
+    only comes from the agent inside a supervised worker (its own process group, out of the terminal's reach)."""
+    from simdrive.eval.workers import in_worker
+
+    return (Exception, SystemExit, KeyboardInterrupt) if in_worker() else (Exception, SystemExit)
+
+
+@contextmanager
+def _agent_call(what: str, time_limit: float, frames: int = 1):
+    """Runs the agent's code: its exceptions and timeouts become an AgentFailure naming `what` it was doing."""
+    try:
+        with _time_limit(time_limit, frames):
+            yield
+    except TimeoutError as error:
+        raise AgentFailure(f"timeout: {error}") from None
+    except AgentFailure:
+        raise
+    except _agent_errors() as error:
+        raise AgentFailure(f"agent {what}raised {type(error).__name__}: {error}") from None
+
+
 def call_agent_batch(agent: Agent, observations: list[dict], time_limit: float) -> list[Trajectory]:
     """Plans for several independent frames in one `plan_batch` call (batched inference), each checked; the
     time limit is per frame."""
-    try:
-        with _time_limit(time_limit, len(observations)):
-            plans = list(agent.plan_batch(observations))
-    except TimeoutError as error:
-        raise AgentFailure(f"timeout: {error}") from None
-    except Exception as error:  # the agent's own failure, whatever it is
-        raise AgentFailure(f"agent raised {type(error).__name__}: {error}") from None
+    with _agent_call("", time_limit, len(observations)):
+        plans = list(agent.plan_batch(observations))
     if len(plans) != len(observations):
         raise AgentFailure(f"plan_batch returned {len(plans)} plans for {len(observations)} frames")
     return [_checked(plan) for plan in plans]
@@ -83,14 +100,14 @@ def call_agent_batch(agent: Agent, observations: list[dict], time_limit: float) 
 
 def call_agent(agent: Agent, observation: dict, time_limit: float) -> Trajectory:
     """One plan, checked: a Trajectory (or array) of shape (8, 3), finite, within the time limit."""
-    try:
-        with _time_limit(time_limit):
-            plan = agent.plan(observation)
-    except TimeoutError as error:
-        raise AgentFailure(f"timeout: {error}") from None
-    except Exception as error:  # the agent's own failure, whatever it is
-        raise AgentFailure(f"agent raised {type(error).__name__}: {error}") from None
+    with _agent_call("", time_limit):
+        plan = agent.plan(observation)
     return _checked(plan)
+
+
+def reset_agent(agent: Agent, scene: SceneInfo, time_limit: float) -> None:
+    with _agent_call("reset ", time_limit):
+        agent.reset(scene)
 
 
 @dataclass(frozen=True)
@@ -127,7 +144,7 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings) -> m
     """The scene's EPDMS under `settings.protocol`; an agent failure gives an invalid scene with its reason."""
     extra = {"scenario": cache.family, "seed": cache.seed, "agent": agent.name}
     try:
-        agent.reset(SceneInfo(cache.token, cache.family, cache.seed))
+        reset_agent(agent, SceneInfo(cache.token, cache.family, cache.seed), settings.plan_time_limit)
         orig, prev = plan_frames(agent, [cache.world(0), cache.world(PREV_STEP)], cache, settings)
         human = cache.human_scores if settings.human_filter else (None, None)
         s_orig, s_prev = metrics.score_pair(

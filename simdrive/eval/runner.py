@@ -11,25 +11,51 @@ Outputs in the run directory:
 from __future__ import annotations
 
 import csv
+import fcntl
+import hashlib
+import inspect
 import json
+import logging
 import math
 import os
 import platform
+import signal
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
+from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
 from simdrive import metrics
+from simdrive.eval import workers as supervised
 from simdrive.eval.cache import cache_dir, get_or_build
-from simdrive.eval.settings import EvalSettings, code_version
+from simdrive.eval.settings import EvalSettings, code_version, source_version
 from simdrive.scenarios import SceneRef, split_scenes
+
+log = logging.getLogger(__name__)
+
+# [s] building one scene's cache: simdrive's own code, which takes 2-10 s; the bound only catches a hang
+CACHE_TIME_LIMIT = 1800.0
+
+
+class EvalSetupError(ValueError):
+    """The evaluation cannot start; the message is one line naming what is wrong."""
+
+
+class EvalInterrupted(Exception):
+    """Ctrl-C or SIGTERM: the workers were stopped; finished scenes are kept for `--resume`."""
+
+    def __init__(self, out: Path, finished: int, total: int, signal_number: int):
+        super().__init__(f"interrupted: {finished} of {total} scenes finished in {out} (`--resume` goes on from there)")
+        self.signal_number = signal_number
+
 
 _AGENTS: dict[str, object] = {}
 
@@ -64,8 +90,9 @@ def _result_from(payload: dict) -> metrics.SceneResult:
                                error=payload["error"], extra=payload["extra"])
 
 
-def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cache_root: str, out: str) -> dict:
-    """One scene, in whichever process runs it: build or load its cache, evaluate, write the result."""
+def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cache_root: str) -> dict:
+    """One scene, in whichever process runs it: build or load its cache, evaluate; the parent writes the result.
+    The agent's part has its own hard limit (the worker is killed past it)."""
     from simdrive.eval.protocol import evaluate_scene
 
     started = time.perf_counter()
@@ -74,15 +101,19 @@ def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cach
     if cache.dropped:
         payload = {"token": scene.token, "dropped": cache.dropped}
     else:
+        supervised.limit(settings.scene_time_limit, "agent")
         payload = _result_payload(evaluate_scene(_agent(agent_name), cache, settings))
     payload["timing"] = {"cache_s": cached - started, "evaluate_s": time.perf_counter() - cached}
-    _write_json(Path(out) / "scenes" / f"{scene.token}.json", payload)
     return payload
 
 
 def build_cache_task(scene: SceneRef, settings: EvalSettings, cache_root: str) -> dict:
     cache = get_or_build(Path(cache_root), scene, settings)
     return {"token": scene.token, "dropped": cache.dropped}
+
+
+def _nothing() -> None:
+    return None
 
 
 @dataclass
@@ -94,101 +125,218 @@ class RunSummary:
     invalid: int
     combined: float
     seconds: float
+    internal: int = 0  # scenes that failed inside simdrive, not because of the agent (a run to distrust)
+    first_internal_error: str = ""
 
 
-def _pool(function, tasks, workers: int):
-    """Yields (task, result or exception) from a process pool; stops at the first dead worker and then
-    returns the tasks left unfinished (a dead worker breaks the whole pool, so which task killed it is
-    not known)."""
-    unfinished = []
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(function, *task): task for task in tasks}
-        while futures:
-            done, _ = wait(futures, return_when=FIRST_COMPLETED)
-            for future in done:
-                task = futures.pop(future)
-                try:
-                    yield task, future.result()
-                except BrokenProcessPool:
-                    unfinished.append(task)
-                except Exception as error:  # noqa: BLE001 - reported as the scene's error
-                    yield task, error
-    return unfinished
-
-
-def _local(function, tasks, workers: int, progress):
-    """Run `function(*task)` for each task, yielding (task, result or exception). With several workers, a
-    worker that dies (an agent that crashed the interpreter) costs only its own scene: the scenes left
-    unfinished by the broken pool are rerun one per process, and the one that dies again is reported."""
-    if workers <= 1:
-        for task in tasks:
-            try:
-                yield task, function(*task)
-            except Exception as error:  # noqa: BLE001
-                yield task, error
-            progress.update(1)
-        return
-    suspects = []
-    runner = _pool(function, tasks, workers)
-    while True:
-        try:
-            task, result = next(runner)
-        except StopIteration as stop:
-            suspects = stop.value or []
-            break
-        yield task, result
-        progress.update(1)
-    for task in suspects:
-        alone = _pool(function, [task], 1)
-        try:
-            while True:
-                yield next(alone)
-        except StopIteration as stop:
-            if stop.value:
-                yield task, RuntimeError("worker process died")
-        progress.update(1)
-
-
-def _ray(function, tasks, workers: int, progress, address: str | None):
+def _ray(function, tasks, workers: int, address: str | None, limits: list[float]):
+    """Ray tasks, at most as many in flight as there are CPUs (so a task's limit runs from about its start);
+    one past its limit is cancelled with its worker."""
     import ray
+    from ray.exceptions import RayTaskError, TaskCancelledError, WorkerCrashedError
 
     if not ray.is_initialized():
-        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+        # without an address, always a fresh local instance (never a stray cluster named by Ray's state file)
+        ray.init(address=address or "local", num_cpus=None if address else workers, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
-    remote = ray.remote(function)
-    refs = {remote.remote(*task): task for task in tasks}
-    while refs:
-        done, _ = ray.wait(list(refs), num_returns=1)
-        task = refs.pop(done[0])
-        try:
-            yield task, ray.get(done[0])
-        except Exception as error:  # noqa: BLE001
-            yield task, error
-        progress.update(1)
+    remote = ray.remote(max_retries=0)(function)
+    slots = max(1, int(ray.cluster_resources().get("CPU", workers)) if address else workers)
+    queue = list(enumerate(tasks))[::-1]
+    running: dict = {}
+    while queue or running:
+        while queue and len(running) < slots:
+            index, task = queue.pop()
+            running[remote.remote(*task)] = [index, time.monotonic() + limits[index]]
+        deadline = min(deadline for _, deadline in running.values())
+        done, _ = ray.wait(list(running), num_returns=1,
+                           timeout=None if deadline == math.inf else max(0.0, deadline - time.monotonic()))
+        for ref in done:
+            index, _ = running.pop(ref)
+            try:
+                yield tasks[index], ray.get(ref)
+            except TaskCancelledError:
+                yield tasks[index], supervised.WorkerLost(f"took longer than {limits[index]:g} s: cancelled", "agent")
+            except WorkerCrashedError as error:
+                yield tasks[index], supervised.WorkerLost(f"worker process died ({error})", "agent")
+            except RayTaskError as error:
+                cause = error.cause if isinstance(error.cause, BaseException) else error
+                yield tasks[index], supervised.TaskFailed(type(cause).__name__, str(cause), str(error))
+        for ref, entry in running.items():
+            if time.monotonic() > entry[1]:
+                ray.cancel(ref, force=True)  # its result (TaskCancelledError) arrives through ray.wait
+                entry[1] = math.inf
 
 
-def _run(function, tasks, workers, backend, ray_address, description):
+def _run(function, tasks, workers, backend, ray_address, description, initializer=None, initargs=(),
+         task_limit=CACHE_TIME_LIMIT, start_limit=300.0, ray_limits=None):
     progress = tqdm(total=len(tasks), desc=description, unit="scene", dynamic_ncols=True,
                     disable=not tasks or os.environ.get("SIMDRIVE_NO_PROGRESS") == "1")
     try:
-        runner = _ray(function, tasks, workers, progress, ray_address) if backend == "ray" else _local(
-            function, tasks, workers, progress)
-        yield from runner
+        if backend == "ray":
+            runner = _ray(function, tasks, workers, ray_address, ray_limits or [task_limit] * len(tasks))
+        else:
+            runner = supervised.run_tasks(function, tasks, workers, task_limit, initializer, initargs, start_limit)
+        for item in runner:
+            yield item
+            progress.update(1)
     finally:
         progress.close()
 
 
+def _writable_folder(path: Path, option: str) -> None:
+    if path.exists() and not path.is_dir():
+        raise EvalSetupError(f"{option} {path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as error:
+        raise EvalSetupError(f"{option} {path} is not writable: {error.strerror or error}") from None
+
+
+def _ray_reachable(address: str | None) -> None:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise EvalSetupError("--backend ray needs Ray: pip install 'simdrive[ray]'") from None
+    if not address or address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise EvalSetupError(f"--ray-address {address!r} is not of the form host:port")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as error:
+        raise EvalSetupError(f"--ray-address {address}: cannot connect ({error.strerror or error})") from None
+
+
+def _check_setup(split: str, settings: EvalSettings, cache_root: str, workers: int, backend: str,
+                 ray_address: str | None, agent: str | None = None) -> list[SceneRef]:
+    """Everything that can be checked before any work; raises with one line (and costs well under a second)."""
+    from simdrive.agents import agent_class
+    from simdrive.world.traffic import DEFAULT_ENGINE, traffic_engine
+
+    if not isinstance(workers, int) or workers < 1:
+        raise EvalSetupError(f"--workers must be at least 1, got {workers!r}")
+    scenes = split_scenes(split)
+    if agent is not None:
+        agent_class(agent)
+    traffic_engine(settings.traffic or DEFAULT_ENGINE)
+    _writable_folder(Path(cache_root), "--cache-dir")
+    if backend == "ray":
+        _ray_reachable(ray_address)
+    elif backend != "local":
+        raise EvalSetupError(f"--backend must be local or ray, got {backend!r}")
+    return scenes
+
+
 def build_cache(split: str, settings: EvalSettings, cache_root: str = "cache", workers: int = 1,
                 backend: str = "local", ray_address: str | None = None) -> tuple[Path, int, int]:
-    scenes = split_scenes(split)
+    scenes = _check_setup(split, settings, cache_root, workers, backend, ray_address)
     directory = cache_dir(Path(cache_root), split, scenes, settings)
     tasks = [(scene, settings, str(directory)) for scene in scenes]
     dropped = 0
-    for _, result in _run(build_cache_task, tasks, workers, backend, ray_address, f"cache {split}"):
+    for task, result in _run(build_cache_task, tasks, workers, backend, ray_address, f"cache {split}"):
         if isinstance(result, Exception):
-            raise result
+            raise RuntimeError(f"scene cache of {task[0].token} failed: {result}") from result
         dropped += bool(result["dropped"])
     return directory, len(scenes), dropped
+
+
+def run_identity(agent: str, settings: EvalSettings, cache_directory: Path) -> dict:
+    """What a scene result depends on; `--resume` keeps a finished scene only if its identity is this one."""
+    from simdrive.agents import agent_class
+
+    cls = agent_class(agent)
+    try:
+        source = Path(inspect.getsourcefile(cls) or "").read_bytes()
+    except (OSError, TypeError):
+        source = b""
+    identity = {"agent": agent, "agent_class": f"{cls.__module__}:{cls.__qualname__}",
+                "agent_source": hashlib.sha256(source).hexdigest()[:16], "settings": settings.as_dict(),
+                "scene_cache": cache_directory.name, "simdrive_source": source_version()}
+    return json.loads(json.dumps(identity))  # as it reads back from a scene file (tuples become lists)
+
+
+def _finished(path: Path, identity: dict) -> tuple[dict | None, str]:
+    """A finished scene result that this run can keep, or None with the reason to redo it."""
+    try:
+        payload = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None, "missing"
+    except (OSError, ValueError):
+        return None, "unreadable"
+    if not isinstance(payload, dict) or payload.get("token") != path.stem:
+        return None, "unreadable"
+    if payload.get("identity") != identity:
+        return None, "of another agent, settings or code"
+    if payload.get("internal"):
+        return None, "failed inside simdrive"
+    return payload, ""
+
+
+def _kept(scene_dir: Path, scenes: list[SceneRef], identity: dict) -> dict[str, dict]:
+    """The finished scenes `--resume` keeps (by token); the others' files are removed, to be redone."""
+    kept, redo = {}, Counter()
+    for scene in scenes:
+        path = scene_dir / f"{scene.token}.json"
+        payload, reason = _finished(path, identity)
+        if payload is None:
+            path.unlink(missing_ok=True)
+            redo[reason] += 1
+        else:
+            kept[scene.token] = payload
+    log.info("resume: keeping %d finished scenes, redoing %d (%s)", len(kept), len(scenes) - len(kept),
+             ", ".join(f"{n} {why}" for why, n in redo.items()) or "none")
+    return kept
+
+
+@contextmanager
+def _run_lock(out: Path):
+    """One evaluation per run folder at a time (a second one would interleave its scenes with the first's). A POSIX
+    record lock: held by this process only (not by forked workers), released the moment it dies."""
+    with (out / ".lock").open("a+") as handle:
+        try:
+            fcntl.lockf(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.seek(0)
+            raise EvalSetupError(f"--out {out} is in use by another evaluation (pid {handle.read().strip() or '?'})"
+                                 ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        yield
+
+
+@contextmanager
+def _interruptible():
+    """SIGTERM stops the run like Ctrl-C does (workers killed, finished scenes kept); records which came."""
+    received = [signal.SIGINT]
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def terminate(signum, frame):
+        received[0] = signum
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _failed_scene(scene: SceneRef, agent: str, failure: Exception) -> dict:
+    """The result of a scene whose task did not return: the agent's failure (its worker died or ran past the
+    limit while the agent ran) or simdrive's own (an exception out of the cache or the simulation)."""
+    extra = {"scenario": scene.family, "seed": scene.seed, "agent": agent}
+    if isinstance(failure, supervised.WorkerLost) and failure.phase == "agent":
+        return _result_payload(metrics.invalid_scene(scene.token, f"scene {failure}", extra=extra))
+    payload = _result_payload(metrics.invalid_scene(scene.token, f"internal error: {failure}", extra=extra))
+    payload.update(internal=True, traceback=getattr(failure, "traceback", ""))
+    return payload
 
 
 def _format(value) -> str:
@@ -234,30 +382,50 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
              workers: int = 1, backend: str = "local", resume: bool = False, cache_root: str = "cache",
              ray_address: str | None = None) -> RunSummary:
     started = time.time()
-    scenes = split_scenes(split)
+    scenes = _check_setup(split, settings, cache_root, workers, backend, ray_address, agent)
     out = Path(out or Path("runs") / split / agent)
-    scene_dir = out / "scenes"
-    if not resume and scene_dir.exists():
-        for stale in scene_dir.glob("*.json"):
-            stale.unlink()
-    done = {path.stem for path in scene_dir.glob("*.json")} if resume else set()
+    _writable_folder(out, "--out")
     directory = cache_dir(Path(cache_root), split, scenes, settings)
-    tasks = [(agent, scene, settings, str(directory), str(out)) for scene in scenes if scene.token not in done]
-    for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {split}"):
-        if isinstance(result, Exception):  # not the agent's failure: the simulation or the cache failed
-            scene = task[1]
-            failed = metrics.invalid_scene(scene.token, f"internal error: {type(result).__name__}: {result}",
-                                           extra={"scenario": scene.family, "seed": scene.seed, "agent": agent})
-            _write_json(scene_dir / f"{scene.token}.json", _result_payload(failed))
+    identity = run_identity(agent, settings, directory)
+    with _run_lock(out), _interruptible() as received:
+        scene_dir = out / "scenes"
+        scene_dir.mkdir(exist_ok=True)
+        for stale in scene_dir.glob("*.tmp"):  # left by a writer that was killed
+            stale.unlink()
+        if not resume:
+            for path in scene_dir.glob("*.json"):
+                path.unlink()
+        payloads = _kept(scene_dir, scenes, identity) if resume else {}
+        tasks = [(agent, scene, settings, str(directory)) for scene in scenes if scene.token not in payloads]
+        ray_limits = [settings.scene_time_limit + (0.0 if (directory / f"{task[1].token}.pkl").is_file()
+                                                   else CACHE_TIME_LIMIT) for task in tasks]
+        try:
+            if backend == "ray":  # Ray's workers construct the agent as they go: check it once, here, first
+                for _ in supervised.run_tasks(_nothing, [()], 1, 60.0, _agent, (agent,), settings.scene_time_limit):
+                    pass
+            for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {split}",
+                                     initializer=_agent, initargs=(agent,), start_limit=settings.scene_time_limit,
+                                     ray_limits=ray_limits):
+                scene = task[1]
+                payload = result if isinstance(result, dict) else _failed_scene(scene, agent, result)
+                payload["identity"] = identity
+                _write_json(scene_dir / f"{scene.token}.json", payload)
+                payloads[scene.token] = payload
+        except supervised.WorkerStartFailed as error:
+            raise EvalSetupError(f"agent {agent!r} could not be constructed: {error}") from None
+        except KeyboardInterrupt:
+            raise EvalInterrupted(out, len(payloads), len(scenes), received[0]) from None
 
-    results, dropped, timings = [], [], {}
+    results, dropped, timings, internal = [], [], {}, []
     for scene in scenes:
-        payload = json.loads((scene_dir / f"{scene.token}.json").read_text())
-        timings[scene.token] = payload.pop("timing", None)
+        payload = payloads[scene.token]
+        timings[scene.token] = payload.get("timing")
         if "dropped" in payload:
             dropped.append({"token": scene.token, "reason": payload["dropped"]})
         else:
             results.append(_result_from(payload))
+            if payload.get("internal"):
+                internal.append(payload["error"])
     rows = metrics.report_rows(results)
     write_report(rows, out / "report.csv")
     combined = next(float(r["score"]) for r in rows if r["token"] == metrics.COMBINED_TOKEN) if results else math.nan
@@ -266,6 +434,7 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
     _write_json(out / "metadata.json", {
         "agent": agent, "split": split, "protocol": settings.protocol, "human_filter": settings.human_filter,
         "scenes": len(results), "valid_scenes": len(results) - invalid, "dropped_scenes": dropped,
+        "internal_failures": len(internal), "identity": identity,
         "settings": settings.as_dict(), "command": " ".join(sys.argv), "commit": _git_commit(),
         "code_version": code_version(), "versions": _versions(), "machine": {
             "platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
@@ -278,4 +447,5 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
         write_summary(out)
     except ImportError:  # the report module is optional for the runner
         pass
-    return RunSummary(out, len(scenes), len(results), len(dropped), invalid, combined, seconds)
+    return RunSummary(out, len(scenes), len(results), len(dropped), invalid, combined, seconds, len(internal),
+                      internal[0] if internal else "")

@@ -33,6 +33,8 @@ class EvalSettings:
     min_start_points: int = 5
     max_start_points: int = 12  # NAVSIM keeps 5 to 20; fewer is cheaper and changes the weights little
     plan_time_limit: float = 10.0  # [s] per plan call; beyond it the scene is invalid
+    scene_time_limit: float = 300.0  # [s] the agent's whole scene (reset and every plan), enforced by killing
+    # its worker process: the backstop for hangs no in-process limit can stop (native code, a caught timeout)
 
     def __post_init__(self):
         if self.protocol not in PROTOCOLS:
@@ -42,7 +44,11 @@ class EvalSettings:
         if self.comfort_feed not in COMFORT_FEEDS:
             raise ValueError(f"comfort_feed must be one of {COMFORT_FEEDS}, got {self.comfort_feed!r}")
         if not 1 <= self.min_start_points <= self.max_start_points:
-            raise ValueError("need 1 <= min_start_points <= max_start_points")
+            raise ValueError(f"max_start_points must be at least min_start_points = {self.min_start_points}, "
+                             f"got {self.max_start_points}")
+        for name in ("plan_time_limit", "scene_time_limit"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
 
     def cache_fields(self) -> dict:
         """The settings the scene cache depends on (not the protocol's agent-side choices)."""
@@ -65,10 +71,9 @@ _CACHE_SOURCES = {
 }
 
 
-def code_version() -> str:
-    """A hash of the installed source the scene cache depends on: a stale cache is never used."""
+def _digest(sources: dict[str, tuple[str, ...]]) -> str:
     digest = hashlib.sha256()
-    for package, parts in _CACHE_SOURCES.items():
+    for package, parts in sources.items():
         root = Path(str(resources.files(package)))
         for part in parts:
             base = root / part if part else root
@@ -79,6 +84,16 @@ def code_version() -> str:
                     digest.update(path.read_bytes())
     digest.update(simdrive.__version__.encode())
     return digest.hexdigest()[:16]
+
+
+def code_version() -> str:
+    """A hash of the installed source the scene cache depends on: a stale cache is never used."""
+    return _digest(_CACHE_SOURCES)
+
+
+def source_version() -> str:
+    """A hash of all of simdrive's installed source: what a scene result depends on besides the agent."""
+    return _digest({package: ("",) for package in _CACHE_SOURCES})
 
 
 def cache_key(family_texts: dict[str, str], settings: EvalSettings, traffic: str) -> str:

@@ -6,7 +6,9 @@ the ``metadata.json`` beside it; a run directory works too). Every entry (agent,
 human filter) of the baseline must be in the candidate, and each of its scores and sub-metric means
 (values in [0, 1], compared after rounding to the CSV's 6 decimals) must stay within the absolute
 tolerance; NaN equals NaN. The scene counts (``scenes``, ``valid_scenes``) must be equal. Exit 0 with
-a one-line OK, 1 with a diff table, 2 on unreadable input.
+a one-line OK, 1 with a diff table, 2 on unreadable input: a missing or malformed file, a non-numeric
+score or count cell (empty and 'nan' are NaN), or a baseline that compares nothing (no entries or no
+score columns).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from .leaderboard import (
     read_leaderboard,
     run_row,
 )
-from .tables import PathLike, ReportError, markdown_table
+from .tables import NUMERIC_COLUMNS, SUMMARY_TOKENS, PathLike, ReportError, markdown_table
 
 DEFAULT_TOLERANCE = 0.01
 
@@ -64,10 +66,37 @@ def load_scores(path: PathLike) -> pd.DataFrame:
     """A leaderboard-shaped DataFrame from a leaderboard CSV, a run's report.csv or a run directory."""
     path = Path(path)
     if path.is_dir() or (path.exists() and _is_report(path)):
-        return rank_rows([run_row(path)], source=[str(path)])
+        df = rank_rows([run_row(path)], source=[str(path)])
+        _check_numbers(path / "report.csv" if path.is_dir() else path, ("token",), NUMERIC_COLUMNS, SUMMARY_TOKENS)
+        return df
     if not path.exists():
         raise ReportError(f"{path}: no such file")
-    return read_leaderboard(path)
+    df = read_leaderboard(path)
+    _check_numbers(path, KEY_COLUMNS, (*VALUE_COLUMNS, *COUNT_COLUMNS))
+    return df
+
+
+def _check_numbers(path: Path, keys: Sequence[str], columns: Sequence[str], tokens: Sequence[str] | None = None):
+    """Refuse a non-numeric cell in ``columns`` (of the rows whose token is in ``tokens``): the readers
+    turn it into NaN, which would be reported as a 'nan' difference (or pass against NaN)."""
+    raw = pd.read_csv(path, dtype=str, keep_default_na=False)
+    if tokens is not None:
+        raw = raw[raw["token"].isin(tokens)]
+    for column in (c for c in columns if c in raw.columns):
+        text = raw[column].str.strip()
+        bad = pd.to_numeric(text, errors="coerce").isna() & (text != "") & (text.str.lower() != "nan")
+        if bad.any():
+            i = bad.idxmax()
+            key = ", ".join(f"{k}={raw.at[i, k]}" for k in keys if k in raw.columns)
+            raise ReportError(f"{path}: malformed value {raw.at[i, column]!r} in column {column!r} of row {key}")
+
+
+def _check_baseline(df: pd.DataFrame, path: PathLike) -> None:
+    """A baseline that compares nothing would pass every candidate: refuse it."""
+    if df.empty:
+        raise ReportError(f"{path}: baseline has no entries, nothing to compare")
+    if not any(c in df.columns for c in VALUE_COLUMNS):
+        raise ReportError(f"{path}: baseline has no score columns (e.g. {VALUE_COLUMNS[0]}), nothing to compare")
 
 
 def _is_report(path: Path) -> bool:
@@ -196,6 +225,7 @@ def regress_main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--tolerance must be a finite number >= 0, got {args.tolerance}")
     try:
         baseline = load_scores(args.baseline)
+        _check_baseline(baseline, args.baseline)
         candidate = load_scores(args.candidate)
         differences = compare(baseline, candidate, args.tolerance)
     except (ReportError, OSError, ValueError) as exc:

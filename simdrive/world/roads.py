@@ -23,7 +23,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from simdrive.scenarios.schema import RoadParams
+from simdrive.scenarios.schema import EXIT_LENGTH, RoadParams
 
 LANE_WIDTH = StraightLane.DEFAULT_WIDTH
 
@@ -97,7 +97,7 @@ def merge(params: RoadParams) -> RoadLayout:
     return RoadLayout(network, obstacles=obstacles)
 
 
-def exit_road(params: RoadParams, exit_length: float = 100.0, run_out: float = 300.0) -> RoadLayout:
+def exit_road(params: RoadParams, exit_length: float = EXIT_LENGTH, run_out: float = 300.0) -> RoadLayout:
     """A straight road, an auxiliary lane from `exit_position`, and a curved exit with a straight run-out."""
     lanes, start = params.lanes, params.exit_position
     network = RoadNetwork.straight_road_network(lanes, start=0, length=start, nodes_str=("0", "1"),

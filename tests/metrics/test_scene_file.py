@@ -129,3 +129,67 @@ def test_reference_as_trajectory(capsys, tmp_path):
     out = json.loads(capsys.readouterr().out)
     assert out["metrics"]["ego_progress"] == pytest.approx(0.5)
     assert math.isclose(out["progress_m"], 20.0)
+
+
+BOW_TIE = [[-100, -2], [400, 2], [400, -2], [-100, 2]]  # crosses itself at (150, 0)
+SQUARE = [[-100, -2], [400, -2], [400, 2], [-100, 2]]
+
+
+@pytest.mark.parametrize(
+    ("golden", "field"),
+    [
+        ("ec_no_partner.json", "map.lanes[1].polygon"),
+        ("ddc_in_intersection.json", "map.intersections[0]"),
+        ("ec_no_partner.json", "map.drivable_area[1]"),
+        ("tlc_red.json", "map.connectors[0].polygon"),
+    ],
+)
+def test_self_intersecting_polygon_refused(capsys, tmp_path, golden, field):
+    # shapely's make_valid would repair a bow tie into two triangles and change DAC / DDC silently
+    data = json.loads((GOLDEN / golden).read_text())
+    if field.startswith("map.drivable_area"):
+        data["map"]["drivable_area"] = [SQUARE, SQUARE]
+        assert main([write(tmp_path, data, "valid.json")]) == 0  # valid polygons still pass
+        capsys.readouterr()
+    container = data["map"]
+    path = field.removeprefix("map.").replace("]", "").replace("[", ".").split(".")
+    for key in path[:-1]:
+        container = container[int(key)] if isinstance(container, list) else container[key]
+    last = path[-1]
+    container[int(last) if isinstance(container, list) else last] = BOW_TIE
+    msg = _error(capsys, tmp_path, data)
+    assert f"field '{field}': invalid polygon" in msg and "Self-intersection" in msg
+
+
+def test_degenerate_polygon_refused_with_its_json_path(capsys, tmp_path):
+    data = load()
+    data["map"]["lanes"][2]["polygon"] = [[0, 0], [1, 0], [0, 0]]  # closed ring of two points
+    msg = _error(capsys, tmp_path, data)
+    assert "field 'map.lanes[2].polygon': invalid polygon" in msg and "Too few points" in msg
+
+
+def test_zero_length_centerline_names_its_json_path(capsys, tmp_path):
+    data = load()
+    data["map"]["lanes"][1]["centerline"] = [[0, 4], [0, 4]]
+    assert "field 'map.lanes[1].centerline': polyline has zero length" in _error(capsys, tmp_path, data)
+
+
+@pytest.mark.parametrize("field", ["ego.x", "ego.length", "dt", "map.lanes[0].polygon"])
+def test_number_too_large_for_a_float_refused(capsys, tmp_path, field):
+    data = load()
+    huge = 10**400  # a JSON integer literal; a float literal this large reads as infinity
+    if field == "ego.x":
+        data["ego"]["x"][3] = huge
+    elif field == "ego.length":
+        data["ego"]["length"] = huge
+    elif field == "dt":
+        data["dt"] = huge
+    else:
+        data["map"]["lanes"][0]["polygon"][1] = [huge, 0]
+    assert f"field '{field}'" in _error(capsys, tmp_path, data)
+
+
+def test_history_of_one_state_refused(capsys, tmp_path):
+    data = json.loads((GOLDEN / "hc_jerk_above.json").read_text())
+    data["history"] = {key: value[-1:] for key, value in data["history"].items() if isinstance(value, list)}
+    assert "field 'history': 1 state(s), at least 2 needed" in _error(capsys, tmp_path, data)
