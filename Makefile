@@ -28,6 +28,7 @@ bench: setup
 	$(PY) benchmarks/bench_metrics.py
 	$(VENV)/bin/simdrive bench traffic --vehicles 10 25 50 100 200
 	$(PY) benchmarks/bench_eval.py
+	$(PY) benchmarks/bench_ray.py
 	$(PY) benchmarks/bench_diffvla.py
 
 BASELINE_AGENTS := constant_velocity human pdm_closed ego_mlp diffvla

@@ -16,12 +16,14 @@ import shutil
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("SIMDRIVE_NO_PROGRESS", "1")
 
 from simdrive.scenarios import split_scenes  # noqa: E402
 
-from simdrive.eval.runner import build_cache, run_eval  # noqa: E402
+from simdrive.eval.cache import cache_dir  # noqa: E402
+from simdrive.eval.runner import build_cache, evaluate_task, run_eval  # noqa: E402
 from simdrive.eval.settings import EvalSettings  # noqa: E402
 
 
@@ -30,13 +32,15 @@ def _peak_child_mb() -> float:
 
 
 def _profile_shares(agent: str, split: str, cache_root: str, settings: EvalSettings) -> dict:
-    """Share of evaluation time in the simulation, the agent, and the scoring (one worker, warm cache)."""
+    """Share of evaluation time in the simulation, the agent, and the scoring (warm cache). The scenes run in
+    this process: `run_eval` would run them in worker processes, out of the profiler's sight."""
+    scenes = split_scenes(split)
+    directory = str(cache_dir(Path(cache_root), split, scenes, settings))
     profiler = cProfile.Profile()
-    out = tempfile.mkdtemp()
     profiler.enable()
-    run_eval(agent, split, settings, out=out, cache_root=cache_root)
+    for scene in scenes:
+        evaluate_task(agent, scene, settings, directory)
     profiler.disable()
-    shutil.rmtree(out)
     stats = pstats.Stats(profiler)
     total = max(value[3] for value in stats.stats.values())
 

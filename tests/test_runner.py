@@ -293,11 +293,30 @@ class SlowButFine(Agent):
         return Trajectory(np.c_[speed * 0.5 * np.arange(1, 9), np.zeros(8), np.zeros(8)])
 
 
-def test_ray_backend_gives_the_same_report(split, cache_root, tmp_path):
-    # the Ray backend on a local instance; `make setup` installs the `ray` extra, so this runs in CI
-    _evaluate("constant_velocity", split, cache_root, tmp_path / "local")
-    _evaluate("constant_velocity", split, cache_root, tmp_path / "ray", backend="ray", workers=2)
-    assert (tmp_path / "local" / "report.csv").read_bytes() == (tmp_path / "ray" / "report.csv").read_bytes()
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="the loopback cluster finds its processes in /proc")
+def test_ray_on_a_two_node_cluster_and_on_its_own_instance_gives_the_local_report(split, cache_root, tmp_path,
+                                                                                   monkeypatch):
+    pytest.importorskip("ray")  # `make setup` installs the `ray` extra, so this runs in CI
+    from simdrive.eval.loopback import LoopbackCluster
+
+    _evaluate("constant_velocity", split, cache_root, tmp_path / "local", workers=2)
+    with LoopbackCluster(nodes=2, cpus_per_node=1) as cluster:
+        _evaluate("constant_velocity", split, cache_root, tmp_path / "cluster", backend="ray",
+                  ray_address=cluster.address)
+        # a stray cluster that RAY_ADDRESS names: without --ray-address, Ray still starts an instance of its own
+        monkeypatch.setenv("RAY_ADDRESS", cluster.address)
+        _evaluate("constant_velocity", split, cache_root, tmp_path / "own", backend="ray", workers=2)
+        processes = cluster.pids()
+    assert len(processes) >= 4  # two `ray start`, two raylets, the GCS...
+    local = (tmp_path / "local" / "report.csv").read_bytes()
+    assert local == (tmp_path / "cluster" / "report.csv").read_bytes() == (tmp_path / "own" / "report.csv").read_bytes()
+    used = {run: json.loads((tmp_path / run / "metadata.json").read_text())["ray"] for run in ("cluster", "own")}
+    assert used["cluster"] == {"address": cluster.address, "nodes": 2, "cpus": 2}
+    assert used["own"] == {"address": "local", "nodes": 1, "cpus": 2}
+    deadline = time.time() + 10
+    while time.time() < deadline and [pid for pid in processes if _alive(pid)]:
+        time.sleep(0.2)
+    assert not [pid for pid in processes if _alive(pid)]  # torn down
 
 
 def test_closed_loop_protocol_scores_the_agents_own_stage_two(split, cache_root, tmp_path):

@@ -129,51 +129,62 @@ class RunSummary:
     first_internal_error: str = ""
 
 
-def _ray(function, tasks, workers: int, address: str | None, limits: list[float]):
+def _ray(function, tasks, workers: int, address: str | None, limits: list[float], info: dict):
     """Ray tasks, at most as many in flight as there are CPUs (so a task's limit runs from about its start);
-    one past its limit is cancelled with its worker."""
+    one past its limit is cancelled with its worker. Without an address: a fresh local instance with
+    `workers` CPUs (never a stray cluster named by RAY_ADDRESS or Ray's state file), shut down at the end;
+    with one: that cluster, all of its CPUs. A caller that has already connected Ray keeps its connection."""
     import ray
     from ray.exceptions import RayTaskError, TaskCancelledError, WorkerCrashedError
 
-    if not ray.is_initialized():
-        # without an address, always a fresh local instance (never a stray cluster named by Ray's state file)
-        ray.init(address=address or "local", num_cpus=None if address else workers, include_dashboard=False,
-                 log_to_driver=False, configure_logging=False)
-    remote = ray.remote(max_retries=0)(function)
-    slots = max(1, int(ray.cluster_resources().get("CPU", workers)) if address else workers)
-    queue = list(enumerate(tasks))[::-1]
-    running: dict = {}
-    while queue or running:
-        while queue and len(running) < slots:
-            index, task = queue.pop()
-            running[remote.remote(*task)] = [index, time.monotonic() + limits[index]]
-        deadline = min(deadline for _, deadline in running.values())
-        done, _ = ray.wait(list(running), num_returns=1,
-                           timeout=None if deadline == math.inf else max(0.0, deadline - time.monotonic()))
-        for ref in done:
-            index, _ = running.pop(ref)
-            try:
-                yield tasks[index], ray.get(ref)
-            except TaskCancelledError:
-                yield tasks[index], supervised.WorkerLost(f"took longer than {limits[index]:g} s: cancelled", "agent")
-            except WorkerCrashedError as error:
-                yield tasks[index], supervised.WorkerLost(f"worker process died ({error})", "agent")
-            except RayTaskError as error:
-                cause = error.cause if isinstance(error.cause, BaseException) else error
-                yield tasks[index], supervised.TaskFailed(type(cause).__name__, str(cause), str(error))
-        for ref, entry in running.items():
-            if time.monotonic() > entry[1]:
-                ray.cancel(ref, force=True)  # its result (TaskCancelledError) arrives through ray.wait
-                entry[1] = math.inf
+    ours = not ray.is_initialized()
+    if ours and address:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    elif ours:  # metrics collection off: a second less to start (nothing here reads Ray's metrics)
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False, _system_config={"enable_metrics_collection": False})
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", workers))
+        info.update(nodes=sum(node["Alive"] for node in ray.nodes()), cpus=cpus)
+        remote = ray.remote(max_retries=0)(function)
+        queue = list(enumerate(tasks))[::-1]
+        running: dict = {}
+        while queue or running:
+            while queue and len(running) < max(1, cpus):
+                index, task = queue.pop()
+                running[remote.remote(*task)] = [index, time.monotonic() + limits[index]]
+            deadline = min(deadline for _, deadline in running.values())
+            done, _ = ray.wait(list(running), num_returns=1,
+                               timeout=None if deadline == math.inf else max(0.0, deadline - time.monotonic()))
+            for ref in done:
+                index, _ = running.pop(ref)
+                try:
+                    yield tasks[index], ray.get(ref)
+                except TaskCancelledError:
+                    yield tasks[index], supervised.WorkerLost(f"took longer than {limits[index]:g} s: cancelled",
+                                                              "agent")
+                except WorkerCrashedError as error:
+                    yield tasks[index], supervised.WorkerLost(f"worker process died ({error})", "agent")
+                except RayTaskError as error:
+                    cause = error.cause if isinstance(error.cause, BaseException) else error
+                    yield tasks[index], supervised.TaskFailed(type(cause).__name__, str(cause), str(error))
+            for ref, entry in running.items():
+                if time.monotonic() > entry[1]:
+                    ray.cancel(ref, force=True)  # its result (TaskCancelledError) arrives through ray.wait
+                    entry[1] = math.inf
+    finally:
+        if ours:
+            ray.shutdown()
 
 
 def _run(function, tasks, workers, backend, ray_address, description, initializer=None, initargs=(),
-         task_limit=CACHE_TIME_LIMIT, start_limit=300.0, ray_limits=None):
+         task_limit=CACHE_TIME_LIMIT, start_limit=300.0, ray_limits=None, ray_info=None):
     progress = tqdm(total=len(tasks), desc=description, unit="scene", dynamic_ncols=True,
                     disable=not tasks or os.environ.get("SIMDRIVE_NO_PROGRESS") == "1")
     try:
         if backend == "ray":
-            runner = _ray(function, tasks, workers, ray_address, ray_limits or [task_limit] * len(tasks))
+            runner = _ray(function, tasks, workers, ray_address, ray_limits or [task_limit] * len(tasks),
+                          {} if ray_info is None else ray_info)
         else:
             runner = supervised.run_tasks(function, tasks, workers, task_limit, initializer, initargs, start_limit)
         for item in runner:
@@ -397,6 +408,7 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
                 path.unlink()
         payloads = _kept(scene_dir, scenes, identity) if resume else {}
         tasks = [(agent, scene, settings, str(directory)) for scene in scenes if scene.token not in payloads]
+        ray_info = {"address": ray_address or "local"} if backend == "ray" else None
         ray_limits = [settings.scene_time_limit + (0.0 if (directory / f"{task[1].token}.pkl").is_file()
                                                    else CACHE_TIME_LIMIT) for task in tasks]
         try:
@@ -405,7 +417,7 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
                     pass
             for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {split}",
                                      initializer=_agent, initargs=(agent,), start_limit=settings.scene_time_limit,
-                                     ray_limits=ray_limits):
+                                     ray_limits=ray_limits, ray_info=ray_info):
                 scene = task[1]
                 payload = result if isinstance(result, dict) else _failed_scene(scene, agent, result)
                 payload["identity"] = identity
@@ -438,8 +450,8 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
         "settings": settings.as_dict(), "command": " ".join(sys.argv), "commit": _git_commit(),
         "code_version": code_version(), "versions": _versions(), "machine": {
             "platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
-        "workers": workers, "backend": backend, "resumed": resume, "seconds": seconds, "scene_timings": timings,
-        "cache": str(directory),
+        "workers": workers, "backend": backend, "ray": ray_info, "resumed": resume, "seconds": seconds,
+        "scene_timings": timings, "cache": str(directory),
     })
     try:
         from simdrive.report.tables import write_summary
