@@ -320,6 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module, function, text in (
             ("leaderboard", "simdrive.report.leaderboard", "leaderboard_main", "merge runs into a ranked table"),
             ("regress", "simdrive.report.regress", "regress_main", "compare scores against a baseline"),
+            ("report", "simdrive.report.html", "report_main", "a static HTML page over runs (charts, worst scenes)"),
             ("render", "simdrive.render", "render_main", "animate a scene driven by an agent (GIF / MP4)"),
             ("bench", "simdrive.cli", "_bench_main", "benchmarks: `simdrive bench traffic --vehicles N [--json]`")):
         forwarded = commands.add_parser(name, help=text, add_help=False)
@@ -333,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-FORWARDED = ("leaderboard", "regress", "render", "bench", "score")  # their own parsers take the arguments
+FORWARDED = ("leaderboard", "regress", "report", "render", "bench", "score")  # their own parsers take the arguments
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,7 +1,9 @@
-"""Top-down renderings of closed-loop episodes: `simdrive render TOKEN --agent NAME`.
+"""Top-down renderings of closed-loop episodes and of scored two-stage frames: `simdrive render TOKEN
+--agent NAME [--frame orig|prev|now_<i>|prev_<i>]`.
 
     episode = record_episode("highway_dense-001003", "constant_velocity")   # drive, record, flag
     render_episode(episode, "runs/render/x.gif")                           # GIF (MP4 with ffmpeg)
+    frame = record_frame(scene_cache, "pdm_closed", "now_3")               # one scored 4 s frame
 
 `record_episode` drives a scene closed loop exactly as `simdrive.rollout.run_closed_loop` does (a plan
 every 5 steps, the human log recorded first) and keeps, per 0.1 s step, the ego, the objects, the plan
@@ -96,12 +98,12 @@ class Episode:
 
 
 def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: int | None = None,
-                   world=None, replan_steps: int = STEPS_PER_PLAN_POSE) -> Episode:
+                   world=None, replan_steps: int = STEPS_PER_PLAN_POSE, log=None) -> Episode:
     """Drive scene `token` closed loop with `agent` (an Agent or a registry name) and record it.
 
     `traffic` names the traffic engine (default: the world's). `max_steps` stops early (default: the
     scene's end). `world` is a prepared `World` of that scene at its start (e.g. with an obstacle placed),
-    used instead of building one.
+    used instead of building one; `log` its human log (default: recorded from `world`).
     """
     from simdrive.agents import load_agent
     from simdrive.agents.base import SceneInfo
@@ -115,7 +117,7 @@ def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: 
     ref = scene_ref(token)
     if world is None:
         world = World.from_scene(ref, traffic) if traffic else World.from_scene(ref)
-    log = record_human(world)
+    log = record_human(world) if log is None else log
     agent.reset(SceneInfo(ref.token, ref.family, ref.seed))
     first = world.step_count
     last = world.end_step if max_steps is None else min(world.end_step, first + int(max_steps))
@@ -144,6 +146,34 @@ def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: 
                    plans=tuple(plans), plan_steps=np.array(plan_steps), human=log.states(first, steps[-1] + 1),
                    flags=flags, collided_ids=collided, map=world.map, route=world.route,
                    signal_states=tuple(signal_states) if world.signals is not None else ())
+
+
+def frame_world(cache, label: str):
+    """The world a two-stage frame starts from: `orig` (t = 0), `prev` (t = -0.5 s), or the stage-two start
+    points `now_<i>` (t = 4 s) and `prev_<i>` (t = 3.5 s) of the scene cache, with the ego placed."""
+    from simdrive.eval.cache import FRAME_STEPS, PREV_STEP
+
+    if label in ("orig", "prev"):
+        return cache.world(0 if label == "orig" else PREV_STEP)
+    kind, _, index = label.partition("_")
+    starts = {"now": cache.starts_now, "prev": cache.starts_prev}.get(kind)
+    if starts is None or not index.isdigit():
+        raise ValueError(f"frame {label!r}: expected orig, prev, now_<i> or prev_<i>")
+    if int(index) >= len(starts):
+        raise ValueError(f"frame {label!r}: scene {cache.token} has {len(starts)} stage-two start points")
+    start = starts[int(index)]
+    world = cache.world(FRAME_STEPS if kind == "now" else FRAME_STEPS + PREV_STEP)
+    world.place_ego(start.pose, start.speed, start.acceleration)
+    return world
+
+
+def record_frame(cache, agent, label: str = "orig") -> Episode:
+    """One frame of the two-stage evaluation as it is scored: the agent plans once from the frame's start
+    (`frame_world`) and the plan is executed for 4 s among the reactive traffic."""
+    from simdrive.eval.cache import FRAME_STEPS
+
+    return record_episode(cache.token, agent, world=frame_world(cache, label), max_steps=FRAME_STEPS,
+                          replan_steps=FRAME_STEPS, log=cache.human_log)
 
 
 def episode_flags(ego: EgoStates, objects, world_map: MapGeometry, route: Route):
@@ -543,6 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--size", type=_size, default=DEFAULT_SIZE, help="WIDTHxHEIGHT in pixels (default 800x500)")
     parser.add_argument("--whole-map", action="store_true", help="show the whole map instead of following the ego")
     parser.add_argument("--steps", type=int, help="stop after this many 0.1 s steps (default: the whole scene)")
+    parser.add_argument("--frame", help="draw one frame of the two-stage evaluation instead of the closed-loop "
+                        "drive: orig, prev, now_<i> or prev_<i> (stage-two start point i)")
+    parser.add_argument("--cache-dir", default="cache", help="scene cache root for --frame (default cache/)")
     return parser
 
 
@@ -557,14 +590,28 @@ def render_main(argv: list[str]) -> int:
         return 2
     try:
         agent = load_agent(args.agent)
-        episode = record_episode(args.token, agent, args.traffic, max_steps=args.steps)
+        if args.frame:
+            episode = record_frame(_scene_cache(args.token, args.traffic, args.cache_dir), agent, args.frame)
+        else:
+            episode = record_episode(args.token, agent, args.traffic, max_steps=args.steps)
     except (ScenarioError, AgentNotFound, ValueError) as error:
         print(f"simdrive render: error: {error}", file=sys.stderr)
         return 2
-    out = args.out or Path("runs") / "render" / f"{episode.token}_{_safe(episode.agent)}.gif"
+    suffix = f"_{args.frame}" if args.frame else ""
+    out = args.out or Path("runs") / "render" / f"{episode.token}_{_safe(episode.agent)}{suffix}.gif"
     written = render_episode(episode, out, fps=args.fps, size=args.size, follow_ego=not args.whole_map)
     print(written)
     return 0
+
+
+def _scene_cache(token: str, traffic: str | None, cache_root: str):
+    """The scene's cache entry under the default evaluation settings (built if missing)."""
+    from simdrive.eval.cache import cache_dir, get_or_build
+    from simdrive.eval.settings import EvalSettings
+    from simdrive.scenarios import scene as scene_ref
+
+    ref, settings = scene_ref(token), EvalSettings(traffic=traffic)
+    return get_or_build(cache_dir(Path(cache_root), "render", [ref], settings), ref, settings)
 
 
 def _safe(name: str) -> str:
@@ -572,7 +619,7 @@ def _safe(name: str) -> str:
 
 
 __all__ = ["COLOURS", "FLAG_NAMES", "Episode", "View", "draw_boxes", "draw_static_map", "episode_flags",
-           "record_episode", "render_episode", "render_frames", "render_main"]
+           "frame_world", "record_episode", "record_frame", "render_episode", "render_frames", "render_main"]
 
 if __name__ == "__main__":
     sys.exit(render_main(sys.argv[1:]))
