@@ -26,6 +26,8 @@ FORMAT = "simdrive-metric-scene/1"
 EGO_REQUIRED = ("x", "y", "heading", "v_lon")
 EGO_OPTIONAL = ("v_lat", "a_lon", "a_lat", "yaw_rate", "yaw_acc")
 EGO_SCALARS = ("length", "width", "rear_axle_to_center")
+MAX_MAGNITUDE = 1e7  # any number in a scene file: 10,000 km, 115 days, far beyond any speed
+MIN_DT, MAX_DT = 1e-3, 10.0  # [s] a sampling interval
 OBJECT_ARRAYS = ("x", "y", "heading", "vx", "vy")
 
 
@@ -96,6 +98,8 @@ class _Reader:
             self.fail(field, "contains a number too large for a float")
         if not np.all(np.isfinite(array)):
             self.fail(field, "contains NaN or infinity")
+        if np.any(np.abs(array) > MAX_MAGNITUDE):  # geometry that far out breaks GEOS, and no scene is that big
+            self.fail(field, f"contains a number beyond +-{MAX_MAGNITUDE:g} (metres, seconds, m/s)")
         return array
 
     def bools(self, value, field: str, length: int) -> np.ndarray:
@@ -115,6 +119,8 @@ class _Reader:
             self.fail(field, "a number too large for a float")
         if not finite:
             self.fail(field, f"expected a finite number, got {json.dumps(value)}")
+        if abs(value) > MAX_MAGNITUDE:
+            self.fail(field, f"a number beyond +-{MAX_MAGNITUDE:g} (metres, seconds, m/s)")
         return float(value)
 
     def flag(self, value, field: str) -> bool:
@@ -265,6 +271,8 @@ def load_scene(path: str | Path) -> Scene:
         raise SceneFileError(path, "<file>", f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneFileError(path, "<file>", f"cannot be read ({exc})") from None
+    except RecursionError:
+        raise SceneFileError(path, "<file>", "not valid JSON (nested too deeply)") from None
     if not isinstance(data, dict):
         reader.fail("<root>", "expected a JSON object")
     try:
@@ -272,8 +280,8 @@ def load_scene(path: str | Path) -> Scene:
         if fmt != FORMAT:
             reader.fail("format", f"unsupported format {json.dumps(fmt)} (expected {FORMAT!r})")
         dt = reader.scalar(data["dt"], "dt") if "dt" in data else DT
-        if dt <= 0:
-            reader.fail("dt", "must be positive")
+        if not MIN_DT <= dt <= MAX_DT:
+            reader.fail("dt", f"must be between {MIN_DT:g} and {MAX_DT:g} s")
         ego = reader.ego(reader.get(data, "ego", ""), "ego", None)
         n_steps = len(ego)
         objects = reader.objects(reader.get(data, "objects", ""), "objects", n_steps)
@@ -283,8 +291,8 @@ def load_scene(path: str | Path) -> Scene:
         if history is not None and len(history) < 2:  # history comfort cannot interpolate one state: HC would be 1
             reader.fail("history", f"{len(history)} state(s), at least 2 needed")
         history_dt = reader.scalar(data["history_dt"], "history_dt") if "history_dt" in data else HISTORY_DT
-        if history_dt <= 0:
-            reader.fail("history_dt", "must be positive")
+        if not MIN_DT <= history_dt <= MAX_DT:
+            reader.fail("history_dt", f"must be between {MIN_DT:g} and {MAX_DT:g} s")
         inputs = FrameInputs(ego=ego, objects=objects, map=geometry, red=red, history=history, dt=dt,
                              history_dt=history_dt)
 

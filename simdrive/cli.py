@@ -41,18 +41,27 @@ def _cmd_scenarios_list(args) -> int:
 
 def _cmd_scenarios_show(args) -> int:
     import json
+    import tomllib
 
     from simdrive.scenarios import family_names, load_family, load_split, split_names, split_scenes
 
-    if args.name in family_names() or "families/" in args.name:
-        print(json.dumps(load_family(args.name).model_dump(mode="json"), indent=2))
+    name = args.name
+    if name.endswith(".toml") and Path(name).is_file():  # a file by path: a split lists scenes, a family does not
+        try:
+            is_split = "scenes" in tomllib.loads(Path(name).read_text(encoding="utf-8", errors="replace"))
+        except tomllib.TOMLDecodeError:
+            is_split = False  # the loader says what is wrong with it
+    else:
+        is_split = name in split_names() or "splits/" in name
+        if not is_split and name not in family_names() and "families/" not in name:
+            raise ScenarioError(f"no family or split named {name!r}; families: {', '.join(family_names())}; "
+                                f"splits: {', '.join(split_names())}")
+    if not is_split:
+        print(json.dumps(load_family(name).model_dump(mode="json"), indent=2))
         return 0
-    if args.name not in split_names() and "splits/" not in args.name:
-        raise ScenarioError(f"no family or split named {args.name!r}; families: {', '.join(family_names())}; "
-                            f"splits: {', '.join(split_names())}")
-    split = load_split(args.name)
+    split = load_split(name)
     print(f"{split.name}: {split.description}")
-    for scene in split_scenes(args.name):
+    for scene in split_scenes(name):
         print(f"  {scene.token}")
     return 0
 
@@ -68,7 +77,7 @@ def _cmd_sim(args) -> int:
 
     if (args.scenario is None) == (args.split is None):
         raise ScenarioError("give exactly one of --scenario TOKEN or --split NAME")
-    agent = load_agent(args.agent)
+    agent = load_agent(args.agent, **_agent_args(args))
     if args.scenario:
         result = run_closed_loop(scene(args.scenario), agent, replan_steps=args.replan_steps, traffic=args.traffic)
         ego = result.ego
@@ -79,7 +88,10 @@ def _cmd_sim(args) -> int:
         print(f"  collision     {_at(result.collision_step)}")
         print(f"  off-road      {_at(result.offroad_step)}")
         return 0
-    return _sim_split(args, agent, split_scenes(args.split), run_closed_loop)
+    from simdrive.eval.runner import select_scenes
+
+    scenes = select_scenes(split_scenes(args.split), args.split, args.scenes, args.families, args.limit)
+    return _sim_split(args, agent, scenes, run_closed_loop)
 
 
 def _sim_split(args, agent, scenes, run_closed_loop) -> int:
@@ -88,14 +100,17 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
 
     from tqdm import tqdm
 
+    from simdrive.eval.runner import safe_name, split_label
+
+    label = split_label(args.split)
     rows = []
-    for ref in tqdm(scenes, desc=f"{agent.name} on {args.split}", unit="scene"):
+    for ref in tqdm(scenes, desc=f"{args.agent} on {label}", unit="scene"):
         result = run_closed_loop(ref, agent, replan_steps=args.replan_steps, traffic=args.traffic)
-        rows.append({"token": ref.token, "family": ref.family, "seed": ref.seed, "agent": agent.name,
+        rows.append({"token": ref.token, "family": ref.family, "seed": ref.seed, "agent": args.agent,
                      "progress_m": f"{result.progress:.3f}", "collision": int(result.collision_step is not None),
                      "offroad": int(result.offroad_step is not None),
                      "mean_speed": f"{result.ego.speed.mean():.3f}"})
-    out = Path(args.out) / f"sim_{args.split}_{agent.name}.csv"
+    out = Path(args.out) / f"sim_{safe_name(label)}_{safe_name(args.agent)}.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
@@ -105,7 +120,7 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
     collisions = sum(r["collision"] for r in rows)
     offroad = sum(r["offroad"] for r in rows)
     progress = sum(float(r["progress_m"]) for r in rows) / count
-    print(f"{agent.name} on {args.split}: {count} scenes, collisions {collisions} ({collisions / count:.0%}), "
+    print(f"{args.agent} on {label}: {count} scenes, collisions {collisions} ({collisions / count:.0%}), "
           f"off-road {offroad} ({offroad / count:.0%}), mean progress {progress:.1f} m  -> {out}")
     return 0
 
@@ -130,6 +145,25 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _agent_args(args) -> dict:
+    """`--agent-arg KEY=VALUE ...` as constructor keywords; VALUE is read as JSON when it parses (numbers,
+    true/false, lists), else kept as text (paths)."""
+    import json
+
+    from simdrive.eval.runner import EvalSetupError
+
+    found = {}
+    for item in getattr(args, "agent_arg", None) or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            raise EvalSetupError(f"--agent-arg {item!r}: expected KEY=VALUE with KEY a Python name")
+        try:
+            found[key] = json.loads(value)
+        except ValueError:
+            found[key] = value
+    return found
+
+
 def _settings(args):
     from simdrive.eval.runner import EvalSetupError
     from simdrive.eval.settings import EvalSettings
@@ -152,7 +186,8 @@ def _cmd_eval(args) -> int:
 
     summary = run_eval(args.agent, args.split, _settings(args), out=args.out, workers=args.workers,
                        backend=args.backend, resume=args.resume, cache_root=args.cache_dir,
-                       ray_address=args.ray_address)
+                       ray_address=args.ray_address, agent_args=_agent_args(args), tokens=args.scenes,
+                       families=args.families, limit=args.limit)
     print(summary_table(summary.out / "report.csv"))
     print(f"{args.agent} on {args.split}: EPDMS {summary.combined:.4f} over {summary.evaluated} scenes "
           f"({summary.invalid} invalid, {summary.dropped} dropped at cache time) in {summary.seconds:.1f} s "
@@ -169,7 +204,8 @@ def _cmd_cache(args) -> int:
     from simdrive.eval.runner import build_cache
 
     directory, count, dropped = build_cache(args.split, _settings(args), cache_root=args.cache_dir,
-                                            workers=args.workers, backend=args.backend, ray_address=args.ray_address)
+                                            workers=args.workers, backend=args.backend, ray_address=args.ray_address,
+                                            tokens=args.scenes, families=args.families, limit=args.limit)
     print(f"cache of {args.split}: {count} scenes, {dropped} dropped (fewer than 5 stage-two start points) "
           f"-> {directory}")
     return 0
@@ -224,8 +260,12 @@ def _forward(module: str, function: str):
 
 
 def _bench_main(argv: list[str]) -> int:
+    usage = "usage: simdrive bench traffic --vehicles N [N ...] [--json]"
+    if argv and argv[0] in ("-h", "--help"):
+        print(usage)
+        return 0
     if not argv or argv[0] != "traffic":
-        print("usage: simdrive bench traffic --vehicles N [N ...] [--json]", file=sys.stderr)
+        print(usage, file=sys.stderr)
         return 2
     from simdrive.bench import traffic_main
 
@@ -251,17 +291,26 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("name", help="family or split name (or a path to its TOML file)")
     show.set_defaults(func=_cmd_scenarios_show)
 
+    def subset_options(command):
+        command.add_argument("--scenes", nargs="+", metavar="TOKEN", help="only these scenes of the split")
+        command.add_argument("--families", nargs="+", metavar="FAMILY", help="only the scenes of these families")
+        command.add_argument("--limit", type=_positive_int, help="only the first N (selected) scenes")
+
     sim = commands.add_parser("sim", help="drive one scene closed loop with an agent and report what happened")
     sim.add_argument("--scenario", help="scene token, e.g. highway_dense-001000")
     sim.add_argument("--split", help="drive every scene of a split (CSV per scene under --out)")
     sim.add_argument("--out", default="runs", help="output folder for --split (default runs/)")
     sim.add_argument("--agent", default="constant_velocity", help="agent name or package.module:Class")
+    subset_options(sim)
+    sim.add_argument("--agent-arg", action="append", metavar="KEY=VALUE", help="agent constructor argument (repeat)")
     sim.add_argument("--replan-steps", type=int, default=5, help="10 Hz steps between plans (default 5)")
     sim.add_argument("--traffic", default=None, help="traffic engine: fast (default) or stock (highway-env's own)")
     sim.set_defaults(func=_cmd_sim)
 
     def run_options(command, with_agent: bool):
-        command.add_argument("--split", default="navtest-mini", help="split name (default navtest-mini)")
+        command.add_argument("--split", default="navtest-mini",
+                             help="split name or split file (default navtest-mini)")
+        subset_options(command)
         command.add_argument("--workers", type=_positive_int, default=1, help="processes (default 1)")
         command.add_argument("--backend", choices=("local", "ray"), default="local",
                              help="local process pool or a Ray cluster (install simdrive[ray])")
@@ -272,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
                              help="stage-two start points per side (at least 5)")
         if with_agent:
             command.add_argument("--agent", required=True, help="agent name or package.module:Class")
+            command.add_argument("--agent-arg", action="append", metavar="KEY=VALUE",
+                                 help="agent constructor argument, e.g. checkpoint=runs/x.pt (repeat for several)")
             command.add_argument("--protocol", choices=("two-stage", "closed-loop"), default="two-stage")
             command.add_argument("--out", default=None, help="run directory (default runs/<split>/<agent>)")
             command.add_argument("--resume", action="store_true",
@@ -359,6 +410,11 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except BrokenPipeError:  # `simdrive ... | head`: the reader left; no traceback, and nothing more to say
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except (ScenarioError, AgentNotFound, UnknownEngine, CheckpointError, EvalSetupError) as error:
         print(f"simdrive: error: {error}", file=sys.stderr)
         return 2

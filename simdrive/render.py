@@ -98,12 +98,14 @@ class Episode:
 
 
 def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: int | None = None,
-                   world=None, replan_steps: int = STEPS_PER_PLAN_POSE, log=None) -> Episode:
+                   world=None, replan_steps: int = STEPS_PER_PLAN_POSE, log=None, motion_headings: bool = True
+                   ) -> Episode:
     """Drive scene `token` closed loop with `agent` (an Agent or a registry name) and record it.
 
     `traffic` names the traffic engine (default: the world's). `max_steps` stops early (default: the
     scene's end). `world` is a prepared `World` of that scene at its start (e.g. with an obstacle placed),
-    used instead of building one; `log` its human log (default: recorded from `world`).
+    used instead of building one; `log` its human log (default: recorded from `world`). `motion_headings`:
+    the human's plans as the closed loop replays them (`HumanLog.future`); a scored frame's are the logged.
     """
     from simdrive.agents import load_agent
     from simdrive.agents.base import SceneInfo
@@ -128,7 +130,7 @@ def record_episode(token: str, agent, traffic: str | None = None, *, max_steps: 
     plan_world, plan_step = None, first
     while world.step_count < last:
         if (world.step_count - first) % replan_steps == 0:
-            snapshot = world.snapshot(log.future(world.step_count, world.ego.state[:3]))
+            snapshot = world.snapshot(log.future(world.step_count, world.ego.state[:3], motion_headings))
             plan = agent.plan(agent_observation(snapshot, agent))
             world.set_plan(plan)
             plan_world, plan_step = poses_to_world(plan.poses, snapshot.ego_pose), world.step_count
@@ -173,7 +175,7 @@ def record_frame(cache, agent, label: str = "orig") -> Episode:
     from simdrive.eval.cache import FRAME_STEPS
 
     return record_episode(cache.token, agent, world=frame_world(cache, label), max_steps=FRAME_STEPS,
-                          replan_steps=FRAME_STEPS, log=cache.human_log)
+                          replan_steps=FRAME_STEPS, log=cache.human_log, motion_headings=False)
 
 
 def episode_flags(ego: EgoStates, objects, world_map: MapGeometry, route: Route):

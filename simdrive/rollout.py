@@ -61,7 +61,7 @@ def run_closed_loop(scene: SceneRef, agent: Agent, replan_steps: int = STEPS_PER
     plans, collision_step, offroad_step = [], None, None
     first_step = world.step_count
     while not world.done:
-        future = human_log.future(world.step_count, world.ego.state[:3]) if human_log else None
+        future = human_log.future(world.step_count, world.ego.state[:3], motion_headings=True) if human_log else None
         snapshot = world.snapshot(future)
         plan = agent.plan(agent_observation(snapshot, agent))
         plans.append(plan)

@@ -1,5 +1,7 @@
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -85,3 +87,26 @@ def test_scenarios_list_shows_a_broken_file_and_everything_else(tmp_path, monkey
     out = capsys.readouterr().out
     assert "broken_family    error: " in out and "not UTF-8" in out
     assert "highway_dense" in out and "navtest-mini      32 scenes" in out
+
+
+def test_output_into_a_closed_pipe_ends_quietly():
+    command = "simdrive scenarios list | head -n 1; simdrive bench --help"
+    result = subprocess.run(["bash", "-o", "pipefail", "-c", command], capture_output=True, text=True,
+                            env={**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"})
+    assert result.returncode == 0 and "Traceback" not in result.stderr and result.stdout.startswith("families:")
+    assert "usage: simdrive bench traffic" in result.stdout
+
+
+def test_scenarios_show_takes_a_split_or_family_file(tmp_path, capsys):
+    import simdrive.scenarios as scenarios
+
+    from simdrive.cli import main
+
+    split = tmp_path / "two.toml"
+    split.write_text('name = "two"\ndescription = "two scenes"\n[[scenes]]\nfamily = "merge"\nfirst_seed = 5\n'
+                     'count = 2\n')
+    assert main(["scenarios", "show", str(split)]) == 0
+    assert capsys.readouterr().out.split() == ["two:", "two", "scenes", "merge-000005", "merge-000006"]
+    family = Path(str(scenarios._data_dir("families"))) / "merge.toml"
+    assert main(["scenarios", "show", str(family)]) == 0
+    assert '"name": "merge"' in capsys.readouterr().out

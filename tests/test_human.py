@@ -70,3 +70,28 @@ def test_tracker_follows_the_human_log(human_logs):
 def test_the_world_is_left_where_it_was(human_logs, family):
     world, _ = human_logs[f"{family}-001000"]
     assert world.step_count == 0 and not world.ego.tracking
+
+
+@pytest.mark.parametrize("token", ["exit-001000", "intersection-001002", "roundabout-001004"])
+def test_the_replayed_human_stays_on_the_road_in_the_long_closed_loop(token):
+    """These scenes left the road at 9-12 s while the replay followed the logged headings: highway-env's
+    bicycle lets the logged rear axle slip sideways in curves, which the tracker's bicycle cannot follow."""
+    from simdrive.agents import load_agent
+    from simdrive.scenarios import scene
+
+    from simdrive.rollout import run_closed_loop
+
+    result = run_closed_loop(scene(token), load_agent("human"))
+    assert result.offroad_step is None and result.collision_step is None
+
+
+def test_motion_headings_point_where_the_logged_rear_axle_goes(human_logs):
+    _, log = human_logs["roundabout-001004"]
+    step = 80
+    logged, moving = log.future(step), log.future(step, motion_headings=True)
+    np.testing.assert_array_equal(logged.poses[:, :2], moving.poses[:, :2])  # the same positions
+    rows = np.minimum(log.index(step) + 5 * np.arange(1, 9), len(log.ego) - 1)
+    ahead = log.ego.pose[rows + 1, :2] - log.ego.pose[rows, :2]
+    direction = np.arctan2(ahead[:, 1], ahead[:, 0]) - log.ego.pose[log.index(step), 2]
+    np.testing.assert_allclose(np.angle(np.exp(1j * (moving.poses[:, 2] - direction))), 0.0, atol=1e-9)
+    assert np.abs(np.angle(np.exp(1j * (moving.poses[:, 2] - logged.poses[:, 2])))).max() > np.radians(1.0)

@@ -403,3 +403,20 @@ def test_regress_reports_a_malformed_report_cell(tmp_path, capsys):
     err = capsys.readouterr().err
     for part in (str(cand / "report.csv"), "malformed", "'abc'", "score", f"token={COMBINED_TOKEN}"):
         assert part in err, (part, err)
+
+
+def test_regress_only_candidate_checks_the_entries_the_candidate_has(tmp_path, capsys):
+    runs = {}
+    for agent, quality in (("cv", 0.8), ("pdm", 0.9)):
+        runs[agent] = write_run(tmp_path, agent, [scene("a-1", "highway", quality, agent=agent)], agent=agent)
+    write_leaderboard(list(runs.values()), tmp_path / "baseline")
+    write_leaderboard([runs["cv"]], tmp_path / "partial")
+    arguments = ["--baseline", str(tmp_path / "baseline.csv"), "--candidate", str(tmp_path / "partial.csv")]
+    assert regress_main(arguments) == 1  # pdm is missing
+    assert regress_main([*arguments, "--only-candidate"]) == 0
+    assert "OK: 1 entry" in capsys.readouterr().out
+    other = write_run(tmp_path, "other", [scene("a-1", "highway", 0.9, agent="other")], agent="other")
+    write_leaderboard([other], tmp_path / "unrelated")
+    assert regress_main(["--baseline", str(tmp_path / "baseline.csv"), "--candidate", str(tmp_path / "unrelated.csv"),
+                         "--only-candidate"]) == 2
+    assert "none of its entries is in the baseline" in capsys.readouterr().err

@@ -451,9 +451,10 @@ def test_resume_redoes_unreadable_and_internally_failed_scenes(split, cache_root
 def test_a_corrupt_scene_cache_entry_is_rebuilt(split, cache_root, fresh, tmp_path):
     from simdrive.eval.cache import cache_dir, load
 
+    expected = fresh("constant_velocity")  # (also builds the module's cache, copied here)
     root = tmp_path / "cache"
     shutil.copytree(cache_root, root)
-    directory = cache_dir(root, split, split_scenes(split), EvalSettings(max_start_points=5))
+    directory = cache_dir(root, "tiny", split_scenes(split), EvalSettings(max_start_points=5))  # named by the split
     entries = sorted(directory.glob("*.pkl"))
     assert len(entries) == 3
     entries[0].write_bytes(entries[0].read_bytes()[:1000])  # truncated
@@ -461,7 +462,7 @@ def test_a_corrupt_scene_cache_entry_is_rebuilt(split, cache_root, fresh, tmp_pa
     summary = run_eval("constant_velocity", split, EvalSettings(max_start_points=5), out=tmp_path / "run",
                        cache_root=str(root))
     assert summary.invalid == 0
-    assert (tmp_path / "run" / "report.csv").read_bytes() == fresh("constant_velocity")
+    assert (tmp_path / "run" / "report.csv").read_bytes() == expected
     assert all(load(directory, path.stem) is not None for path in entries)
 
 
@@ -553,3 +554,71 @@ def test_an_unreachable_ray_address_fails_at_once(split, cache_root, tmp_path):
 
     with pytest.raises(EvalSetupError, match="--ray-address 127.0.0.1:9: cannot connect"):
         _evaluate("constant_velocity", split, cache_root, tmp_path / "run", backend="ray", ray_address="127.0.0.1:9")
+
+
+class ScaledSpeedAgent(Agent):
+    """Constant velocity at `speed_scale` times the current speed; `checkpoint` is a file it would load."""
+
+    name = "scaled_speed"
+    inputs = frozenset({"ego_history"})
+
+    def __init__(self, speed_scale: float = 1.0, checkpoint: str | None = None):
+        self.speed_scale = speed_scale
+        if checkpoint is not None:
+            Path(checkpoint).read_bytes()
+
+    def plan(self, observation):
+        speed = self.speed_scale * float(observation["ego_history"][-1, 3])
+        return Trajectory(np.c_[speed * 0.5 * np.arange(1, 9), np.zeros(8), np.zeros(8)])
+
+
+def test_agent_arguments_reach_the_constructor_and_the_record(split, cache_root, tmp_path):
+    checkpoint = tmp_path / "weights.bin"
+    checkpoint.write_bytes(b"weights v1")
+    out = tmp_path / "run"
+    arguments = {"speed_scale": 0.5, "checkpoint": str(checkpoint)}
+    run_eval("tests.test_runner:ScaledSpeedAgent", split, SETTINGS, out=out, cache_root=cache_root,
+             agent_args=arguments)
+    slow = _rows(out)
+    identity = json.loads((out / "metadata.json").read_text())["identity"]
+    assert identity["agent_args"] == arguments and len(identity["agent_files"]["checkpoint"]) == 16
+    full = _evaluate("tests.test_runner:ScaledSpeedAgent", split, cache_root, tmp_path / "full")
+    assert _rows(tmp_path / "full")["roundabout-001000"]["score"] != slow["roundabout-001000"]["score"]
+    checkpoint.write_bytes(b"weights v2")  # another checkpoint: resume redoes every scene
+    run_eval("tests.test_runner:ScaledSpeedAgent", split, SETTINGS, out=out, cache_root=cache_root,
+             agent_args=arguments, resume=True)
+    assert {i["agent_files"]["checkpoint"] for i in _scene_identities(out).values()} != {
+        identity["agent_files"]["checkpoint"]}
+    assert full.evaluated == 3
+
+
+def test_a_subset_of_a_split_file_runs_under_runs_and_shares_the_splits_cache(split, cache_root, tmp_path,
+                                                                              monkeypatch):
+    from simdrive.eval.cache import cache_dir
+    from simdrive.eval.runner import EvalSetupError
+
+    monkeypatch.chdir(tmp_path)
+    summary = run_eval("tests.test_runner:SlowButFine", split, SETTINGS, cache_root=cache_root,
+                       families=["roundabout", "intersection"], limit=1)
+    assert summary.out == Path("runs") / "tiny" / "tests.test_runner-SlowButFine"  # the split's name, a safe name
+    rows = _rows(summary.out)
+    assert set(rows) - {"extended_pdm_score_stage_one", "extended_pdm_score_stage_two",
+                        "extended_pdm_score_combined"} == {"intersection-001000"}
+    assert rows["intersection-001000"]["agent"] == "tests.test_runner:SlowButFine"  # one name for the run
+    metadata = json.loads((summary.out / "metadata.json").read_text())
+    assert metadata["split"] == "tiny" and metadata["split_file"] == split
+    assert metadata["cache"] == str(cache_dir(Path(cache_root), "tiny", split_scenes(split), SETTINGS))
+    with pytest.raises(EvalSetupError, match="--scenes: 'roundabout-000001' is not a scene of split"):
+        run_eval("constant_velocity", split, SETTINGS, cache_root=cache_root, tokens=["roundabout-000001"])
+    with pytest.raises(EvalSetupError, match="--families: split .* has no scene of family 'merge'"):
+        run_eval("constant_velocity", split, SETTINGS, cache_root=cache_root, families=["merge"])
+
+
+def test_failed_scenes_keep_their_tracebacks(split, cache_root, tmp_path):
+    _evaluate("tests.test_runner:RaisingAgent", split, cache_root, tmp_path / "run")
+    payload = json.loads((tmp_path / "run" / "scenes" / "roundabout-001000.json").read_text())
+    assert "Traceback" in payload["traceback"] and 'raise RuntimeError("boom")' in payload["traceback"]
+    log = (tmp_path / "run" / "errors.log").read_text()
+    assert log.count("== ") == 3 and "== roundabout-001000: agent raised RuntimeError: boom\nTraceback" in log
+    _evaluate("constant_velocity", split, cache_root, tmp_path / "run")
+    assert not (tmp_path / "run" / "errors.log").exists()  # a clean rerun leaves no stale log

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import signal
+import traceback
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -28,7 +29,12 @@ PREV_STEP = -STEPS_PER_PLAN_POSE  # NAVSIM's `prev` frame plans 0.5 s before `or
 
 
 class AgentFailure(Exception):
-    """The agent raised, returned a bad plan, or ran out of time: the scene is invalid."""
+    """The agent raised, returned a bad plan, or ran out of time: the scene is invalid. `trace` is the
+    traceback of what the agent raised ("" for a bad plan)."""
+
+    def __init__(self, message: str, trace: str = ""):
+        super().__init__(message)
+        self.trace = trace
 
 
 @contextmanager
@@ -81,11 +87,12 @@ def _agent_call(what: str, time_limit: float, frames: int = 1):
         with _time_limit(time_limit, frames):
             yield
     except TimeoutError as error:
-        raise AgentFailure(f"timeout: {error}") from None
+        raise AgentFailure(f"timeout: {error}", "".join(traceback.format_exception(error))) from None
     except AgentFailure:
         raise
     except _agent_errors() as error:
-        raise AgentFailure(f"agent {what}raised {type(error).__name__}: {error}") from None
+        raise AgentFailure(f"agent {what}raised {type(error).__name__}: {error}",
+                           "".join(traceback.format_exception(error))) from None
 
 
 def call_agent_batch(agent: Agent, observations: list[dict], time_limit: float) -> list[Trajectory]:
@@ -140,8 +147,10 @@ def _anchor(frame: Frame, settings: EvalSettings) -> np.ndarray:
     return metrics.weight_anchor(frame.inputs, settings.endpoint)
 
 
-def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings) -> metrics.SceneResult:
-    """The scene's EPDMS under `settings.protocol`; an agent failure gives an invalid scene with its reason."""
+def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings, traces: list[str] | None = None
+                   ) -> metrics.SceneResult:
+    """The scene's EPDMS under `settings.protocol`; an agent failure gives an invalid scene with its reason (and
+    appends its traceback to `traces`, when given)."""
     extra = {"scenario": cache.family, "seed": cache.seed, "agent": agent.name}
     try:
         reset_agent(agent, SceneInfo(cache.token, cache.family, cache.seed), settings.plan_time_limit)
@@ -177,6 +186,8 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings) -> m
         return metrics.epdms_scene(cache.token, s_orig, s_prev, [a for a, _ in pairs], [b for _, b in pairs],
                                    now_weights, prev_weights, extra=extra)
     except AgentFailure as failure:
+        if traces is not None and failure.trace:
+            traces.append(failure.trace)
         return metrics.invalid_scene(cache.token, str(failure), extra=extra)
 
 

@@ -60,12 +60,49 @@ class EvalInterrupted(Exception):
 _AGENTS: dict[str, object] = {}
 
 
-def _agent(name: str):
-    if name not in _AGENTS:
+def _agent(name: str, arguments: dict | None = None):
+    """The agent, constructed once per process with its `--agent-arg` keyword arguments."""
+    key = json.dumps([name, arguments or {}], sort_keys=True)
+    if key not in _AGENTS:
         from simdrive.agents import load_agent
 
-        _AGENTS[name] = load_agent(name)
-    return _AGENTS[name]
+        _AGENTS[key] = load_agent(name, **(arguments or {}))
+    return _AGENTS[key]
+
+
+def safe_name(name: str) -> str:
+    """A folder name for an agent or split name (`pkg.mod:Class` -> `pkg.mod-Class`)."""
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in name)
+
+
+def split_label(split: str) -> str:
+    """A split's name: a packaged split's own, or the `name` inside a split file given by path."""
+    from simdrive.scenarios import load_split
+
+    return load_split(split).name
+
+
+def select_scenes(scenes: list[SceneRef], split: str, tokens=None, families=None, limit: int | None = None
+                  ) -> list[SceneRef]:
+    """The scenes of a split to run: those named in `tokens`, of `families`, then the first `limit`."""
+    if tokens:
+        known = {scene.token for scene in scenes}
+        missing = [token for token in tokens if token not in known]
+        if missing:
+            raise EvalSetupError(f"--scenes: {missing[0]!r} is not a scene of split {split!r}")
+        scenes = [scene for scene in scenes if scene.token in set(tokens)]
+    if families:
+        present = {scene.family for scene in scenes}
+        missing = [family for family in families if family not in present]
+        if missing:
+            raise EvalSetupError(f"--families: split {split!r} has no scene of family {missing[0]!r} (families: "
+                                 f"{', '.join(sorted(present))})")
+        scenes = [scene for scene in scenes if scene.family in set(families)]
+    if limit is not None:
+        if limit < 1:
+            raise EvalSetupError(f"--limit must be at least 1, got {limit}")
+        scenes = scenes[:limit]
+    return scenes
 
 
 def _write_json(path: Path, payload: dict) -> None:
@@ -90,7 +127,8 @@ def _result_from(payload: dict) -> metrics.SceneResult:
                                error=payload["error"], extra=payload["extra"])
 
 
-def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cache_root: str) -> dict:
+def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cache_root: str,
+                  agent_args: dict | None = None) -> dict:
     """One scene, in whichever process runs it: build or load its cache, evaluate; the parent writes the result.
     The agent's part has its own hard limit (the worker is killed past it)."""
     from simdrive.eval.protocol import evaluate_scene
@@ -102,7 +140,11 @@ def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cach
         payload = {"token": scene.token, "dropped": cache.dropped}
     else:
         supervised.limit(settings.scene_time_limit, "agent")
-        payload = _result_payload(evaluate_scene(_agent(agent_name), cache, settings))
+        traces: list[str] = []
+        payload = _result_payload(evaluate_scene(_agent(agent_name, agent_args), cache, settings, traces))
+        payload["extra"]["agent"] = agent_name  # the run's one name for the agent (not the class's `name`)
+        if traces:
+            payload["traceback"] = traces[0]
     payload["timing"] = {"cache_s": cached - started, "evaluate_s": time.perf_counter() - cached}
     return payload
 
@@ -242,9 +284,11 @@ def _check_setup(split: str, settings: EvalSettings, cache_root: str, workers: i
 
 
 def build_cache(split: str, settings: EvalSettings, cache_root: str = "cache", workers: int = 1,
-                backend: str = "local", ray_address: str | None = None) -> tuple[Path, int, int]:
-    scenes = _check_setup(split, settings, cache_root, workers, backend, ray_address)
-    directory = cache_dir(Path(cache_root), split, scenes, settings)
+                backend: str = "local", ray_address: str | None = None, tokens=None, families=None,
+                limit: int | None = None) -> tuple[Path, int, int]:
+    every_scene = _check_setup(split, settings, cache_root, workers, backend, ray_address)
+    directory = cache_dir(Path(cache_root), split_label(split), every_scene, settings)
+    scenes = select_scenes(every_scene, split, tokens, families, limit)
     tasks = [(scene, settings, str(directory)) for scene in scenes]
     dropped = 0
     for task, result in _run(build_cache_task, tasks, workers, backend, ray_address, f"cache {split}"):
@@ -254,18 +298,36 @@ def build_cache(split: str, settings: EvalSettings, cache_root: str = "cache", w
     return directory, len(scenes), dropped
 
 
-def run_identity(agent: str, settings: EvalSettings, cache_directory: Path) -> dict:
-    """What a scene result depends on; `--resume` keeps a finished scene only if its identity is this one."""
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def _agent_package(cls) -> dict:
+    """The distribution that provides the agent's module, with its version (empty if not installed)."""
+    from importlib.metadata import packages_distributions, version
+
+    top = cls.__module__.split(".")[0]
+    names = packages_distributions().get(top, [])
+    return {"name": names[0], "version": version(names[0])} if names else {}
+
+
+def run_identity(agent: str, settings: EvalSettings, cache_directory: Path, agent_args: dict | None = None) -> dict:
+    """What a scene result depends on; `--resume` keeps a finished scene only if its identity is this one.
+    Agent arguments that name files (checkpoints) enter by their contents' digest."""
     from simdrive.agents import agent_class
 
     cls = agent_class(agent)
     try:
-        source = Path(inspect.getsourcefile(cls) or "").read_bytes()
+        source = _digest(Path(inspect.getsourcefile(cls) or ""))
     except (OSError, TypeError):
-        source = b""
-    identity = {"agent": agent, "agent_class": f"{cls.__module__}:{cls.__qualname__}",
-                "agent_source": hashlib.sha256(source).hexdigest()[:16], "settings": settings.as_dict(),
-                "scene_cache": cache_directory.name, "simdrive_source": source_version()}
+        source = ""
+    arguments = agent_args or {}
+    files = {key: _digest(Path(value)) for key, value in arguments.items()
+             if isinstance(value, str) and Path(value).is_file()}
+    identity = {"agent": agent, "agent_class": f"{cls.__module__}:{cls.__qualname__}", "agent_source": source,
+                "agent_args": arguments, "agent_files": files, "agent_package": _agent_package(cls),
+                "settings": settings.as_dict(), "scene_cache": cache_directory.name,
+                "simdrive_source": source_version()}
     return json.loads(json.dumps(identity))  # as it reads back from a scene file (tuples become lists)
 
 
@@ -300,6 +362,15 @@ def _kept(scene_dir: Path, scenes: list[SceneRef], identity: dict) -> dict[str, 
     log.info("resume: keeping %d finished scenes, redoing %d (%s)", len(kept), len(scenes) - len(kept),
              ", ".join(f"{n} {why}" for why, n in redo.items()) or "none")
     return kept
+
+
+def _write_errors(path: Path, payloads: list[dict]) -> None:
+    """errors.log: every failed scene's reason and, where there is one, its traceback (scene order)."""
+    blocks = [f"== {p['token']}: {p['error']}\n{p.get('traceback', '').rstrip()}\n" for p in payloads if p.get("error")]
+    if blocks:
+        path.write_text("\n".join(blocks))
+    else:
+        path.unlink(missing_ok=True)
 
 
 @contextmanager
@@ -391,33 +462,46 @@ def _versions() -> dict:
 
 def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | None = None,
              workers: int = 1, backend: str = "local", resume: bool = False, cache_root: str = "cache",
-             ray_address: str | None = None) -> RunSummary:
+             ray_address: str | None = None, agent_args: dict | None = None, tokens=None, families=None,
+             limit: int | None = None) -> RunSummary:
+    """Evaluate `agent` (constructed with `agent_args`) on `split` (a name or a split file), or on the scenes of
+    it that `tokens`, `families` and `limit` select; results, report and metadata in `out`."""
     started = time.time()
-    scenes = _check_setup(split, settings, cache_root, workers, backend, ray_address, agent)
-    out = Path(out or Path("runs") / split / agent)
+    every_scene = _check_setup(split, settings, cache_root, workers, backend, ray_address, agent)
+    label = split_label(split)
+    scenes = select_scenes(every_scene, split, tokens, families, limit)
+    out = Path(out or Path("runs") / safe_name(label) / safe_name(agent))
     _writable_folder(out, "--out")
-    directory = cache_dir(Path(cache_root), split, scenes, settings)
-    identity = run_identity(agent, settings, directory)
+    directory = cache_dir(Path(cache_root), label, every_scene, settings)  # a subset shares the split's cache
+    agent_args = dict(agent_args or {})
+    identity = run_identity(agent, settings, directory, agent_args)
     with _run_lock(out), _interruptible() as received:
         scene_dir = out / "scenes"
         scene_dir.mkdir(exist_ok=True)
         for stale in scene_dir.glob("*.tmp"):  # left by a writer that was killed
             stale.unlink()
         if not resume:
-            for path in scene_dir.glob("*.json"):
+            earlier = list(scene_dir.glob("*.json"))
+            if earlier:
+                log.info("replacing the %d scene results of the earlier run in %s (--resume would keep what "
+                         "matches)", len(earlier), out)
+            for path in earlier:
                 path.unlink()
         payloads = _kept(scene_dir, scenes, identity) if resume else {}
-        tasks = [(agent, scene, settings, str(directory)) for scene in scenes if scene.token not in payloads]
+        tasks = [(agent, scene, settings, str(directory), agent_args) for scene in scenes
+                 if scene.token not in payloads]
         ray_info = {"address": ray_address or "local"} if backend == "ray" else None
         ray_limits = [settings.scene_time_limit + (0.0 if (directory / f"{task[1].token}.pkl").is_file()
                                                    else CACHE_TIME_LIMIT) for task in tasks]
         try:
             if backend == "ray":  # Ray's workers construct the agent as they go: check it once, here, first
-                for _ in supervised.run_tasks(_nothing, [()], 1, 60.0, _agent, (agent,), settings.scene_time_limit):
+                for _ in supervised.run_tasks(_nothing, [()], 1, 60.0, _agent, (agent, agent_args),
+                                              settings.scene_time_limit):
                     pass
-            for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {split}",
-                                     initializer=_agent, initargs=(agent,), start_limit=settings.scene_time_limit,
-                                     ray_limits=ray_limits, ray_info=ray_info):
+            for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {label}",
+                                     initializer=_agent, initargs=(agent, agent_args),
+                                     start_limit=settings.scene_time_limit, ray_limits=ray_limits,
+                                     ray_info=ray_info):
                 scene = task[1]
                 payload = result if isinstance(result, dict) else _failed_scene(scene, agent, result)
                 payload["identity"] = identity
@@ -440,11 +524,15 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
                 internal.append(payload["error"])
     rows = metrics.report_rows(results)
     write_report(rows, out / "report.csv")
+    _write_errors(out / "errors.log", [payloads[scene.token] for scene in scenes])
     combined = next(float(r["score"]) for r in rows if r["token"] == metrics.COMBINED_TOKEN) if results else math.nan
     invalid = sum(not r.valid for r in results)
     seconds = time.time() - started
     _write_json(out / "metadata.json", {
-        "agent": agent, "split": split, "protocol": settings.protocol, "human_filter": settings.human_filter,
+        "agent": agent, "agent_args": agent_args, "split": label, "split_file": "" if split == label else split,
+        "subset": {"tokens": list(tokens or []), "families": list(families or []), "limit": limit}
+        if (tokens or families or limit) else None,
+        "protocol": settings.protocol, "human_filter": settings.human_filter,
         "scenes": len(results), "valid_scenes": len(results) - invalid, "dropped_scenes": dropped,
         "internal_failures": len(internal), "identity": identity,
         "settings": settings.as_dict(), "command": " ".join(sys.argv), "commit": _git_commit(),

@@ -99,6 +99,16 @@ def _check_baseline(df: pd.DataFrame, path: PathLike) -> None:
         raise ReportError(f"{path}: baseline has no score columns (e.g. {VALUE_COLUMNS[0]}), nothing to compare")
 
 
+def _entries_of(baseline: pd.DataFrame, candidate: pd.DataFrame, baseline_path, candidate_path) -> pd.DataFrame:
+    """The baseline's entries that the candidate has; none in common is an error (it would compare nothing)."""
+    keys = _key_columns(baseline, candidate)
+    present = {tuple(row[k] for k in keys) for _, row in candidate.iterrows()}
+    kept = baseline[[tuple(row[k] for k in keys) in present for _, row in baseline.iterrows()]]
+    if kept.empty:
+        raise ReportError(f"{candidate_path}: none of its entries is in the baseline {baseline_path}")
+    return kept.reset_index(drop=True)
+
+
 def _is_report(path: Path) -> bool:
     with open(path, encoding="utf-8") as f:
         header = f.readline().strip().split(",")
@@ -220,6 +230,9 @@ def regress_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--candidate", required=True, metavar="FILE")
     parser.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE, metavar="T",
                         help=f"absolute tolerance on scores in [0, 1] (default {DEFAULT_TOLERANCE})")
+    parser.add_argument("--only-candidate", action="store_true",
+                        help="check only the baseline entries the candidate has (a run of some of the agents); "
+                             "it must still have at least one")
     args = parser.parse_args(list(argv) if argv is not None else None)
     if not (args.tolerance >= 0 and math.isfinite(args.tolerance)):
         parser.error(f"--tolerance must be a finite number >= 0, got {args.tolerance}")
@@ -227,6 +240,8 @@ def regress_main(argv: Sequence[str] | None = None) -> int:
         baseline = load_scores(args.baseline)
         _check_baseline(baseline, args.baseline)
         candidate = load_scores(args.candidate)
+        if args.only_candidate:
+            baseline = _entries_of(baseline, candidate, args.baseline, args.candidate)
         differences = compare(baseline, candidate, args.tolerance)
     except (ReportError, OSError, ValueError) as exc:
         print(f"simdrive regress: error: {exc}", file=sys.stderr)

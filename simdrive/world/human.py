@@ -28,14 +28,27 @@ class HumanLog:
     def index(self, step: int) -> int:
         return int(np.searchsorted(np.round(self.ego.time * 10).astype(int), step))
 
-    def future(self, step: int, ego_pose: np.ndarray | None = None) -> Trajectory:
+    def future(self, step: int, ego_pose: np.ndarray | None = None, motion_headings: bool = False) -> Trajectory:
         """The human's logged poses of the next 4 s from `step`, as a plan in the frame of `ego_pose`
         (default: the logged pose at `step`). Seen from an ego that drifted off the log, the plan leads
-        back to the logged positions, so replaying the log in closed loop does not accumulate error."""
+        back to the logged positions, so replaying the log in closed loop does not accumulate error.
+
+        `motion_headings`: each pose's heading is the direction the logged rear axle moves in the next
+        0.1 s instead of the logged heading. The human drives highway-env's bicycle, whose rear wheel sits
+        1 m behind simdrive's rear axle, so in a curve the logged rear axle slips sideways (0.4 deg on an
+        exit ramp, 2-3.6 deg in a roundabout or an intersection corner); the tracker's bicycle moves along
+        its heading, so following the logged headings drifts it 1-2 m outward over a long drive. The long
+        closed loop (`simdrive sim`) uses motion headings; the two-stage frames keep the logged ones (their
+        4 s end before the drift matters, and their scores are NAVSIM-parity results)."""
         i = self.index(step)
         rows = np.minimum(i + STEPS_PER_PLAN_POSE * np.arange(1, PLAN_POSES + 1), len(self.ego) - 1)
         origin = self.ego.pose[i] if ego_pose is None else ego_pose
-        return Trajectory(frames.poses_to_local(self.ego.pose[rows], origin))
+        poses = self.ego.pose[rows].copy()
+        if motion_headings:
+            ahead = self.ego.pose[np.minimum(rows + 1, len(self.ego) - 1), :2] - poses[:, :2]
+            moving = np.hypot(ahead[:, 0], ahead[:, 1]) > 1e-3  # standing still: keep the logged heading
+            poses[moving, 2] = np.arctan2(ahead[moving, 1], ahead[moving, 0])
+        return Trajectory(frames.poses_to_local(poses, origin))
 
     def states(self, start: int, stop: int) -> EgoStates:
         return self.ego[self.index(start):self.index(stop)]

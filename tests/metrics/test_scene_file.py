@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 from metric_helpers import GOLDEN
@@ -193,3 +194,28 @@ def test_history_of_one_state_refused(capsys, tmp_path):
     data = json.loads((GOLDEN / "hc_jerk_above.json").read_text())
     data["history"] = {key: value[-1:] for key, value in data["history"].items() if isinstance(value, list)}
     assert "field 'history': 1 state(s), at least 2 needed" in _error(capsys, tmp_path, data)
+
+
+def test_input_that_used_to_crash_gets_a_field_error(tmp_path):
+    """Deep nesting, a tiny or huge dt, coordinates far enough out to break GEOS: each is a one-line error."""
+    import copy
+    import json
+
+    from simdrive.metrics.scene_file import SceneFileError, load_scene
+
+    golden = json.loads((Path(__file__).parent / "golden" / "dac_corner_5cm_in.json").read_text())
+    path = tmp_path / "scene.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(SceneFileError, match="nested too deeply"):
+        load_scene(path)
+    for change, message in [
+        (lambda d: d.update(dt=1e-9), "'dt': must be between 0.001 and 10 s"),
+        (lambda d: d.update(dt=1e300), "'dt': a number beyond"),
+        (lambda d: d.update(dt=60.0), "'dt': must be between 0.001 and 10 s"),
+        (lambda d: d["ego"].update(x=[v + 1e300 for v in d["ego"]["x"]]), "'ego.x': contains a number beyond"),
+    ]:
+        scene = copy.deepcopy(golden)
+        change(scene)
+        path.write_text(json.dumps(scene))
+        with pytest.raises(SceneFileError, match=message):
+            load_scene(path)
