@@ -104,7 +104,10 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
 
     label = split_label(args.split)
     rows = []
-    for ref in tqdm(scenes, desc=f"{args.agent} on {label}", unit="scene"):
+    import os
+
+    quiet = os.environ.get("SIMDRIVE_NO_PROGRESS") == "1"
+    for ref in tqdm(scenes, desc=f"{args.agent} on {label}", unit="scene", disable=quiet):
         result = run_closed_loop(ref, agent, replan_steps=args.replan_steps, traffic=args.traffic)
         rows.append({"token": ref.token, "family": ref.family, "seed": ref.seed, "agent": args.agent,
                      "progress_m": f"{result.progress:.3f}", "collision": int(result.collision_step is not None),
