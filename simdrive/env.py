@@ -4,7 +4,10 @@
     obs, info = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(plan)  # plan: (8, 3) ego-frame poses at 0.5 s
 
-See `docs/env.md` for the spaces, the reward and the termination rules.
+    # for reinforcement learning (highway-env style config; `simdrive.rl` has the options)
+    env = gymnasium.make("simdrive/SimDrive-v0", config={"action": "residual", "reward": "epdms"})
+
+See `docs/env.md` for the spaces, the config, the rewards and the termination rules.
 """
 
 from __future__ import annotations
@@ -14,22 +17,20 @@ from typing import Any
 import gymnasium
 import numpy as np
 import shapely
-from gymnasium import spaces
 from PIL import Image, ImageDraw
 
+from simdrive import rl
 from simdrive.frames import to_local
 from simdrive.observe import BevFrame, ObservationConfig, build_observation, observation_space
 from simdrive.scenarios import SceneRef, split_scenes
 from simdrive.scenarios import scene as scene_ref
-from simdrive.types import PLAN_DT, PLAN_POSES, SIM_DT, ObjectType, Snapshot, Trajectory
+from simdrive.types import PLAN_DT, SIM_DT, ObjectType, Snapshot, Trajectory
 from simdrive.world.world import World
 
 PROGRESS_SCALE = 10.0  # [m] route progress worth a reward of 1
 COLLISION_PENALTY = 10.0
 OFFROAD_PENALTY = 10.0
-# Plans are bounded so that gymnasium can sample and check them: 250 m covers 4 s at 60 m/s, and
-# headings are (x, y, heading) with |heading| <= 250 rad, far beyond any wrap convention.
-PLAN_BOUND = np.array([250.0, 250.0, 250.0], dtype=np.float32)
+PLAN_BOUND = rl.PLAN_BOUND  # the plan action's bounds (defined with the other action types in simdrive.rl)
 GOAL_TOLERANCE = 5.0  # [m] of route arc length short of its end that counts as the goal reached
 
 # rgb_array frames: ego-centred, forward up, like the BEV observation but larger and in colour.
@@ -42,24 +43,41 @@ _COLOURS = {
 }
 
 
+class _Unset:
+    """Marks a constructor argument that was not given (its value then comes from `config` or the defaults)."""
+
+    def __repr__(self) -> str:
+        return "<default>"
+
+
+_UNSET: Any = _Unset()
+
+
 class SimDriveEnv(gymnasium.Env):
     """One simdrive scene as a gymnasium episode; the agent re-plans every `replan_steps` 10 Hz steps.
 
-    Action: a plan, `Box(-PLAN_BOUND, PLAN_BOUND, (8, 3), float32)`: 8 poses (x, y, heading) at 0.5 s, 1.0 s, ... 4.0 s
-    in the ego frame at planning time (rear axle, x forward, y left). The ego's LQR tracker follows it
-    for `replan_steps` steps (0.1 s each) while the traffic reacts.
+    Configured highway-env style: `default_config()` holds every setting; `config=` (a dict of overrides,
+    e.g. `{"action": "residual", "reward": "epdms"}`), the keyword arguments of the same names, and later
+    `configure(overrides)` change them.
+
+    Action (`config["action"]`, see `simdrive.rl`): by default a plan, `Box(-PLAN_BOUND, PLAN_BOUND, (8, 3),
+    float32)`: 8 poses (x, y, heading) at 0.5 s, 1.0 s, ... 4.0 s in the ego frame at planning time (rear
+    axle, x forward, y left). `"residual"`, `"continuous"` and `"discrete"` are normalised actions that the
+    env turns into such a plan. The ego's LQR tracker follows the plan for `replan_steps` steps (0.1 s each)
+    while the traffic reacts.
 
     Observation: `simdrive.observe.observation_space(observation)` (ego history, objects, map polylines,
     command, optionally a BEV raster).
 
-    Reward of a step:
+    Reward of a step (`config["reward"]`): by default
 
         reward = progress / progress_scale - collision_penalty * crashed - offroad_penalty * offroad
 
     with `progress` the metres gained this step along the route (`world.route.project` of the ego's
     rear axle after minus before; negative if the ego falls back), `crashed` the ego having collided
     (`world.crashed`) and `offroad` any corner of the ego box outside the drivable area. Defaults:
-    progress_scale 10 m, both penalties 10.
+    progress_scale 10 m, both penalties 10. `"epdms"`: NAVSIM's sub-metrics over the step's states
+    (`simdrive.rl.EpdmsReward`), each of them in `info`.
 
     Episode end: terminated on a collision, off-road, or the goal (the route's arc length reached within
     `goal_tolerance` metres); truncated when the scene's duration has run out (`world.done`) otherwise.
@@ -72,53 +90,95 @@ class SimDriveEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1.0 / (5 * SIM_DT)}
 
-    def __init__(self, split: str = "navtest-mini", scene: str | None = None, replan_steps: int = 5,
-                 observation: ObservationConfig | dict | None = None, render_mode: str | None = None,
-                 progress_scale: float = PROGRESS_SCALE, collision_penalty: float = COLLISION_PENALTY,
-                 offroad_penalty: float = OFFROAD_PENALTY, goal_tolerance: float = GOAL_TOLERANCE,
-                 traffic: str | None = None):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            modes = self.metadata["render_modes"]
-            raise ValueError(f"render_mode must be one of {modes} or None, got {render_mode!r}")
-        # Plans change only on whole 10 Hz steps (a fractional interval would drift, as highway-env's does).
-        if isinstance(replan_steps, bool) or int(replan_steps) != replan_steps or replan_steps < 1:
-            raise ValueError(f"replan_steps must be a whole number of 0.1 s steps >= 1, got {replan_steps!r}")
-        if not progress_scale > 0:
-            raise ValueError(f"progress_scale must be positive, got {progress_scale!r}")
-        self.split = split
-        self.scene = scene
-        self._scenes = split_scenes(split)
-        if scene is not None:
-            scene_ref(scene)  # fail now on an unknown token
-        self.replan_steps = int(replan_steps)
-        if isinstance(observation, dict):
-            observation = ObservationConfig.from_dict(observation)
-        self.observation_config = observation or ObservationConfig()
-        self.render_mode = render_mode
-        # one rendered frame per env step
-        self.metadata = {**self.metadata, "render_fps": 1.0 / (self.replan_steps * SIM_DT)}
-        self.progress_scale = float(progress_scale)
-        self.collision_penalty = float(collision_penalty)
-        self.offroad_penalty = float(offroad_penalty)
-        self.goal_tolerance = float(goal_tolerance)
-        self.traffic = traffic  # traffic engine: None for the default ("fast"), or "stock"
-        self.observation_space = observation_space(self.observation_config)
-        bound = np.broadcast_to(PLAN_BOUND, (PLAN_POSES, 3))
-        self.action_space = spaces.Box(-bound, bound, dtype=np.float32)
+    def __init__(self, split: str = _UNSET, scene: str | None = _UNSET, replan_steps: int = _UNSET,
+                 observation: ObservationConfig | dict | None = _UNSET, render_mode: str | None = _UNSET,
+                 progress_scale: float = _UNSET, collision_penalty: float = _UNSET,
+                 offroad_penalty: float = _UNSET, goal_tolerance: float = _UNSET, traffic: str | None = _UNSET,
+                 config: dict | None = None):
+        given = {k: v for k, v in dict(
+            split=split, scene=scene, replan_steps=replan_steps, observation=observation, render_mode=render_mode,
+            progress_scale=progress_scale, collision_penalty=collision_penalty, offroad_penalty=offroad_penalty,
+            goal_tolerance=goal_tolerance, traffic=traffic).items() if v is not _UNSET}
+        config = dict(config or {})
+        clashes = sorted(set(given) & set(config))
+        if clashes:  # which one would win is a guess either way
+            raise ValueError(f"given both as an argument and in config: {', '.join(clashes)}")
+        self.config: dict[str, Any] = self.default_config()
         self.world: World | None = None
         self._snapshot: Snapshot | None = None
         self._route_position = 0.0
         self._steps = 0
+        self.configure({**config, **given})
 
     @classmethod
     def default_config(cls) -> dict[str, Any]:
-        """The constructor's defaults (the observation as its dict of defaults)."""
+        """Every setting with its default (the observation as its dict of defaults; the action and the
+        reward as their type with that type's parameters, `simdrive.rl.ACTION_DEFAULTS` / `REWARD_DEFAULTS`)."""
         return {
             "split": "navtest-mini", "scene": None, "replan_steps": 5,
             "observation": ObservationConfig.default_config(), "render_mode": None,
             "progress_scale": PROGRESS_SCALE, "collision_penalty": COLLISION_PENALTY,
             "offroad_penalty": OFFROAD_PENALTY, "goal_tolerance": GOAL_TOLERANCE, "traffic": None,
+            "action": {"type": "plan"}, "reward": {"type": "progress"},
         }
+
+    def configure(self, config: dict) -> None:
+        """Apply overrides of `default_config()` keys (highway-env's `configure`). "observation" takes a dict of
+        overrides or an `ObservationConfig`; "action" and "reward" a type name or a dict (with "type", or
+        overrides of the current type's parameters). The spaces follow at once; an episode under way keeps its
+        scene, and a new action or reward type starts from the current state (reset for a clean episode)."""
+        config = dict(config)
+        unknown = sorted(set(config) - set(self.default_config()))
+        if unknown:
+            raise ValueError(f"unknown config keys: {', '.join(unknown)} (known: {', '.join(self.default_config())})")
+        merged = {**self.config, **config}
+        observation = config.get("observation", {})
+        if isinstance(observation, ObservationConfig):
+            observation_config = observation
+        elif observation is None:
+            observation_config = ObservationConfig()
+        else:  # overrides of the current observation config
+            observation_config = ObservationConfig.from_dict({**self.config["observation"], **dict(observation)})
+        merged["observation"] = {k: getattr(observation_config, k) for k in ObservationConfig.default_config()}
+        merged["action"] = rl.resolve_action_config(config.get("action", {}), self.config["action"])
+        merged["reward"] = rl.resolve_reward_config(config.get("reward", {}), self.config["reward"])
+
+        render_mode = merged["render_mode"]
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            modes = self.metadata["render_modes"]
+            raise ValueError(f"render_mode must be one of {modes} or None, got {render_mode!r}")
+        # Plans change only on whole 10 Hz steps (a fractional interval would drift, as highway-env's does).
+        replan_steps = merged["replan_steps"]
+        if isinstance(replan_steps, bool) or int(replan_steps) != replan_steps or replan_steps < 1:
+            raise ValueError(f"replan_steps must be a whole number of 0.1 s steps >= 1, got {replan_steps!r}")
+        if not merged["progress_scale"] > 0:
+            raise ValueError(f"progress_scale must be positive, got {merged['progress_scale']!r}")
+        scenes = split_scenes(merged["split"])
+        if merged["scene"] is not None:
+            scene_ref(merged["scene"])  # fail now on an unknown token
+
+        self.config = merged
+        self.split, self.scene, self._scenes = merged["split"], merged["scene"], scenes
+        self.replan_steps = int(replan_steps)
+        self.observation_config = observation_config
+        self.render_mode = render_mode
+        # one rendered frame per env step
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / (self.replan_steps * SIM_DT)}
+        self.progress_scale = float(merged["progress_scale"])
+        self.collision_penalty = float(merged["collision_penalty"])
+        self.offroad_penalty = float(merged["offroad_penalty"])
+        self.goal_tolerance = float(merged["goal_tolerance"])
+        self.traffic = merged["traffic"]  # traffic engine: None for the default ("fast"), or "stock"
+        self.observation_space = observation_space(self.observation_config)
+        self.action_type = rl.make_action(merged["action"])
+        self.action_space = self.action_type.space
+        reward = merged["reward"]
+        self._epdms = (rl.EpdmsReward(reward["weights"], reward["failure_penalty"])
+                       if reward["type"] == "epdms" else None)
+        if self.world is not None:  # mid-episode: the new types start from here
+            self.action_type.reset(self._snapshot)
+            if self._epdms is not None:
+                self._epdms.reset(self.world)
 
     # -- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -132,29 +192,45 @@ class SimDriveEnv(gymnasium.Env):
         self._steps = 0
         self._route_position = self._project()
         self._snapshot = self.world.snapshot()
+        self.action_type.reset(self._snapshot)
+        if self._epdms is not None:
+            self._epdms.reset(self.world)
         offroad = self._offroad()
         info = self._info(progress=0.0, offroad=offroad)
+        if self._epdms is not None:
+            info.update(self._epdms.neutral_terms())
         return build_observation(self._snapshot, self.observation_config), info
 
     def step(self, action):
         if self.world is None:
             raise RuntimeError("call reset() before step()")
-        poses = np.asarray(action, dtype=np.float64)
-        if poses.shape != (PLAN_POSES, 3):
-            raise ValueError(f"the action must be a ({PLAN_POSES}, 3) plan of ego-frame poses, "
-                             f"got {poses.shape}")
-        self.world.execute(Trajectory(poses, dt=PLAN_DT), self.replan_steps)
+        plan = self.plan_of(action)
+        start_step, start_pose = self.world.step_count, self._snapshot.ego_pose
+        trajectory = Trajectory(plan, dt=PLAN_DT)
+        if self._epdms is None:
+            self.world.execute(trajectory, self.replan_steps)
+        else:  # the same steps, recording what the metrics need of each
+            self.world.set_plan(trajectory)
+            for _ in range(self.replan_steps):
+                self.world.step()
+                self._epdms.record(self.world)
         self._steps += 1
         before, self._route_position = self._route_position, self._project()
         progress = self._route_position - before
-        self._snapshot = self.world.snapshot()
+        previous, self._snapshot = self._snapshot, self.world.snapshot()
         crashed, offroad = self.world.crashed, self._offroad()
         goal = self._route_position >= self.world.route.arc_length[-1] - self.goal_tolerance
-        reward = (progress / self.progress_scale - self.collision_penalty * crashed
-                  - self.offroad_penalty * offroad)
+        terms: dict[str, float] = {}
+        if self._epdms is None:
+            reward = (progress / self.progress_scale - self.collision_penalty * crashed
+                      - self.offroad_penalty * offroad)
+        else:
+            limit = rl.speed_limit(rl.ego_lane(previous))
+            reward, terms = self._epdms(self.world, start_step, start_pose, progress, limit)
         terminated = bool(crashed or offroad or goal)
         truncated = bool(self.world.done and not terminated)
         info = self._info(progress=progress, offroad=offroad, goal=goal)
+        info.update(terms)
         obs = build_observation(self._snapshot, self.observation_config)
         return obs, float(reward), terminated, truncated, info
 
@@ -174,7 +250,21 @@ class SimDriveEnv(gymnasium.Env):
             raise RuntimeError("call reset() first")
         return self._snapshot
 
+    def plan_of(self, action) -> np.ndarray:
+        """The (8, 3) ego-frame plan that `action` stands for now (what `step` would execute). Stateful action
+        types (discrete meta-actions) update their targets, as `step` does."""
+        if self._snapshot is None:
+            raise RuntimeError("call reset() before step()")
+        plan = np.asarray(self.action_type.plan(self._snapshot, action), dtype=np.float64)
+        if not np.all(np.isfinite(plan)):
+            raise ValueError("the plan contains NaN or inf")
+        return plan
+
     def _choose_scene(self, options: dict) -> SceneRef:
+        for key in ("scene", "split"):
+            if key in options and not isinstance(options[key], str):
+                raise ValueError(f"reset option {key!r} must be a {'scene token' if key == 'scene' else 'split name'} "
+                                 f"string, got {options[key]!r}")
         if "scene" in options:
             return scene_ref(options["scene"])
         if "split" in options:

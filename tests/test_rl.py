@@ -1,0 +1,98 @@
+"""The env's RL options with stable-baselines3, and the PPO example (examples/): trains briefly, then the agent
+plans. Skipped without stable-baselines3 (`pip install -e '.[rl]'`)."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+from simdrive.agents.registry import load_agent
+
+import simdrive  # noqa: F401  (registers simdrive/SimDrive-v0)
+from simdrive.env import SimDriveEnv
+from simdrive.rollout import agent_observation
+from simdrive.types import Trajectory
+
+sb3_env_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("action", ["residual", "continuous", "discrete"])
+def test_sb3_check_env_passes_and_asks_for_no_other_action_space(action):
+    env = gymnasium.make("simdrive/SimDrive-v0", scene="intersection-001000",
+                         config={"action": action, "reward": "epdms"})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3_env_checker.check_env(env.unwrapped, warn=True)
+    messages = [str(w.message) for w in caught]
+    # the plan action draws SB3's "use a symmetric and normalized Box action space"; the RL options must not
+    assert not [m for m in messages if "action space" in m], messages
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory):
+    """The example trained for a few hundred steps (an untrained-quality policy, a real checkpoint)."""
+    import sys
+
+    sys.path.insert(0, str(ROOT))
+    try:
+        from examples import ppo_agent, train_ppo
+    finally:
+        sys.path.remove(str(ROOT))
+    out = tmp_path_factory.mktemp("ppo")
+    checkpoint = train_ppo.train(out, seconds=120.0, timesteps=256, n_envs=1, verbose=0)
+    return ppo_agent, train_ppo, checkpoint
+
+
+def test_training_writes_a_checkpoint_and_its_settings(example):
+    _, _, checkpoint = example
+    settings = json.loads(checkpoint.with_suffix(".json").read_text())
+    assert checkpoint.exists() and settings["timesteps"] >= 256
+    assert settings["action"]["type"] == "residual" and settings["reward"]["type"] == "epdms"
+    assert settings["action"]["lateral"] == 1.0  # the example's narrower lateral range, read back by the agent
+
+
+def test_ppo_agent_plans_what_the_env_would_execute(example, monkeypatch):
+    ppo_agent, train_ppo, checkpoint = example
+    monkeypatch.setenv(ppo_agent.CHECKPOINT_ENV, str(checkpoint))
+    monkeypatch.syspath_prepend(str(ROOT))
+    agent = load_agent("examples.ppo_agent:PPOAgent")  # as `simdrive eval --agent ...` loads it
+    assert agent.inputs == frozenset({"scene"}) and not agent.privileged
+    env = SimDriveEnv(scene="merge-001000", config=train_ppo.ENV_CONFIG)
+    env.reset(seed=0)
+    snapshot = env.snapshot()
+    plan = agent.plan(agent_observation(snapshot, agent))
+    assert isinstance(plan, Trajectory) and plan.poses.shape == (8, 3) and np.all(np.isfinite(plan.poses))
+    assert agent_observation(snapshot, agent)["snapshot"].human_future is None  # the scene, not the log
+    # the agent's plan is the env's plan for the policy's action on the same features
+    action, _ = agent.model.predict(ppo_agent.features(snapshot), deterministic=True)
+    np.testing.assert_allclose(plan.poses, env.plan_of(action), atol=1e-9)
+    assert agent.model.observation_space == ppo_agent.feature_space()
+
+
+def test_reference_and_stand_still_agents_plan_valid_trajectories(example):
+    ppo_agent, _, _ = example
+    env = SimDriveEnv(scene="roundabout-001000", config={"action": "residual"})
+    env.reset(seed=0)
+    snapshot = env.snapshot()
+    reference = ppo_agent.ReferenceAgent().plan({"snapshot": snapshot})
+    np.testing.assert_allclose(reference.poses, env.plan_of(np.zeros(2)))
+    still = ppo_agent.StandStillAgent().plan({})
+    assert np.all(still.poses == 0.0)
+
+
+def test_feature_wrapper_matches_its_space(example):
+    ppo_agent, train_ppo, _ = example
+    env = train_ppo.make_env("navtest-mini")
+    obs, _ = env.reset(seed=4)
+    assert env.observation_space.contains(obs)
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and np.isfinite(reward)
+    assert obs[0] == pytest.approx(env.unwrapped.snapshot().ego.speed[-1] / ppo_agent.SPEED_SCALE, rel=1e-5)
