@@ -600,7 +600,7 @@ def render_main(argv: list[str]) -> int:
         print(f"simdrive render: error: {error}", file=sys.stderr)
         return 2
     suffix = f"_{args.frame}" if args.frame else ""
-    out = args.out or Path("runs") / "render" / f"{episode.token}_{_safe(episode.agent)}{suffix}.gif"
+    out = args.out or Path("runs") / "render" / f"{episode.token}_{_safe(args.agent)}{suffix}.gif"  # the run's name
     written = render_episode(episode, out, fps=args.fps, size=args.size, follow_ego=not args.whole_map)
     print(written)
     return 0
