@@ -212,6 +212,7 @@ def _frames(run: _Run, token: str, agent, assets: Path) -> str:
     """The animations of the scene's scored frames: orig, and the heaviest stage-two start point."""
     from simdrive import metrics
     from simdrive.eval.cache import get_or_build
+    from simdrive.eval.runner import safe_name
     from simdrive.eval.settings import EvalSettings
     from simdrive.render import record_frame, render_episode
     from simdrive.scenarios import scene as scene_ref
@@ -233,7 +234,7 @@ def _frames(run: _Run, token: str, agent, assets: Path) -> str:
                        record_frame(cache, agent, f"now_{best}")))
     figures = []
     for label, caption, episode in labels:
-        name = f"{_safe(run.label)}_{token}_{label}.gif"
+        name = f"{safe_name(run.label)}_{token}_{label}.gif"
         render_episode(episode, assets / name, fps=FRAME_FPS, size=FRAME_SIZE)
         failed = sorted({flag for index in range(len(episode)) for flag in episode.failed(index)})
         flags = "".join(f"<span class=chip>{html.escape(f)}</span>" for f in failed) or "<span class=muted>no flag"\
@@ -256,10 +257,6 @@ def _gallery(run: _Run, worst: int, assets: Path) -> str:
                      f"<p>{chips or '<span class=muted>every sub-metric 1</span>'}</p>"
                      f"{_frames(run, row['token'], agent, assets) if row['valid'] else ''}</div>")
     return f"<h3>{html.escape(run.label)}</h3>" + "".join(cards)
-
-
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
 def write_report(run_dirs: Sequence[PathLike], out: PathLike, worst: int = WORST_SCENES) -> Path:
