@@ -98,9 +98,7 @@ def _serve(connection, parent: int, function, initializer, initargs) -> None:
     while True:
         try:
             task = connection.recv()
-        except (EOFError, OSError):
-            return
-        if task is None:
+        except (EOFError, OSError):  # the parent is gone
             return
         try:
             result = ("done", function(*task))

@@ -156,11 +156,9 @@ def _charts(runs: list[_Run], assets: Path) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    families = sorted({f for run in runs for f in family_frame(run.path / "report.csv")["family"] if f != "all"})
-    per_family = {}
-    for run in runs:
-        frame = family_frame(run.path / "report.csv").set_index("family")
-        per_family[run.label] = [float(frame["score"].get(f, math.nan)) for f in families]
+    frames = {run.label: family_frame(run.path / "report.csv").set_index("family") for run in runs}
+    families = sorted({f for frame in frames.values() for f in frame.index if f != "all"})
+    per_family = {label: [float(frame["score"].get(f, math.nan)) for f in families] for label, frame in frames.items()}
     figure, axis = plt.subplots(figsize=(11, 3.6))
     _grouped_bars(axis, families, per_family)
     axis.set_ylabel("EPDMS (%)")
