@@ -259,7 +259,7 @@ def _cmd_study(args) -> int:
 
 
 def _cmd_collect(args) -> int:
-    from simdrive.agents.diffvla.dataset import DiffVLADataset, collect
+    from simdrive.agents.diffvla.dataset import DiffVLADataset, Recovery, collect
     from simdrive.agents.diffvla.features import parse_noise
 
     try:
@@ -267,10 +267,12 @@ def _cmd_collect(args) -> int:
     except ValueError as error:
         print(f"simdrive collect: error: {error}", file=sys.stderr)
         return 2
-    out = collect(args.split, args.out, workers=args.workers, limit=args.limit, noise=noise if noise.active else None)
+    out = collect(args.split, args.out, workers=args.workers, limit=args.limit, noise=noise if noise.active else None,
+                  recovery=None if args.no_recovery else Recovery())
     dataset = DiffVLADataset(out)
     size = sum(f.stat().st_size for f in Path(out).iterdir() if f.is_file())
-    print(f"collected {len(dataset)} samples of {args.split} ({size / 1e6:.0f} MB) -> {out}")
+    sources = ", ".join(f"{name} {entry['samples']}" for name, entry in dataset.meta["label_sources"].items())
+    print(f"collected {len(dataset)} samples of {args.split} ({sources}; {size / 1e6:.0f} MB) -> {out}")
     return 0
 
 
@@ -430,7 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="traffic engines (default the run's); several: runs per engine, correlations crossed")
     pvc.add_argument("--analyse-only", action="store_true", help="run nothing: analyse the run folders there are")
     pvc.set_defaults(func=_cmd_study)
-    collect_parser = commands.add_parser("collect", help="record the human driver on a split as a training dataset")
+    collect_parser = commands.add_parser("collect", help="record a split as a training dataset: the human's drive, "
+                                                    "plus perturbed states labelled by PDM-Closed")
     collect_parser.add_argument("--split", default="navtrain", help="split name (default navtrain)")
     collect_parser.add_argument("--out", required=True, help="dataset folder (git-ignored, e.g. data/navtrain)")
     collect_parser.add_argument("--workers", type=_positive_int, default=2, help="processes (default 2)")
@@ -438,6 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--noise", nargs="+", default=(), metavar="KEY=VALUE",
                                 help="perception noise on the agent tokens (off by default): position_sigma, "
                                      "heading_sigma, miss_probability, range_limit")
+    collect_parser.add_argument("--no-recovery", action="store_true",
+                                help="the human's samples only, no perturbed states labelled by PDM-Closed")
     collect_parser.set_defaults(func=_cmd_collect)
 
     train = commands.add_parser("train", help="train DiffVLA or the ego-status MLP on a collected dataset")

@@ -108,7 +108,7 @@ class DiffVLAConfig:
     vlm_epochs: int = 1  # the paper trains its VLM for one epoch
     vlm_lr: float = 5e-4
     vlm_batch: int = 256
-    planner_epochs: int = 7
+    planner_epochs: int = 5  # 5 passes over navtrain with its recovery samples (about 75 k samples)
     planner_lr: float = 1e-3
     planner_batch: int = 64
     weight_decay: float = 1e-4

@@ -2,25 +2,37 @@
 
 `collect` drives every scene's ego as the human (`World.step()`), takes a snapshot every 0.5 s from t = 0 to the
 scene's end and stores the features (`features.features_from_snapshot`) and labels (the human's next 4 s, the
-Senna decisions derived from it, and where the other vehicles are 1 s and 2 s later). One `.npy` per field;
+Senna decisions derived from it, and where the other vehicles are 1 s and 2 s later).
+
+Recovery samples (`Recovery`): every 1.5 s it also puts the ego, in a copy of the world, at a perturbed state
+like a stage-two start point (off the human's path by up to +-2 m, turned, faster or slower, shifted along) and
+labels it with PDM-Closed's plan from there, a privileged teacher used at collection time only; the human's
+drive never shows how to get back to a lane centre. `source` says which label each sample has. One `.npy` per field;
 the BEV and the seg future are bit-packed along their last axis; `meta.json` is written last, so a directory
 without it is an unfinished collection. `DiffVLADataset` reads it back as `BATCH_SPEC` / `LABEL_SPEC` arrays.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import zlib
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import shapely
 from numpy.lib import format as npy_format
 from simdrive.scenarios import SceneRef, split_scenes
 from tqdm import tqdm
 
+from simdrive import frames
+from simdrive.agents.pdm_closed import PDMClosedAgent
 from simdrive.eval.settings import EvalSettings
 from simdrive.frames import poses_to_local
+from simdrive.rollout import agent_observation
 from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE
 from simdrive.world import World
 from simdrive.world.traffic import DEFAULT_ENGINE
@@ -36,7 +48,8 @@ from .features import (
     seg_target,
 )
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+SOURCES = ("human", "pdm_closed")  # `source` index -> where the sample's labels come from
 SAMPLE_EVERY = STEPS_PER_PLAN_POSE  # a sample every 0.5 s
 HORIZON = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps of future labels
 
@@ -57,11 +70,68 @@ FIELDS = {
     "seg_future": ((len(FUTURE_STEPS), SEG_SIZE, SEG_SIZE // 8), "uint8"),
     "scene_index": ((), "int32"),
     "step": ((), "int32"),
+    "source": ((), "int8"),  # index into SOURCES
 }
 
 
-def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict[str, np.ndarray]:
-    """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (scene_index left 0)."""
+@dataclass(frozen=True)
+class Recovery:
+    """Perturbed states labelled by PDM-Closed: one every `every` steps of the human's drive (a sample step).
+
+    The ego is moved from the human's pose by a lateral and a longitudinal offset (uniform within the bounds, in
+    the human's frame), turned by a uniform heading error and given the human's speed times a uniform factor;
+    a draw that leaves the drivable area or overlaps an object is drawn again, at most `tries` times."""
+
+    every: int = 15
+    lateral: float = 2.0  # [m]
+    longitudinal: float = 5.0  # [m]
+    heading: float = 0.05  # [rad]: at 30 m/s, 0.05 rad drifts 1.5 m a second
+    speed_scale: tuple[float, float] = (0.75, 1.15)
+    tries: int = 4
+
+    def to_dict(self) -> dict:
+        return {**dataclasses.asdict(self), "speed_scale": list(self.speed_scale), "teacher": "pdm_closed"}
+
+
+def _perturbed_world(world: World, recovery: Recovery, rng: np.random.Generator) -> World | None:
+    """A copy of `world` with the ego at a valid perturbed state, or None when no draw was valid."""
+    pose, speed = world.ego.state[:3], float(world.ego.state[3])
+    drivable = world.map.drivable_area
+    objects = world.objects()
+    boxes = shapely.polygons(objects.corners()) if len(objects) else None
+    for _ in range(recovery.tries):
+        ds = rng.uniform(-recovery.longitudinal, recovery.longitudinal)
+        dr = rng.uniform(-recovery.lateral, recovery.lateral)
+        heading = float(pose[2] + rng.uniform(-recovery.heading, recovery.heading))
+        scale = rng.uniform(*recovery.speed_scale)
+        point = frames.to_world(np.array([ds, dr]), pose)
+        corners = frames.box_corners(frames.center_from_rear_axle(point, heading), heading, frames.EGO_LENGTH,
+                                     frames.EGO_WIDTH)
+        if not shapely.contains_xy(drivable, corners).all():
+            continue
+        if boxes is not None and shapely.intersects(shapely.Polygon(corners), boxes).any():
+            continue
+        copy = world.copy()
+        copy.place_ego((float(point[0]), float(point[1]), heading), max(0.0, speed * scale),
+                       float(world.ego.state[4]))
+        return copy
+    return None
+
+
+_TEACHER: PDMClosedAgent | None = None
+
+
+def _teacher_plan(snapshot) -> np.ndarray:
+    global _TEACHER
+    if _TEACHER is None:
+        _TEACHER = PDMClosedAgent()
+    return np.asarray(_TEACHER.plan(agent_observation(snapshot, _TEACHER)).poses, dtype=np.float32)
+
+
+def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
+                  recovery: Recovery | None = None) -> dict[str, np.ndarray]:
+    """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (scene_index left 0): the human's samples
+    in step order, then the recovery samples (when `recovery` is given) in step order."""
     # the world evaluation drives in: the same traffic engine and simulated radius as the scene cache
     settings = EvalSettings()
     world = World.from_scene(scene, traffic=settings.traffic or DEFAULT_ENGINE, radius=settings.traffic_radius)
@@ -69,6 +139,7 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict
     sample_steps = list(range(0, end + 1, SAMPLE_EVERY))
     needed = {step + offset for step in sample_steps for offset in FUTURE_STEPS}
     objects, rows = {}, {name: [] for name in FIELDS}
+    recovered = []  # (step, ego pose, speed, features, teacher plan, route) of the recovery samples
     while True:
         step = world.step_count
         if step in needed:
@@ -80,6 +151,15 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict
                 rows[name].append(features[name])
             rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
             rows["step"].append(step)
+            rows["source"].append(0)
+            if recovery is not None and step % recovery.every == 0:
+                placed = _perturbed_world(world, recovery, np.random.default_rng([zlib.crc32(scene.token.encode()),
+                                                                                  step, 1]))
+                if placed is not None:
+                    snapshot = placed.snapshot()
+                    rng = noise_rng(scene.token, step + 1_000_000) if noise else None
+                    recovered.append((step, placed.ego.state[:3].copy(), float(placed.ego.state[3]),
+                                      features_from_snapshot(snapshot, noise, rng), _teacher_plan(snapshot)))
         if step >= end + HORIZON:
             break
         world.step()
@@ -97,6 +177,19 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None) -> dict
         rows["lateral"].append(lateral)
         rows["seg_future"].append(np.packbits(future, axis=-1))
         rows["scene_index"].append(0)
+    for step, pose, speed, features, plan in recovered:
+        for name in ("ego_status", "command", "agents", "map_points", "map_types", "map_mask", "camera", "prompt"):
+            rows[name].append(features[name])
+        rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
+        longitudinal, lateral = decisions_from_future(plan, speed, world.route, pose)
+        future = seg_future(objects[step + FUTURE_STEPS[0]], objects[step + FUTURE_STEPS[1]], pose)
+        rows["target"].append(plan)
+        rows["longitudinal"].append(longitudinal)
+        rows["lateral"].append(lateral)
+        rows["seg_future"].append(np.packbits(future, axis=-1))
+        rows["scene_index"].append(0)
+        rows["step"].append(step)
+        rows["source"].append(SOURCES.index("pdm_closed"))
     return {name: np.asarray(values, dtype=FIELDS[name][1]).reshape(-1, *FIELDS[name][0])
             for name, values in rows.items()}
 
@@ -137,9 +230,10 @@ class _NpyWriter:
 
 
 def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
-            noise: PerceptionNoise | None = None) -> Path:
+            noise: PerceptionNoise | None = None, recovery: Recovery | None = Recovery()) -> Path:
     """Collect the samples of `split` (its first `limit` scenes) into `out_dir`; returns the directory. The bytes
-    written do not depend on `workers` (results are written in scene order)."""
+    written do not depend on `workers` (results are written in scene order). `recovery=None`: the human's
+    samples alone."""
     scenes = split_scenes(split)
     if limit is not None:
         scenes = scenes[:limit]
@@ -147,16 +241,16 @@ def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
     out.mkdir(parents=True, exist_ok=True)
     (out / "meta.json").unlink(missing_ok=True)  # the directory is incomplete until meta.json is back
     writers = {name: _NpyWriter(out / f"{name}.npy", shape, dtype) for name, (shape, dtype) in FIELDS.items()}
-    tokens, steps = [], []
+    tokens, steps, sources = [], [], np.zeros(len(SOURCES), np.int64)
     progress = tqdm(total=len(scenes), desc=f"diffvla data {split}", unit="scene", dynamic_ncols=True,
                     disable=os.environ.get("SIMDRIVE_NO_PROGRESS") == "1")
     try:
         if workers <= 1:
-            results = (collect_scene(scene, noise) for scene in scenes)
+            results = (collect_scene(scene, noise, recovery) for scene in scenes)
             pool = None
         else:
             pool = ProcessPoolExecutor(max_workers=workers)
-            results = pool.map(collect_scene, scenes, [noise] * len(scenes), chunksize=1)
+            results = pool.map(collect_scene, scenes, [noise] * len(scenes), [recovery] * len(scenes), chunksize=1)
         try:
             for index, (scene, arrays) in enumerate(zip(scenes, results, strict=True)):
                 arrays["scene_index"][:] = index
@@ -164,6 +258,7 @@ def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
                     writer.append(arrays[name])
                 tokens.extend([scene.token] * len(arrays["step"]))
                 steps.extend(int(s) for s in arrays["step"])
+                sources += np.bincount(arrays["source"], minlength=len(SOURCES))
                 progress.update(1)
         finally:
             if pool is not None:
@@ -186,6 +281,12 @@ def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
         "fields": {name: {"shape": list(shape), "dtype": dtype} for name, (shape, dtype) in FIELDS.items()},
         "packed": {"bev": BEV_SIZE, "seg_future": SEG_SIZE},
         "noise": (noise or PerceptionNoise()).to_dict(),
+        "recovery": recovery.to_dict() if recovery is not None else None,
+        "label_sources": {  # where the labels of how many samples come from
+            "human": {"samples": int(sources[0]), "labels": "the human driver's next 4 s from its own state"},
+            "pdm_closed": {"samples": int(sources[1]),
+                           "labels": "PDM-Closed's plan from a perturbed state (privileged teacher, collection only)"},
+        },
         "tokens": tokens,
         "steps": steps,
     }
@@ -271,4 +372,5 @@ class DiffVLADataset:
         return np.flatnonzero(~val), np.flatnonzero(val)
 
 
-__all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "FIELDS", "FORMAT_VERSION"]
+__all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "FIELDS", "FORMAT_VERSION", "Recovery",
+           "SOURCES"]

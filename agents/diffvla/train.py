@@ -63,7 +63,8 @@ def _cosine(optimizer, total_steps: int, warmup: int = 100):
 def _data_meta(dataset: DiffVLADataset, train: np.ndarray, val: np.ndarray, path) -> dict:
     return {"path": str(path), "split": dataset.meta.get("split"), "samples": len(dataset),
             "train_samples": int(len(train)), "val_samples": int(len(val)),
-            "val_scenes": int(len(np.unique(dataset.scene_index[val]))), "noise": dataset.meta.get("noise")}
+            "val_scenes": int(len(np.unique(dataset.scene_index[val]))), "noise": dataset.meta.get("noise"),
+            "recovery": dataset.meta.get("recovery"), "label_sources": dataset.meta.get("label_sources")}
 
 
 class Trainer:
