@@ -25,7 +25,7 @@ def test_console_script_is_installed():
 def test_scenarios_list_counts(capsys):
     assert main(["scenarios", "list"]) == 0
     out = capsys.readouterr().out
-    assert "navtest-mini      32 scenes" in out and "navtrain        2100 scenes" in out
+    assert "navtest-mini      32 scenes" in out and "navtrain        2200 scenes" in out
     assert "roundabout" in out and "intersection" in out
 
 

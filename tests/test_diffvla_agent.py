@@ -126,6 +126,7 @@ def test_the_shipped_checkpoints_load_weights_only_with_their_metadata():
         payload = torch.load(path, map_location="cpu", weights_only=True)
         meta = payload["metadata"]
         assert meta["data"]["split"] == "navtrain" and meta["seed"] == 0 and meta["commit"]
+        assert meta["data"]["label_sources"]["pdm_closed"]["samples"] > 0  # trained with recovery samples
         curve = meta["curve"] if kind == "ego_mlp" else meta["planner"]["curve"]
         assert curve[-1]["val_ade"] < curve[0]["val_ade"]  # it learned
     meta = torch.load(checkpoint.shipped("diffvla"), weights_only=True)["metadata"]

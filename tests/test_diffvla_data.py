@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zlib
 
 import numpy as np
 import pytest
@@ -23,9 +24,20 @@ from simdrive.agents.diffvla.config import (
     PROMPT_TOKENS,
     SEG_CLASSES,
 )
-from simdrive.agents.diffvla.dataset import FIELDS, DatasetError, DiffVLADataset, collect, collect_scene
+from simdrive.agents.diffvla.dataset import (
+    FIELDS,
+    SOURCES,
+    DatasetError,
+    DiffVLADataset,
+    Recovery,
+    _perturbed_world,
+    _teacher_plan,
+    collect,
+    collect_scene,
+)
 from simdrive.scenarios import split_scenes
 
+from simdrive import frames
 from simdrive.frames import to_world
 from simdrive.types import Command, EgoStates, Lane, MapGeometry, ObjectStates, ObjectType, Route, Snapshot
 from simdrive.world import World
@@ -336,3 +348,80 @@ def test_training_samples_are_the_features_evaluation_computes():
             np.testing.assert_allclose(stored, evaluated[name], atol=0.02 if name == "map_points" else 0,
                                        err_msg=f"{name} at step {step}")
         np.testing.assert_array_equal(np.unpackbits(samples["bev"][row], axis=-1), evaluated["bev"])
+
+
+# -- recovery samples --------------------------------------------------------------------------------------
+def _centre_distance(world_map, point) -> float:
+    return min(float(shapely.distance(shapely.LineString(lane.centerline), shapely.points(point)))
+               for lane in world_map.lanes)
+
+
+def test_perturbed_states_lie_within_the_bounds_on_the_road_and_clear_of_traffic():
+    scene = split_scenes("navtest-mini")[6]  # dense highway traffic
+    world = World.from_scene(scene)
+    for _ in range(20):
+        world.step()
+    recovery = Recovery()
+    human = world.ego.state.copy()
+    placed = [_perturbed_world(world, recovery, np.random.default_rng([7, k])) for k in range(30)]
+    placed = [p for p in placed if p is not None]
+    assert len(placed) >= 20
+    np.testing.assert_array_equal(world.ego.state, human)  # the human's world is left as it was
+    offsets = []
+    for copy in placed:
+        local = frames.to_local(copy.ego.state[:2], human[:3])
+        offsets.append(local)
+        assert abs(local[0]) <= recovery.longitudinal + 1e-6 and abs(local[1]) <= recovery.lateral + 1e-6
+        assert abs(frames.wrap_angle(copy.ego.state[2] - human[2])) <= recovery.heading + 1e-9
+        low, high = recovery.speed_scale
+        assert low * human[3] - 1e-9 <= copy.ego.state[3] <= high * human[3] + 1e-9
+        corners = frames.box_corners(frames.center_from_rear_axle(copy.ego.state[:2], copy.ego.state[2]),
+                                       copy.ego.state[2], frames.EGO_LENGTH, frames.EGO_WIDTH)
+        assert shapely.contains_xy(world.map.drivable_area, corners).all()
+        boxes = shapely.polygons(world.objects().corners())
+        assert not shapely.intersects(shapely.Polygon(corners), boxes).any()
+    assert np.ptp(np.array(offsets)[:, 1]) > 2.0  # the draws spread across the lane, not one offset
+    again = _perturbed_world(world, recovery, np.random.default_rng([7, 0]))
+    np.testing.assert_array_equal(again.ego.state, placed[0].ego.state)  # seeded
+
+
+def test_recovery_samples_are_labelled_by_pdm_closed_and_lead_back_to_a_lane_centre():
+    scene = split_scenes("navtest-mini")[0]
+    recovery = Recovery()
+    human_only = collect_scene(scene)
+    both = collect_scene(scene, recovery=recovery)
+    n = len(human_only["step"])
+    sources = both["source"]
+    assert (sources[:n] == SOURCES.index("human")).all() and (sources[n:] == SOURCES.index("pdm_closed")).all()
+    assert len(sources) - n >= 0.8 * (n * 5 // recovery.every)  # nearly every 1.5 s has one
+    assert (both["step"][n:] % recovery.every == 0).all()
+    for name in FIELDS:  # the human's samples are the same with or without the recovery ones
+        np.testing.assert_array_equal(both[name][:n], human_only[name], err_msg=name)
+    # each label is PDM-Closed's plan from its perturbed state: back within ~1 m (its +-1 m offsets) of a lane
+    # centre after 4 s, however far from one the ego started
+    world = World.from_scene(scene)
+    checked = 0
+    for row in range(n, len(sources)):
+        step = int(both["step"][row])
+        while world.step_count < step:
+            world.step()
+        placed = _perturbed_world(world, recovery, np.random.default_rng(
+            [zlib.crc32(scene.token.encode()), step, 1]))
+        plan = _teacher_plan(placed.snapshot())
+        np.testing.assert_allclose(both["target"][row], plan, atol=1e-6)
+        end = frames.to_world(plan[-1, :2], placed.ego.state[:3])
+        assert _centre_distance(placed.map, end) < 1.2
+        checked += 1
+    assert checked >= 5
+
+
+def test_collect_records_where_the_labels_come_from(collected, tmp_path):
+    meta = json.loads((collected[0] / "meta.json").read_text())
+    sources = meta["label_sources"]
+    assert sources["human"]["samples"] + sources["pdm_closed"]["samples"] == meta["count"]
+    assert sources["pdm_closed"]["samples"] > 0 and meta["recovery"]["teacher"] == "pdm_closed"
+    dataset = DiffVLADataset(collected[0])
+    assert int((np.asarray(dataset.arrays["source"]) == 1).sum()) == sources["pdm_closed"]["samples"]
+    plain = json.loads((collect("navtest-mini", tmp_path / "plain", workers=1, limit=1, recovery=None)
+                        / "meta.json").read_text())
+    assert plain["recovery"] is None and plain["label_sources"]["pdm_closed"]["samples"] == 0

@@ -47,6 +47,8 @@ def test_training_writes_a_checkpoint_with_its_metadata_that_loads(data, tmp_pat
     assert config == TINY
     meta = json.loads(path.with_suffix(".json").read_text())
     assert meta["data"]["split"] == "navtest-mini" and meta["seed"] == 0 and meta["commit"]
+    sources = meta["data"]["label_sources"]  # which labels came from where
+    assert sources["pdm_closed"]["samples"] > 0 and sources["human"]["samples"] > sources["pdm_closed"]["samples"]
     assert [row["epoch"] for row in meta["planner"]["curve"]] == [1, 2]
     assert {"val_loss", "val_ade", "val_fde", "train_loss"} <= set(meta["planner"]["curve"][-1])
     assert set(meta["vlm"]["val_f1"]["longitudinal"]) == {"KEEP", "ACCELERATE", "DECELERATE", "STOP"}

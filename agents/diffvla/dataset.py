@@ -15,6 +15,7 @@ without it is an unfinished collection. `DiffVLADataset` reads it back as `BATCH
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import zlib
@@ -25,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import shapely
 from numpy.lib import format as npy_format
+from simdrive.agents.pdm_closed import PDMClosedAgent
 from simdrive.scenarios import SceneRef, split_scenes
 from tqdm import tqdm
 
 from simdrive import frames
-from simdrive.agents.pdm_closed import PDMClosedAgent
 from simdrive.eval.settings import EvalSettings
 from simdrive.frames import poses_to_local
 from simdrive.rollout import agent_observation
@@ -118,14 +119,14 @@ def _perturbed_world(world: World, recovery: Recovery, rng: np.random.Generator)
     return None
 
 
-_TEACHER: PDMClosedAgent | None = None
+@functools.cache
+def _teacher() -> PDMClosedAgent:
+    return PDMClosedAgent()
 
 
 def _teacher_plan(snapshot) -> np.ndarray:
-    global _TEACHER
-    if _TEACHER is None:
-        _TEACHER = PDMClosedAgent()
-    return np.asarray(_TEACHER.plan(agent_observation(snapshot, _TEACHER)).poses, dtype=np.float32)
+    """PDM-Closed's plan (8, 3) from `snapshot`: the label of a recovery sample."""
+    return np.asarray(_teacher().plan(agent_observation(snapshot, _teacher())).poses, dtype=np.float32)
 
 
 def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
@@ -139,7 +140,7 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
     sample_steps = list(range(0, end + 1, SAMPLE_EVERY))
     needed = {step + offset for step in sample_steps for offset in FUTURE_STEPS}
     objects, rows = {}, {name: [] for name in FIELDS}
-    recovered = []  # (step, ego pose, speed, features, teacher plan, route) of the recovery samples
+    recovered = []  # (step, ego pose, speed, features, teacher plan) of the recovery samples
     while True:
         step = world.step_count
         if step in needed:
@@ -151,7 +152,7 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
                 rows[name].append(features[name])
             rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
             rows["step"].append(step)
-            rows["source"].append(0)
+            rows["source"].append(SOURCES.index("human"))
             if recovery is not None and step % recovery.every == 0:
                 placed = _perturbed_world(world, recovery, np.random.default_rng([zlib.crc32(scene.token.encode()),
                                                                                   step, 1]))

@@ -518,7 +518,8 @@ class DiffVLA(nn.Module):
         sample of the batch). `choose(candidates (B, K, 8, 3), scores (B, K)) -> (B,)` picks each plan among the
         K anchors' trajectories (default: the best-scoring one)."""
         was_training = self.training
-        self.eval()
+        if was_training:  # switching every module's mode costs about a tenth of a batch-1 plan: only when needed
+            self.eval()
         try:
             decisions = self._decisions(batch, decisions)
             kv, bev, _ = self._encode(batch, decisions)
@@ -544,4 +545,5 @@ class DiffVLA(nn.Module):
                 out = redistribute(out, self.config.decelerate, speed, bounds).to(out.dtype)
             return out
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
