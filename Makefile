@@ -63,13 +63,14 @@ results: setup
 study: setup
 	$(VENV)/bin/simdrive study pseudo-vs-closed --split navtest --workers 2
 
-# DiffVLA's training data: the human driver on navtrain, sampled every 0.5 s (git-ignored, 1.6 GB, ~8 min).
+# DiffVLA's training data: the human driver on navtrain every 0.5 s, and every 1.5 s a perturbed state labelled
+# by PDM-Closed (git-ignored, 2.2 GB, ~24 min on 2 cores).
 DATA := data/navtrain
 collect: $(DATA)/meta.json
 $(DATA)/meta.json: | setup
 	$(VENV)/bin/simdrive collect --split navtrain --out $(DATA) --workers 2
 
-# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON): about 40 min on 2 cores.
+# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON): about 55 min on 2 cores.
 train: setup collect
 	$(VENV)/bin/simdrive train ego_mlp --data $(DATA) --threads 2
 	$(VENV)/bin/simdrive train diffvla --data $(DATA) --threads 2
