@@ -129,6 +129,26 @@ def _teacher_plan(snapshot) -> np.ndarray:
     return np.asarray(_teacher().plan(agent_observation(snapshot, _teacher())).poses, dtype=np.float32)
 
 
+def _add_inputs(rows: dict, features: dict, step: int, source: str) -> None:
+    for name in ("ego_status", "command", "agents", "map_points", "map_types", "map_mask", "camera", "prompt"):
+        rows[name].append(features[name])
+    rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
+    rows["step"].append(step)
+    rows["source"].append(SOURCES.index(source))
+
+
+def _add_labels(rows: dict, target: np.ndarray, speed: float, pose: np.ndarray, route, objects: dict,
+                step: int) -> None:
+    """The labels of a sample at `pose` whose next 4 s are `target`: decisions, the seg future, the target."""
+    longitudinal, lateral = decisions_from_future(target, speed, route, pose)
+    future = seg_future(objects[step + FUTURE_STEPS[0]], objects[step + FUTURE_STEPS[1]], pose)
+    rows["target"].append(target)
+    rows["longitudinal"].append(longitudinal)
+    rows["lateral"].append(lateral)
+    rows["seg_future"].append(np.packbits(future, axis=-1))
+    rows["scene_index"].append(0)
+
+
 def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
                   recovery: Recovery | None = None) -> dict[str, np.ndarray]:
     """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (scene_index left 0): the human's samples
@@ -147,12 +167,8 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
             objects[step] = world.objects()
         if step >= 0 and step % SAMPLE_EVERY == 0 and step <= end:
             snapshot = world.snapshot()
-            features = features_from_snapshot(snapshot, noise, noise_rng(scene.token, step) if noise else None)
-            for name in ("ego_status", "command", "agents", "map_points", "map_types", "map_mask", "camera", "prompt"):
-                rows[name].append(features[name])
-            rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
-            rows["step"].append(step)
-            rows["source"].append(SOURCES.index("human"))
+            _add_inputs(rows, features_from_snapshot(snapshot, noise, noise_rng(scene.token, step) if noise else None),
+                        step, "human")
             if recovery is not None and step % recovery.every == 0:
                 placed = _perturbed_world(world, recovery, np.random.default_rng([zlib.crc32(scene.token.encode()),
                                                                                   step, 1]))
@@ -171,26 +187,10 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
         future_rows = here + STEPS_PER_PLAN_POSE * np.arange(1, PLAN_POSES + 1)
         pose = ego.pose[here]
         target = poses_to_local(ego.pose[future_rows], pose)
-        longitudinal, lateral = decisions_from_future(target, ego.velocity[here, 0], world.route, pose)
-        future = seg_future(objects[step + FUTURE_STEPS[0]], objects[step + FUTURE_STEPS[1]], pose)
-        rows["target"].append(target)
-        rows["longitudinal"].append(longitudinal)
-        rows["lateral"].append(lateral)
-        rows["seg_future"].append(np.packbits(future, axis=-1))
-        rows["scene_index"].append(0)
+        _add_labels(rows, target, ego.velocity[here, 0], pose, world.route, objects, step)
     for step, pose, speed, features, plan in recovered:
-        for name in ("ego_status", "command", "agents", "map_points", "map_types", "map_mask", "camera", "prompt"):
-            rows[name].append(features[name])
-        rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
-        longitudinal, lateral = decisions_from_future(plan, speed, world.route, pose)
-        future = seg_future(objects[step + FUTURE_STEPS[0]], objects[step + FUTURE_STEPS[1]], pose)
-        rows["target"].append(plan)
-        rows["longitudinal"].append(longitudinal)
-        rows["lateral"].append(lateral)
-        rows["seg_future"].append(np.packbits(future, axis=-1))
-        rows["scene_index"].append(0)
-        rows["step"].append(step)
-        rows["source"].append(SOURCES.index("pdm_closed"))
+        _add_inputs(rows, features, step, "pdm_closed")
+        _add_labels(rows, plan, speed, pose, world.route, objects, step)
     return {name: np.asarray(values, dtype=FIELDS[name][1]).reshape(-1, *FIELDS[name][0])
             for name, values in rows.items()}
 
