@@ -293,9 +293,12 @@ def _cmd_train(args) -> int:
             overrides["planner_epochs"] = args.planner_epochs
         if args.vlm_epochs is not None:
             overrides["vlm_epochs"] = args.vlm_epochs
+        if args.guidance_epochs is not None:
+            overrides["guidance_epochs"] = args.guidance_epochs
         if args.without:  # a separately trained ablation: the component is off in training too
             overrides.update({f"use_{name}": False for name in args.without})
-        path = train_diffvla(args.data, out, DiffVLAConfig().replace(**overrides), threads=args.threads)
+        path = train_diffvla(args.data, out, DiffVLAConfig().replace(**overrides), threads=args.threads,
+                             init=args.init)
     print(f"{args.model} -> {path} (metadata {Path(path).with_suffix('.json')})")
     return 0
 
@@ -371,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
         if with_agent:
             command.add_argument("--agent", required=True, help="agent name or package.module:Class")
             command.add_argument("--agent-arg", action="append", metavar="KEY=VALUE",
-                                 help="agent constructor argument, e.g. checkpoint=runs/x.pt (repeat for several)")
+                                 help="agent constructor argument, e.g. checkpoint_path=runs/x.pt (repeat for several)")
             command.add_argument("--protocol", choices=("two-stage", "stage-one", "closed-loop", "closed-loop-long"),
                                  default="two-stage",
                                  help="two-stage (NAVSIM v2, default), stage-one (its first stage alone), closed-loop "
@@ -453,6 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     train.add_argument("--vlm-epochs", type=int, default=None)
     train.add_argument("--planner-epochs", type=int, default=None)
+    train.add_argument("--guidance-epochs", type=int, default=None, help="stage 3 epochs (0: none)")
+    train.add_argument("--init", default=None, help="a DiffVLA checkpoint trained on this data: keep its stages 1 "
+                       "and 2 and run stage 3 (guidance) on top of it")
     train.add_argument("--without", nargs="+", choices=("vlm", "sparse", "dense"), default=(),
                        help="train an ablation without these components")
     train.set_defaults(func=_cmd_train)

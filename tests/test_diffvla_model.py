@@ -5,6 +5,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 from simdrive.agents.diffvla.config import BATCH_SPEC, LATERAL, LONGITUDINAL, DiffVLAConfig
 from simdrive.agents.diffvla.diffusion import DDIM
 from simdrive.agents.diffvla.model import (
@@ -13,6 +15,7 @@ from simdrive.agents.diffvla.model import (
     redistribute,
     sample_bev,
     sigmoid_focal_loss,
+    smooth_path,
     smooth_progress,
 )
 from simdrive.agents.diffvla.vlm import (
@@ -219,6 +222,41 @@ def test_redistribute_with_speed_moves_the_poses_along_their_own_path():
     assert np.all(np.diff(np.hypot(*np.diff(np.r_[[[0.0, 0.0]], out[:, :2]], axis=0).T)) > 0)  # accelerating
     beyond = redistribute(_straight(2.0 * np.arange(1, 9)), 1.0, speed=20.0)  # past the plan's end: straight on
     assert beyond[-1, 0] > 30.0 and np.allclose(beyond[:, 1:], 0.0)
+
+
+def test_smooth_path_damps_a_pose_to_pose_zigzag_and_keeps_smooth_paths():
+    t = 0.5 * np.arange(1, 9)
+    zigzag = _straight(20.0 * t)
+    zigzag[:, 1] = 0.3 * (-1.0) ** np.arange(8)  # +-0.3 m from pose to pose, as the raw plans swing
+    out = smooth_path(zigzag).numpy()
+    assert np.abs(out[:-1, 1]).max() < 0.06 and abs(out[-1, 1]) < 0.2  # the last pose has one neighbour
+    np.testing.assert_allclose(out[:, 0], 20.0 * t, atol=0.05)
+    assert np.abs(out[:, 2]).max() < 0.02  # headings along the smoothed path, straight on
+    angle = np.linspace(np.pi / 16, np.pi / 2, 8)  # a quarter circle of 15 m radius: a turn keeps its shape
+    turn = np.stack([15 * np.sin(angle), 15 * (1 - np.cos(angle)), angle], axis=-1)
+    bent = smooth_path(turn).numpy()
+    assert np.hypot(*(bent[:7, :2] - turn[:7, :2]).T).max() < 0.2 and np.abs(bent[:7, 2] - angle[:7]).max() < 0.1
+    change = _straight(25.0 * t)  # a lane change, 4 m in 3 s
+    u = np.clip(t / 3.0, 0.0, 1.0)
+    change[:, 1] = 4.0 * (3 * u**2 - 2 * u**3)
+    assert np.abs(smooth_path(change).numpy()[:, 1] - change[:, 1]).max() < 0.2
+    stopped = torch.zeros(2, 8, 3)  # standing still (batched): nothing moves, the model's heading stays
+    stopped[..., 2] = 0.1
+    torch.testing.assert_close(smooth_path(stopped), stopped.double())
+
+
+@given(speed=st.floats(0.5, 40.0), heading=st.floats(-0.5, 0.5))
+def test_smooth_path_leaves_a_steady_straight_plan_unchanged(speed, heading):
+    # the ego came straight along its heading: a plan that goes on the same way, at any speed, is kept
+    t = 0.5 * np.arange(1, 9)
+    plan = _straight(speed * t)
+    out = smooth_path(plan).numpy()
+    np.testing.assert_allclose(out, plan, atol=1e-6)
+    rotated = plan.copy()  # a straight plan that turns away from the heading at once is bent, not kept
+    rotated[:, 0], rotated[:, 1], rotated[:, 2] = (speed * t * np.cos(heading), speed * t * np.sin(heading),
+                                                     heading)
+    if abs(heading) > 0.1:
+        assert not np.allclose(smooth_path(rotated).numpy(), rotated, atol=1e-3)
 
 
 def test_sample_bev_matches_grid_sample_and_pixel_convention():

@@ -1,8 +1,10 @@
-"""DiffVLA's training pipeline on a tiny collected dataset: both stages run, the planner learns from the frozen
-VLM's predicted decisions (never the labels), the checkpoint carries its metadata and loads strictly."""
+"""DiffVLA's training pipeline on a tiny collected dataset: the three stages run, stage 2 learns from the frozen
+VLM's predicted decisions (never the labels), stage 3 from the labels for a share of its samples, with rare
+decisions drawn more often; the checkpoint carries its metadata and loads strictly."""
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from simdrive.agents.diffvla import checkpoint
@@ -10,11 +12,11 @@ from simdrive.agents.diffvla.agent import load_diffvla, load_ego_mlp
 from simdrive.agents.diffvla.config import DiffVLAConfig
 from simdrive.agents.diffvla.dataset import collect
 from simdrive.agents.diffvla.model import DiffVLA
-from simdrive.agents.diffvla.train import train_diffvla, train_ego_mlp
+from simdrive.agents.diffvla.train import decision_weights, train_diffvla, train_ego_mlp
 from simdrive.agents.diffvla.vlm import MiniVLM
 
 TINY = DiffVLAConfig(d_model=32, heads=2, bev_channels=16, vlm_d_model=32, vlm_layers=1, vlm_epochs=1,
-                     planner_epochs=2, vlm_batch=32, planner_batch=16)
+                     planner_epochs=2, vlm_batch=32, planner_batch=16, guidance_epochs=1)
 
 
 @pytest.fixture(scope="module")
@@ -22,23 +24,78 @@ def data(tmp_path_factory):
     return collect("navtest-mini", tmp_path_factory.mktemp("data") / "mini", workers=1, limit=3)
 
 
-def test_stage_two_trains_on_the_frozen_vlms_predictions_not_the_labels(data, tmp_path, monkeypatch):
-    # A VLM that always answers (STOP, LEFT_TURN): decisions the labels of these highway scenes never hold.
+@pytest.fixture
+def seen(monkeypatch):
+    """The (decisions, longitudinal labels, lateral labels) of every training loss call, with a VLM that always
+    answers (STOP, LEFT_TURN): decisions the labels of these highway scenes never hold."""
     monkeypatch.setattr(MiniVLM, "decide", lambda self, camera, prompt: (
         torch.full((len(camera),), 3, dtype=torch.long), torch.full((len(camera),), 3, dtype=torch.long)))
-    seen = []
+    calls = []
     original = DiffVLA.loss
 
     def spy(self, batch, labels, decisions, generator=None):
-        seen.append((decisions, labels["longitudinal"], labels["lateral"]))
+        if generator is None:  # validation passes its own generator
+            calls.append((decisions, labels["longitudinal"], labels["lateral"]))
         return original(self, batch, labels, decisions, generator)
 
     monkeypatch.setattr(DiffVLA, "loss", spy)
-    train_diffvla(data, tmp_path / "model.pt", TINY, threads=1, progress=False)
-    assert seen
+    return calls
+
+
+def test_stages_two_and_three_train_on_the_frozen_vlms_predictions_not_the_labels(data, tmp_path, seen):
+    path = train_diffvla(data, tmp_path / "model.pt", TINY, threads=1, progress=False)
+    assert json.loads(path.with_suffix(".json").read_text())["guidance"]["curve"] and seen  # stage 3 ran too
     for (longitudinal, lateral), _, _ in seen:
         assert (longitudinal == 3).all() and (lateral == 3).all()
     assert not any(((lon == 3) & (lat == 3)).all() for _, lon, lat in seen)  # the labels were something else
+
+
+def test_stage_three_conditions_a_share_of_its_samples_on_the_labels(data, tmp_path, seen):
+    config = TINY.replace(planner_epochs=0, guidance_epochs=2, guidance_label_rate=0.5)
+    train_diffvla(data, tmp_path / "model.pt", config, threads=1, progress=False)
+    longitudinal = torch.cat([decisions[0] for decisions, _, _ in seen])
+    lateral = torch.cat([decisions[1] for decisions, _, _ in seen])
+    labels = (torch.cat([lon for _, lon, _ in seen]), torch.cat([lat for _, _, lat in seen]))
+    from_vlm = (longitudinal == 3) & (lateral == 3)
+    from_labels = (longitudinal == labels[0]) & (lateral == labels[1])
+    assert not (from_vlm & from_labels).any() and (from_vlm | from_labels).all()
+    assert 0.3 < float(from_labels.float().mean()) < 0.7  # about guidance_label_rate
+
+
+def test_rare_decisions_are_drawn_more_often_within_the_cap():
+    longitudinal = np.array([0] * 90 + [3] * 9 + [1])
+    lateral = np.array([0] * 90 + [0] * 9 + [2])
+    weights = decision_weights(longitudinal, lateral, balance=0.5, max_weight=5.0)
+    assert weights[0] == 1.0  # the commonest pair
+    assert weights[90] == pytest.approx(np.sqrt(90 / 9))  # (frequency ratio) ** balance
+    assert weights[-1] == 5.0  # sqrt(90) > 5: capped
+    assert (decision_weights(longitudinal, lateral, balance=0.0, max_weight=5.0) == 1.0).all()  # no balancing
+
+
+def test_stage_three_on_top_of_a_checkpoint_keeps_its_vlm_and_stage_two_metadata(data, tmp_path):
+    first = train_diffvla(data, tmp_path / "first.pt", TINY.replace(guidance_epochs=0), threads=1, progress=False)
+    asked = TINY.replace(guidance_epochs=2, guidance_lr=1e-3, d_model=64)  # the architecture comes from `init`
+    second = train_diffvla(data, tmp_path / "second.pt", asked, threads=1, progress=False, init=first)
+    (before, _), (after, config) = load_diffvla(first), load_diffvla(second)
+    assert config == TINY.replace(guidance_epochs=2, guidance_lr=1e-3)
+    old, new = before.state_dict(), after.state_dict()
+    assert all(torch.equal(old[name], new[name]) for name in old if name.startswith("vlm.") or name == "anchors")
+    assert any(not torch.equal(old[name], new[name]) for name in old if name.startswith("layers."))
+    meta_before = json.loads(first.with_suffix(".json").read_text())
+    meta = json.loads(second.with_suffix(".json").read_text())
+    assert meta["init"]["path"] == str(first) and meta["planner"] == meta_before["planner"]
+    assert [row["epoch"] for row in meta["guidance"]["curve"]] == [1, 2]
+    assert meta["guidance"]["drawn"]["lateral"].keys() == meta_before["vlm"]["val_f1"]["lateral"].keys()
+
+
+def test_all_three_stages_equal_stage_three_on_top_of_the_saved_stage_two(data, tmp_path):
+    # `make train` and `simdrive train diffvla --init <its stages 1 and 2>` give the same model
+    whole = train_diffvla(data, tmp_path / "whole.pt", TINY, threads=1, progress=False)
+    stage_two = train_diffvla(data, tmp_path / "two.pt", TINY.replace(guidance_epochs=0), threads=1, progress=False)
+    on_top = train_diffvla(data, tmp_path / "three.pt", TINY, threads=1, progress=False, init=stage_two)
+    (first, _), (second, _) = load_diffvla(whole), load_diffvla(on_top)
+    for name, tensor in first.state_dict().items():
+        assert torch.equal(tensor, second.state_dict()[name]), name
 
 
 def test_training_writes_a_checkpoint_with_its_metadata_that_loads(data, tmp_path):
@@ -50,6 +107,7 @@ def test_training_writes_a_checkpoint_with_its_metadata_that_loads(data, tmp_pat
     sources = meta["data"]["label_sources"]  # which labels came from where
     assert sources["pdm_closed"]["samples"] > 0 and sources["human"]["samples"] > sources["pdm_closed"]["samples"]
     assert [row["epoch"] for row in meta["planner"]["curve"]] == [1, 2]
+    assert [row["epoch"] for row in meta["guidance"]["curve"]] == [1]
     assert {"val_loss", "val_ade", "val_fde", "train_loss"} <= set(meta["planner"]["curve"][-1])
     assert set(meta["vlm"]["val_f1"]["longitudinal"]) == {"KEEP", "ACCELERATE", "DECELERATE", "STOP"}
     assert meta["anchors_digest"] == checkpoint.array_digest(model.anchors.numpy())

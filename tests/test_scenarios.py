@@ -44,6 +44,8 @@ def test_split_sizes_and_disjoint_seeds():
     tested = {s.family for name in tests for s in split_scenes(name)}
     assert {s.family for s in split_scenes("navtrain")} == base | tested  # training covers what is tested
     assert {s.family for s in split_scenes("navtest-mini")} == {s.family for s in split_scenes("navtest")}
+    holdout = {s.token for s in split_scenes(str(ROOT / "examples" / "base-holdout.toml"))}  # DiffVLA's own
+    assert len(holdout) == 48 and not holdout & set().union(*tokens.values())
 
 
 def test_curated_splits_name_every_seed_and_how_they_were_chosen():

@@ -33,7 +33,7 @@ from simdrive.types import PLAN_DT, Trajectory
 
 # Inference switches that one trained model may run with; everything else must match the checkpoint.
 INFERENCE_SWITCHES = ("use_vlm", "use_sparse", "use_dense", "oracle_decisions", "decelerate", "smooth_speed",
-                      "guided_choice")
+                      "smooth_path", "guided_choice")
 
 
 def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConfig | None = None):

@@ -102,6 +102,7 @@ class DiffVLAConfig:
     oracle_decisions: bool = False  # ground-truth decisions instead of the VLM's (upper bound, privileged)
     decelerate: float = 0.98  # trajectory re-distribution: progress scale along the path; 1.0 disables
     smooth_speed: bool = True  # re-distribution: progress refit as a constant acceleration from the current speed
+    smooth_path: bool = True  # re-distribution: the path refit as low-order polynomials in time (`model.smooth_path`)
     guided_choice: bool = True  # the plan is the best-scoring anchor trajectory that does what the decisions say
     # training (per stage: vlm, planner)
     seed: int = 0
@@ -113,6 +114,13 @@ class DiffVLAConfig:
     planner_batch: int = 64
     weight_decay: float = 1e-4
     branch_dropout: float = 0.15  # training drops the VLM, sparse or dense input with this probability each
+    # stage 3 (guidance): the planner goes on with rare decisions (turns, lane changes, stops, speed changes) drawn
+    # more often, still on the VLM's predicted decisions; the cases the decisions are about, where it drove worst
+    guidance_epochs: int = 2
+    guidance_lr: float = 3e-4
+    guidance_label_rate: float = 0.0  # share conditioned on the labels instead (0: the paper's rule; 0.5 did worse)
+    guidance_balance: float = 0.5  # a sample is drawn with weight (frequency of its decision pair) ** -balance ...
+    guidance_max_weight: float = 5.0  # ... relative to the commonest pair's, at most this
 
     def replace(self, **overrides) -> DiffVLAConfig:
         unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(self)})
@@ -137,6 +145,6 @@ VARIANTS = {
     "diffvla_no_vlm": {"use_vlm": False},
     "diffvla_dense_only": {"use_sparse": False},
     "diffvla_sparse_only": {"use_dense": False},
-    "diffvla_no_decel": {"decelerate": 1.0, "smooth_speed": False},  # no trajectory re-distribution at all
+    "diffvla_no_decel": {"decelerate": 1.0, "smooth_speed": False, "smooth_path": False},  # no re-distribution at all
     "diffvla_oracle": {"oracle_decisions": True},
 }

@@ -16,6 +16,7 @@ Conventions (see docs/diffvla.md and config.py):
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -134,6 +135,47 @@ def smooth_progress(poses, speed, bounds=ACCELERATION_BOUNDS) -> torch.Tensor:
     stop_time = torch.where(a < 0, v0 / (-a).clamp(min=1e-9), torch.full_like(v0, math.inf))
     at = torch.minimum(t, stop_time)  # standing still from the stop on
     return (v0 * at + a * 0.5 * at**2).clamp(min=0.0)
+
+
+PATH_SMOOTHING = 1.0  # `smooth_path`'s curvature weight: a pose-to-pose zig-zag shrinks 17-fold, a turn barely
+
+
+@functools.lru_cache(maxsize=8)
+def _whittaker(n: int, weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(inverse of I + weight D^T D (n, n), weight * D^T's first column (n, 1)) for the second differences D
+    of the unknowns z_1 .. z_n after z_-1 and z_0 = 0 (row k: z_k+1 - 2 z_k + z_k-1; z_-1 enters row 0 only)."""
+    ones = torch.ones(n, dtype=torch.float64)
+    second = torch.diag(ones) - 2 * torch.diag(ones[1:], -1) + torch.diag(ones[2:], -2)
+    smoother = torch.linalg.inv(torch.eye(n, dtype=torch.float64) + weight * second.T @ second)
+    return smoother, weight * second[:1].T
+
+
+def smooth_path(poses, weight: float = PATH_SMOOTHING, heading_share: float = 0.5,
+                min_move: float = 0.5) -> torch.Tensor:
+    """(..., N, 3) -> (..., N, 3): the plan's positions smoothed, its headings turned part way to the smoothed path.
+
+    The positions z minimise |z - p|^2 + weight * |second differences|^2 (a Whittaker smoother) over the
+    path that starts at the ego (z_0 = 0) and, 0.5 s before, came straight along its heading (z_-1 = (-|p_1|,
+    0)); so the smoothed path leaves the ego along its heading. Each heading turns `heading_share` of the way
+    from the model's own to the smoothed path's direction (the chord between the neighbouring poses; the
+    model's own where those lie less than `min_move` [m] apart, as when stopping). Uses nothing but the plan:
+    where the raw poses swing +-0.3 m from one to the next, the tracker follows the swing, and comfort and
+    lane keeping fail. Why only half way: the model's headings drift less than its positions (a plan whose
+    positions wander 1-3 m sideways in 4 s often keeps heading straight on); headings all along the path
+    scored best in the two-stage protocol but made the tracker follow the drift into a weave off the road
+    in closed loop."""
+    p = torch.as_tensor(poses, dtype=torch.float64)
+    smoother, entry = _whittaker(p.shape[-2], weight)
+    behind = -p[..., :1, :2].norm(dim=-1, keepdim=True) * torch.tensor([1.0, 0.0], dtype=torch.float64)  # z_-1
+    xy = smoother @ (p[..., :2] - entry * behind)
+    path = torch.cat([torch.zeros_like(xy[..., :1, :]), xy], dim=-2)  # the ego, then the N poses
+    ahead = torch.cat([path[..., 2:, :], 2 * path[..., -1:, :] - path[..., -2:-1, :]], dim=-2)  # z_2 .. z_N+1
+    chord = ahead - path[..., :-1, :]  # z_i+1 - z_i-1 at the poses i = 1 .. N
+    own = p[..., 2]
+    turn = torch.atan2(chord[..., 1], chord[..., 0]) - own
+    heading = own + heading_share * torch.atan2(torch.sin(turn), torch.cos(turn))
+    heading = torch.where(chord.norm(dim=-1) >= min_move, heading, own)
+    return torch.cat([xy, heading[..., None]], dim=-1)
 
 
 def decision_bounds(longitudinal, speed) -> tuple[torch.Tensor, torch.Tensor]:
@@ -364,8 +406,8 @@ class DiffVLA(nn.Module):
 
     # -- bookkeeping -----------------------------------------------------------------------------
     def set_variant(self, **overrides) -> DiffVLA:
-        """Switch components (use_vlm, use_sparse, use_dense, oracle_decisions, decelerate, smooth_speed) in
-        place."""
+        """Switch components (use_vlm, use_sparse, use_dense, oracle_decisions, decelerate, smooth_speed,
+        smooth_path) in place."""
         self.config = self.config.replace(**overrides)
         return self
 
@@ -537,6 +579,8 @@ class DiffVLA(nn.Module):
             else:
                 chosen = torch.as_tensor(choose(self.normaliser.denormalise(poses), cls), device=poses.device)
             out = self.normaliser.denormalise(poses[torch.arange(b, device=poses.device), chosen])
+            if self.config.smooth_path:
+                out = smooth_path(out).to(out.dtype)
             speed = current_speed(batch["ego_status"]) if self.config.smooth_speed else None
             bounds = ACCELERATION_BOUNDS
             if speed is not None and self.guided:

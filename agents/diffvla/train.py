@@ -1,8 +1,12 @@
-"""Training of DiffVLA (two stages, as the paper) and of the ego-status MLP, on a `simdrive collect` dataset.
+"""Training of DiffVLA (the paper's two stages, and a third) and of the ego-status MLP, on a `simdrive collect`
+dataset.
 
 Stage 1 trains the mini-VLM alone on the decision labels, then freezes it. Stage 2 trains perception and
-planner on the frozen VLM's *predicted* decisions (never the labels). AdamW with cosine decay, seeded; the
-scenes of a held-out 10 % never enter training and give the reported validation numbers.
+planner on the frozen VLM's *predicted* decisions (never the labels), as the paper does. Stage 3 (guidance)
+goes on with the planner, drawing the samples of rare decisions (turns, lane changes, stops, speed changes) more
+often, still on the predicted decisions (a share conditioned on the labels instead is a setting, off: it made the
+planner follow the VLM's wrong answers). AdamW with cosine decay per stage, seeded; the scenes of a held-out 10 %
+never enter training and give the reported validation numbers.
 """
 
 from __future__ import annotations
@@ -76,9 +80,12 @@ class Trainer:
         torch.set_num_threads(threads)
         self.threads = threads
         self.train_idx, self.val_idx = self.dataset.held_out(HELD_OUT, seed=config.seed)
-        self.rng = np.random.default_rng(config.seed)
-        torch.manual_seed(config.seed)
+        self.reseed()
         self.commit = _commit()  # the code at the start: the tree may change during a long run
+
+    def reseed(self) -> None:
+        self.rng = np.random.default_rng(self.config.seed)
+        torch.manual_seed(self.config.seed)
 
     def _bar(self, total: int, desc: str):
         return tqdm(total=total, desc=desc, unit="sample", dynamic_ncols=True, disable=not self.progress)
@@ -143,25 +150,57 @@ class Trainer:
             result[name + "_accuracy"] = round(float(np.mean(truth == guess)), 4)
         return result
 
-    # -- stage 2 ---------------------------------------------------------------------------------
-    def train_planner(self, model: DiffVLA) -> dict:
-        config = self.config
+    # -- stages 2 and 3 --------------------------------------------------------------------------
+    def _predicted(self, model: DiffVLA) -> np.ndarray:
+        """(2, N) the frozen VLM's decisions for every sample."""
         decided = np.zeros((2, len(self.dataset)), np.int64)
         for part in (self.train_idx, self.val_idx):
             decided[0, part], decided[1, part] = self.decisions(model, part)
+        return decided
+
+    def train_planner(self, model: DiffVLA) -> dict:
+        """Stage 2: every sample once per epoch, conditioned on the VLM's predicted decisions."""
+        config = self.config
+        epochs = [self.rng.permutation(self.train_idx) for _ in range(config.planner_epochs)]
+        return self._fit(model, epochs, config.planner_lr, label_rate=0.0, stage="planner")
+
+    def train_guidance(self, model: DiffVLA) -> dict:
+        """Stage 3: as many draws per epoch as training samples, weighted by `decision_weights`; a share
+        `guidance_label_rate` of them conditioned on their decision labels, the rest on the VLM's."""
+        config = self.config
+        longitudinal = self._labels("longitudinal", self.train_idx)
+        lateral = self._labels("lateral", self.train_idx)
+        weights = decision_weights(longitudinal, lateral, config.guidance_balance, config.guidance_max_weight)
+        epochs = [self.rng.choice(self.train_idx, size=len(self.train_idx), p=weights / weights.sum())
+                  for _ in range(config.guidance_epochs)]
+        result = self._fit(model, epochs, config.guidance_lr, config.guidance_label_rate, stage="guidance")
+        drawn = np.bincount(np.searchsorted(self.train_idx, np.concatenate(epochs)), minlength=len(self.train_idx))
+        result["drawn"] = {"lateral": _shares(lateral, drawn, LATERAL), "longitudinal": _shares(longitudinal, drawn,
+                                                                                                   LONGITUDINAL)}
+        return result
+
+    def _fit(self, model: DiffVLA, epochs: list[np.ndarray], lr: float, label_rate: float, stage: str) -> dict:
+        """Train everything but the VLM over `epochs` (each an order of sample indices) at peak `lr`, cosine
+        decay; each sample conditioned on its labels with probability `label_rate`, else on the VLM's answer."""
+        config = self.config
+        decided = self._predicted(model)
         parameters = [p for name, p in model.named_parameters() if not name.startswith("vlm.")]
-        optimizer = torch.optim.AdamW(parameters, lr=config.planner_lr, weight_decay=config.weight_decay)
-        steps = config.planner_epochs * math.ceil(len(self.train_idx) / config.planner_batch)
-        scheduler = _cosine(optimizer, steps)
+        optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=config.weight_decay)
+        scheduler = _cosine(optimizer, sum(math.ceil(len(order) / config.planner_batch) for order in epochs))
         curve = []
-        for epoch in range(config.planner_epochs):
+        for epoch, order in enumerate(epochs):
             model.train()
             model.vlm.eval()
             sums, count = {}, 0
-            with self._bar(len(self.train_idx), f"planner epoch {epoch + 1}/{config.planner_epochs}") as bar:
-                for indices in _batches(self.train_idx, config.planner_batch, self.rng):
+            with self._bar(len(order), f"{stage} epoch {epoch + 1}/{len(epochs)}") as bar:
+                for start in range(0, len(order), config.planner_batch):
+                    indices = np.sort(order[start:start + config.planner_batch])  # memory-mapped reads go forward
                     inputs, labels = (_tensors(part) for part in self.dataset.batch(indices))
                     decisions = (torch.from_numpy(decided[0, indices]), torch.from_numpy(decided[1, indices]))
+                    if label_rate > 0:
+                        use_labels = torch.from_numpy(self.rng.random(len(indices)) < label_rate)
+                        decisions = (torch.where(use_labels, labels["longitudinal"], decisions[0]),
+                                     torch.where(use_labels, labels["lateral"], decisions[1]))
                     loss, parts = model.loss(inputs, labels, decisions)
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
@@ -169,7 +208,7 @@ class Trainer:
                     optimizer.step()
                     scheduler.step()
                     count += len(indices)
-                    for key, value in {"loss": loss, **parts}.items():
+                    for key, value in {"loss": loss.detach(), **parts}.items():
                         sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
                     bar.update(len(indices))
                     bar.set_postfix(loss=f"{sums['loss'] / count:.3f}")
@@ -206,29 +245,73 @@ class Trainer:
                 **extra}
 
 
+def decision_weights(longitudinal: np.ndarray, lateral: np.ndarray, balance: float, max_weight: float) -> np.ndarray:
+    """Per-sample draw weights: (frequency of the sample's (longitudinal, lateral) decision pair) ** -balance,
+    relative to the commonest pair's (weight 1), at most `max_weight`."""
+    pair = np.asarray(longitudinal) * len(LATERAL) + np.asarray(lateral)
+    counts = np.bincount(pair, minlength=len(LONGITUDINAL) * len(LATERAL))
+    weight = (counts.max() / np.maximum(counts, 1)) ** balance
+    return np.minimum(weight, max_weight)[pair]
+
+
+def _shares(labels: np.ndarray, drawn: np.ndarray, classes: tuple[str, ...]) -> dict:
+    """Each class's share of the samples and of the draws."""
+    data = np.bincount(labels, minlength=len(classes)) / len(labels)
+    draws = np.bincount(labels, weights=drawn, minlength=len(classes)) / drawn.sum()
+    return {c: {"samples": round(float(a), 4), "drawn": round(float(b), 4)}
+            for c, a, b in zip(classes, data, draws, strict=True)}
+
+
 def build_model(config: DiffVLAConfig, anchors: np.ndarray, normaliser: TrajectoryNormaliser) -> DiffVLA:
     return DiffVLA(config, torch.as_tensor(anchors, dtype=torch.float32), normaliser,
                    prompt_vocab_size=len(PROMPT_VOCAB))
 
 
-def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: int = 2, progress: bool = True) -> Path:
+GUIDANCE_FIELDS = ("guidance_epochs", "guidance_lr", "guidance_label_rate", "guidance_balance", "guidance_max_weight")
+
+
+def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: int = 2, progress: bool = True,
+                  init=None) -> Path:
+    """All three stages; or, with `init` (a DiffVLA checkpoint trained on this data), stage 3 alone on top of
+    it: its architecture, anchors, VLM and stage-2 weights and metadata are kept, `config` gives stage 3's
+    settings (`GUIDANCE_FIELDS`)."""
     config = config or DiffVLAConfig()
+    if init is not None:
+        from simdrive.agents.diffvla.agent import load_diffvla  # the agent module imports this one's build_model
+
+        model, stored = load_diffvla(init)
+        config = stored.replace(**{name: getattr(config, name) for name in GUIDANCE_FIELDS})
+        model.config = config
+        for parameter in model.vlm.parameters():
+            parameter.requires_grad_(False)
+        base = checkpoint.read(init, "diffvla")["metadata"]
+        anchors, normaliser = model.anchors.numpy(), model.normaliser
     trainer = Trainer(data_dir, config, threads, progress)
     started = time.time()
-    targets = trainer._labels("target", trainer.train_idx)
-    anchors = fit_anchors(targets, k=config.anchors, seed=config.seed)
-    normaliser = TrajectoryNormaliser.fit(targets)
-    model = build_model(config, anchors, normaliser)
-    vlm = trainer.train_vlm(model)
-    vlm_seconds = time.time() - started
-    planner = trainer.train_planner(model)
-    final = planner["curve"][-1]
+    if init is None:
+        targets = trainer._labels("target", trainer.train_idx)
+        anchors = fit_anchors(targets, k=config.anchors, seed=config.seed)
+        normaliser = TrajectoryNormaliser.fit(targets)
+        model = build_model(config, anchors, normaliser)
+        vlm = trainer.train_vlm(model)
+        vlm_seconds = time.time() - started
+        planner = trainer.train_planner(model)
+        seconds = {"vlm": round(vlm_seconds, 1), "planner": round(time.time() - started - vlm_seconds, 1)}
+        earlier = {}
+    else:
+        vlm, planner, seconds = base["vlm"], base["planner"], dict(base["seconds"])
+        earlier = {"init": {"path": str(init), "commit": base.get("commit"), "final": base.get("final")}}
+    stage_two_done = time.time()
+    trainer.reseed()  # stage 3 draws the same from here as on top of a saved checkpoint (`init`)
+    guidance = trainer.train_guidance(model) if config.guidance_epochs > 0 else None
+    seconds["guidance"] = round(time.time() - stage_two_done, 1)
+    final = (guidance or planner)["curve"][-1]
     metadata = trainer.metadata({
         "parameters": {"total": sum(p.numel() for p in model.parameters()),
                        "vlm": sum(p.numel() for p in model.vlm.parameters())},
-        "anchors_digest": checkpoint.array_digest(anchors),
-        "seconds": {"vlm": round(vlm_seconds, 1), "planner": round(time.time() - started - vlm_seconds, 1)},
-        "vlm": vlm, "planner": planner, "final": {k: v for k, v in final.items() if k != "epoch"},
+        "anchors_digest": checkpoint.array_digest(anchors), "seconds": seconds,
+        "vlm": vlm, "planner": planner, "guidance": guidance, **earlier,
+        "final": {k: v for k, v in final.items() if k != "epoch"},
     })
     extra = {"anchors": torch.as_tensor(anchors, dtype=torch.float32), "normaliser": normaliser.to_dict(),
              "prompt_vocab": list(PROMPT_VOCAB)}
@@ -260,7 +343,7 @@ def train_ego_mlp(data_dir, out, seed: int = 0, epochs: int = 20, batch: int = 2
             loss.backward()
             optimizer.step()
             scheduler.step()
-            total += float(loss) * len(rows)
+            total += float(loss.detach()) * len(rows)
         model.eval()
         with torch.no_grad():
             plan = model(val_status["ego_status"])
