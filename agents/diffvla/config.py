@@ -102,7 +102,7 @@ class DiffVLAConfig:
     oracle_decisions: bool = False  # ground-truth decisions instead of the VLM's (upper bound, privileged)
     decelerate: float = 0.98  # trajectory re-distribution: progress scale along the path; 1.0 disables
     smooth_speed: bool = True  # re-distribution: progress refit as a constant acceleration from the current speed
-    smooth_path: bool = True  # re-distribution: the path refit as low-order polynomials in time (`model.smooth_path`)
+    smooth_path: bool = True  # re-distribution: positions smoothed, headings turned half way (`model.smooth_path`)
     guided_choice: bool = True  # the plan is the best-scoring anchor trajectory that does what the decisions say
     # training (per stage: vlm, planner)
     seed: int = 0
