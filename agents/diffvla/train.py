@@ -193,8 +193,7 @@ class Trainer:
             model.vlm.eval()
             sums, count = {}, 0
             with self._bar(len(order), f"{stage} epoch {epoch + 1}/{len(epochs)}") as bar:
-                for start in range(0, len(order), config.planner_batch):
-                    indices = np.sort(order[start:start + config.planner_batch])  # memory-mapped reads go forward
+                for indices in _batches(order, config.planner_batch, None):
                     inputs, labels = (_tensors(part) for part in self.dataset.batch(indices))
                     decisions = (torch.from_numpy(decided[0, indices]), torch.from_numpy(decided[1, indices]))
                     if label_rate > 0:
