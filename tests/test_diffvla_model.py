@@ -19,7 +19,11 @@ from simdrive.agents.diffvla.model import (
     smooth_progress,
 )
 from simdrive.agents.diffvla.vlm import (
+    BOS,
     CAMERA_PALETTE,
+    COMMA,
+    LAT_IDS,
+    LONG_IDS,
     MiniVLM,
     MiniVLMAdapter,
     answer_class_weights,
@@ -287,6 +291,24 @@ def test_shapes_losses_and_budget(fitted):
     torch.testing.assert_close(model.plan(batch), plan)  # deterministic inference
 
 
+def test_lateral_weight_scales_the_ego_y_error_alone(fitted):
+    model = _model(fitted, perturb=True)
+    model.train()
+    batch, labels, decisions = _batch(4), _labels(4), _decisions(4)
+
+    def regression(weight, target=labels["target"]):
+        parts = model.loss(batch, {**labels, "target": target}, decisions, torch.Generator().manual_seed(3),
+                           lateral_weight=weight)[1]
+        return float(parts["reg_0"] + parts["reg_1"])
+
+    zero, one, three = regression(0.0), regression(1.0), regression(3.0)
+    assert three - one == pytest.approx(2 * (one - zero), rel=1e-4) and one > zero  # linear: y's term, scaled
+    # the y term is the y error: a target whose y is off by 1 m more everywhere adds to it alone
+    shifted = labels["target"].clone()
+    shifted[..., 1] += 1.0
+    assert regression(0.0, shifted) == pytest.approx(zero, rel=1e-6)
+
+
 def test_optimisation_lowers_loss(fitted):
     model = _model(fitted, branch_dropout=0.0)
     batch, labels, decisions = _batch(8), _labels(8), _decisions(8)
@@ -376,6 +398,25 @@ def test_parse_answer_round_trip_and_errors():
     for bad in ("", "KEEP", "KEEP STRAIGHT", "FAST, STRAIGHT", "KEEP, UP", "KEEP, STRAIGHT, STOP"):
         with pytest.raises(ValueError, match="unparseable"):
             parse_answer(bad)
+
+
+def test_minivlm_decision_logits_are_greedy_decoding_one_token_at_a_time():
+    torch.manual_seed(1)
+    vlm = MiniVLM(prompt_vocab_size=64, d_model=32, layers=1).eval()
+    for parameter in vlm.parameters():  # away from the initialisation, so that the answers differ per sample
+        parameter.data.add_(torch.randn_like(parameter))
+    batch = _batch(16, seed=5)
+    long_logits, lat_logits = vlm.decision_logits(batch["camera"], batch["prompt"])
+    with torch.no_grad():
+        memory, mask = vlm.encode(batch["camera"], batch["prompt"])
+        prefix = torch.full((16, 1), BOS)
+        step_one = vlm.decode_logits(prefix, memory, mask)[:, -1, list(LONG_IDS)]
+        word = step_one.argmax(-1) + LONG_IDS[0]
+        prefix = torch.stack([prefix[:, 0], word, torch.full_like(word, COMMA)], dim=1)
+        step_two = vlm.decode_logits(prefix, memory, mask)[:, -1, list(LAT_IDS)]
+    torch.testing.assert_close(long_logits, step_one, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(lat_logits, step_two, rtol=1e-5, atol=1e-5)
+    assert len(set(step_one.argmax(-1).tolist())) > 1  # the rows took different longitudinal words
 
 
 def test_minivlm_loss_decide_and_adapter():

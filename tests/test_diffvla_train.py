@@ -12,7 +12,7 @@ from simdrive.agents.diffvla.agent import load_diffvla, load_ego_mlp
 from simdrive.agents.diffvla.config import DiffVLAConfig
 from simdrive.agents.diffvla.dataset import collect
 from simdrive.agents.diffvla.model import DiffVLA
-from simdrive.agents.diffvla.train import decision_weights, train_diffvla, train_ego_mlp
+from simdrive.agents.diffvla.train import decision_weights, train_diffvla, train_ego_mlp, with_share
 from simdrive.agents.diffvla.vlm import MiniVLM
 
 TINY = DiffVLAConfig(d_model=32, heads=2, bev_channels=16, vlm_d_model=32, vlm_layers=1, vlm_epochs=1,
@@ -24,19 +24,27 @@ def data(tmp_path_factory):
     return collect("navtest-mini", tmp_path_factory.mktemp("data") / "mini", workers=1, limit=3)
 
 
+class Calls(list):
+    """(decisions, longitudinal labels, lateral labels) of each training loss call; `lateral_weights` beside."""
+
+    lateral_weights: list
+
+
 @pytest.fixture
 def seen(monkeypatch):
     """The (decisions, longitudinal labels, lateral labels) of every training loss call, with a VLM that always
     answers (STOP, LEFT_TURN): decisions the labels of these highway scenes never hold."""
     monkeypatch.setattr(MiniVLM, "decide", lambda self, camera, prompt: (
         torch.full((len(camera),), 3, dtype=torch.long), torch.full((len(camera),), 3, dtype=torch.long)))
-    calls = []
+    calls = Calls()
+    calls.lateral_weights = []
     original = DiffVLA.loss
 
-    def spy(self, batch, labels, decisions, generator=None):
+    def spy(self, batch, labels, decisions, generator=None, lateral_weight=1.0):
         if generator is None:  # validation passes its own generator
             calls.append((decisions, labels["longitudinal"], labels["lateral"]))
-        return original(self, batch, labels, decisions, generator)
+            calls.lateral_weights.append(lateral_weight)
+        return original(self, batch, labels, decisions, generator, lateral_weight)
 
     monkeypatch.setattr(DiffVLA, "loss", spy)
     return calls
@@ -60,6 +68,26 @@ def test_stage_three_conditions_a_share_of_its_samples_on_the_labels(data, tmp_p
     from_labels = (longitudinal == labels[0]) & (lateral == labels[1])
     assert not (from_vlm & from_labels).any() and (from_vlm | from_labels).all()
     assert 0.3 < float(from_labels.float().mean()) < 0.7  # about guidance_label_rate
+
+
+def test_stage_three_draws_the_recovery_share_and_weighs_the_lateral_error(data, tmp_path, seen):
+    config = TINY.replace(planner_epochs=1, guidance_epochs=1, guidance_recovery_share=0.6,
+                          guidance_lateral_weight=4.0)
+    path = train_diffvla(data, tmp_path / "model.pt", config, threads=1, progress=False)
+    half = len(seen) // 2  # one epoch of stage 2, then one of stage 3, as many batches each
+    assert set(seen.lateral_weights[:half]) == {1.0} and set(seen.lateral_weights[half:]) == {4.0}
+    drawn = json.loads(path.with_suffix(".json").read_text())["guidance"]["drawn"]["source"]
+    assert drawn["pdm_closed"]["samples"] < 0.4 and 0.45 < drawn["pdm_closed"]["drawn"] < 0.75
+
+
+def test_with_share_gives_the_chosen_samples_their_share():
+    weights = np.array([1.0, 2.0, 3.0, 4.0])
+    chosen = np.array([True, False, False, False])
+    shared = with_share(weights, chosen, 0.5)
+    assert shared[chosen].sum() == pytest.approx(shared[~chosen].sum()) and (shared[~chosen] == weights[1:]).all()
+    assert (with_share(weights, np.zeros(4, bool), 0.5) == weights).all()  # nothing to scale
+    with pytest.raises(ValueError, match="share"):
+        with_share(weights, chosen, 1.0)
 
 
 def test_rare_decisions_are_drawn_more_often_within_the_cap():

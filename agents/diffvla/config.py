@@ -116,11 +116,16 @@ class DiffVLAConfig:
     branch_dropout: float = 0.15  # training drops the VLM, sparse or dense input with this probability each
     # stage 3 (guidance): the planner goes on with rare decisions (turns, lane changes, stops, speed changes) drawn
     # more often, still on the VLM's predicted decisions; the cases the decisions are about, where it drove worst
-    guidance_epochs: int = 2
+    guidance_epochs: int = 3
     guidance_lr: float = 3e-4
     guidance_label_rate: float = 0.0  # share conditioned on the labels instead (0: the paper's rule; 0.5 did worse)
     guidance_balance: float = 0.5  # a sample is drawn with weight (frequency of its decision pair) ** -balance ...
     guidance_max_weight: float = 5.0  # ... relative to the commonest pair's, at most this
+    # Stage two starts 0.5-2 m off the lane centre and LK wants it back within 2 s: stage 3 draws the recovery
+    # samples (labels from PDM-Closed) this share of the time, and their lateral (ego y) error counts this much
+    # more (the progress along the path is refitted at inference anyway).
+    guidance_recovery_share: float = 0.35
+    guidance_lateral_weight: float = 5.0
 
     def replace(self, **overrides) -> DiffVLAConfig:
         unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(self)})

@@ -432,8 +432,9 @@ class DiffVLA(nn.Module):
                 keep_dense = ~(drop_d & ~(both & ~coin))
         return keep_vlm, keep_sparse, keep_dense
 
-    def _encode(self, batch, decisions, generator=None):
-        """-> (per-layer key/value projections, BEV features (see `sample_bev_features`), seg logits or None)."""
+    def _encode(self, batch, decisions, generator=None, with_seg: bool = True):
+        """-> (per-layer key/value projections, BEV features (see `sample_bev_features`), seg logits or None;
+        None too without `with_seg`: the seg head is a training target only)."""
         cfg = self.config
         ego_status = batch["ego_status"].float()
         b, device = ego_status.shape[0], ego_status.device
@@ -444,7 +445,7 @@ class DiffVLA(nn.Module):
         seg = None
         if cfg.use_dense:
             bev_raw = self.bev_encoder(batch["bev"].float())
-            seg = self.seg_head(bev_raw)
+            seg = self.seg_head(bev_raw) if with_seg else None
             bev = bev_raw * keep_dense[:, None, None, None].to(bev_raw.dtype)
         else:
             bev = torch.zeros(b, cfg.bev_channels, BEV_SIZE // 4, BEV_SIZE // 4, device=device)
@@ -508,9 +509,10 @@ class DiffVLA(nn.Module):
         return self.vlm.decide(batch["camera"], batch["prompt"])
 
     # -- training --------------------------------------------------------------------------------
-    def loss(self, batch, labels, decisions, generator: torch.Generator | None = None):
+    def loss(self, batch, labels, decisions, generator: torch.Generator | None = None, lateral_weight: float = 1.0):
         """-> (total loss, {name: detached scalar}). `decisions` = (long_idx (B,), lat_idx (B,)) from the frozen
-        VLM (or the labels for the oracle upper bound); `generator` fixes timesteps, noise and branch dropout."""
+        VLM (or the labels for the oracle upper bound); `generator` fixes timesteps, noise and branch dropout;
+        the ego-y coordinate's L1 counts `lateral_weight` times."""
         cfg = self.config
         kv, bev, seg = self._encode(batch, decisions, generator)
         target = labels["target"].float()
@@ -521,12 +523,13 @@ class DiffVLA(nn.Module):
         outputs = self._decode(kv, bev, noisy, t.to(target.device))
         target_norm = self.normaliser.normalise(target)
         onehot = F.one_hot(positive, cfg.anchors).float()
+        coordinate_weights = target.new_tensor([1.0, lateral_weight, 1.0][:target_norm.shape[-1]])
         total = target.new_zeros(())
         parts = {}
         for i, (cls, poses) in enumerate(outputs):
             focal = sigmoid_focal_loss(cls, onehot, cfg.focal_alpha, cfg.focal_gamma, reduction="sum") / b
             chosen = poses[torch.arange(b, device=poses.device), positive]
-            l1 = (chosen - target_norm).abs().mean()
+            l1 = ((chosen - target_norm).abs() * coordinate_weights).mean()
             total = total + cfg.cls_weight * focal + cfg.reg_weight * l1
             parts[f"cls_{i}"] = focal.detach()
             parts[f"reg_{i}"] = l1.detach()
@@ -564,7 +567,7 @@ class DiffVLA(nn.Module):
             self.eval()
         try:
             decisions = self._decisions(batch, decisions)
-            kv, bev, _ = self._encode(batch, decisions)
+            kv, bev, _ = self._encode(batch, decisions, with_seg=False)
             b = batch["ego_status"].shape[0]
             if generator is None:
                 generator = torch.Generator().manual_seed(self.config.seed)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from simdrive.agents.diffvla import checkpoint
 from simdrive.agents.diffvla.config import LATERAL, LONGITUDINAL, DiffVLAConfig
-from simdrive.agents.diffvla.dataset import DiffVLADataset
+from simdrive.agents.diffvla.dataset import SOURCES, DiffVLADataset
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import PROMPT_VOCAB
 from simdrive.agents.diffvla.model import DiffVLA
@@ -170,18 +170,25 @@ class Trainer:
         config = self.config
         longitudinal = self._labels("longitudinal", self.train_idx)
         lateral = self._labels("lateral", self.train_idx)
+        source = np.asarray(self.dataset.arrays["source"][self.train_idx], dtype=np.int64)
+        recovery = source == SOURCES.index("pdm_closed")
         weights = decision_weights(longitudinal, lateral, config.guidance_balance, config.guidance_max_weight)
+        weights = with_share(weights, recovery, config.guidance_recovery_share)
         epochs = [self.rng.choice(self.train_idx, size=len(self.train_idx), p=weights / weights.sum())
                   for _ in range(config.guidance_epochs)]
-        result = self._fit(model, epochs, config.guidance_lr, config.guidance_label_rate, stage="guidance")
+        result = self._fit(model, epochs, config.guidance_lr, config.guidance_label_rate, stage="guidance",
+                           lateral_weight=config.guidance_lateral_weight)
         drawn = np.bincount(np.searchsorted(self.train_idx, np.concatenate(epochs)), minlength=len(self.train_idx))
         result["drawn"] = {"lateral": _shares(lateral, drawn, LATERAL), "longitudinal": _shares(longitudinal, drawn,
-                                                                                                   LONGITUDINAL)}
+                                                                                                   LONGITUDINAL),
+                           "source": _shares(source, drawn, SOURCES)}
         return result
 
-    def _fit(self, model: DiffVLA, epochs: list[np.ndarray], lr: float, label_rate: float, stage: str) -> dict:
+    def _fit(self, model: DiffVLA, epochs: list[np.ndarray], lr: float, label_rate: float, stage: str,
+             lateral_weight: float = 1.0) -> dict:
         """Train everything but the VLM over `epochs` (each an order of sample indices) at peak `lr`, cosine
-        decay; each sample conditioned on its labels with probability `label_rate`, else on the VLM's answer."""
+        decay; each sample conditioned on its labels with probability `label_rate`, else on the VLM's answer;
+        `lateral_weight`: see `DiffVLA.loss`."""
         config = self.config
         decided = self._predicted(model)
         parameters = [p for name, p in model.named_parameters() if not name.startswith("vlm.")]
@@ -200,7 +207,7 @@ class Trainer:
                         use_labels = torch.from_numpy(self.rng.random(len(indices)) < label_rate)
                         decisions = (torch.where(use_labels, labels["longitudinal"], decisions[0]),
                                      torch.where(use_labels, labels["lateral"], decisions[1]))
-                    loss, parts = model.loss(inputs, labels, decisions)
+                    loss, parts = model.loss(inputs, labels, decisions, lateral_weight=lateral_weight)
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(parameters, 1.0)
@@ -253,6 +260,17 @@ def decision_weights(longitudinal: np.ndarray, lateral: np.ndarray, balance: flo
     return np.minimum(weight, max_weight)[pair]
 
 
+def with_share(weights: np.ndarray, chosen: np.ndarray, share: float) -> np.ndarray:
+    """`weights` with those of the `chosen` samples scaled so that they hold `share` of the total (unchanged
+    when either side is empty)."""
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"a share of draws must lie in [0, 1), got {share}")
+    inside, outside = weights[chosen].sum(), weights[~chosen].sum()
+    if inside == 0 or outside == 0:
+        return weights
+    return np.where(chosen, weights * (share / (1.0 - share) * outside / inside), weights)
+
+
 def _shares(labels: np.ndarray, drawn: np.ndarray, classes: tuple[str, ...]) -> dict:
     """Each class's share of the samples and of the draws."""
     data = np.bincount(labels, minlength=len(classes)) / len(labels)
@@ -266,7 +284,8 @@ def build_model(config: DiffVLAConfig, anchors: np.ndarray, normaliser: Trajecto
                    prompt_vocab_size=len(PROMPT_VOCAB))
 
 
-GUIDANCE_FIELDS = ("guidance_epochs", "guidance_lr", "guidance_label_rate", "guidance_balance", "guidance_max_weight")
+GUIDANCE_FIELDS = ("guidance_epochs", "guidance_lr", "guidance_label_rate", "guidance_balance", "guidance_max_weight",
+                   "guidance_recovery_share", "guidance_lateral_weight")
 
 
 def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: int = 2, progress: bool = True,

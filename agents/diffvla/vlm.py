@@ -146,12 +146,17 @@ class MiniVLM(nn.Module):
         """Greedy constrained decoding; returns the (B, 4) longitudinal and (B, 5) lateral logits at the two
         decision positions (the lateral ones conditioned on the chosen longitudinal word)."""
         memory, mask = self.encode(camera, prompt)
-        b = camera.shape[0]
-        prefix = torch.full((b, 1), BOS, dtype=torch.long, device=camera.device)
-        long_logits = self.decode_logits(prefix, memory, mask)[:, -1, list(LONG_IDS)]
-        long_idx = long_logits.argmax(-1)
-        prefix = torch.stack([prefix[:, 0], long_idx + LONG_IDS[0], torch.full_like(long_idx, COMMA)], dim=1)
-        lat_logits = self.decode_logits(prefix, memory, mask)[:, -1, list(LAT_IDS)]
+        b, words = camera.shape[0], len(LONG_IDS)
+        # One decoder pass over the prefixes <bos> WORD , of every longitudinal word at once instead of two
+        # passes: the causal mask makes position 0 the <bos> step, and position 2 of the chosen word's row the
+        # second greedy step (same decisions; 1-4 % of a batch-1 plan saved, docs/benchmarks.md).
+        word = torch.tensor(LONG_IDS, device=camera.device).repeat(b)
+        prefixes = torch.stack([torch.full_like(word, BOS), word, torch.full_like(word, COMMA)], dim=1)
+        logits = self.decode_logits(prefixes, memory.repeat_interleave(words, 0), mask.repeat_interleave(words, 0))
+        logits = logits.reshape(b, words, 3, -1)
+        long_logits = logits[:, 0, 0, list(LONG_IDS)]
+        rows = torch.arange(b, device=camera.device)
+        lat_logits = logits[rows, long_logits.argmax(-1), 2][:, list(LAT_IDS)]
         return long_logits, lat_logits
 
     @torch.no_grad()
