@@ -298,7 +298,7 @@ def _cmd_train(args) -> int:
         if args.without:  # a separately trained ablation: the component is off in training too
             overrides.update({f"use_{name}": False for name in args.without})
         path = train_diffvla(args.data, out, DiffVLAConfig().replace(**overrides), threads=args.threads,
-                             init=args.init)
+                             init=args.init, relabel=args.relabel)
     print(f"{args.model} -> {path} (metadata {Path(path).with_suffix('.json')})")
     return 0
 
@@ -459,6 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--guidance-epochs", type=int, default=None, help="stage 3 epochs (0: none)")
     train.add_argument("--init", default=None, help="a DiffVLA checkpoint trained on this data: keep its stages 1 "
                        "and 2 and run stage 3 (guidance) on top of it")
+    train.add_argument("--relabel", action="store_true", help="with --init: the decision labels were made anew on "
+                       "the same samples; train stage 1 (the VLM) again before stage 3")
     train.add_argument("--without", nargs="+", choices=("vlm", "sparse", "dense"), default=(),
                        help="train an ablation without these components")
     train.set_defaults(func=_cmd_train)

@@ -162,8 +162,8 @@ def test_evaluation_never_feeds_ground_truth_decisions(tiny, scene_snapshots, mo
         observations = [agent_observation(snapshot, agent) for snapshot in scene_snapshots]
         if cls is not DiffVLAOracle:  # the scene an ordinary agent sees holds no human future
             assert all(o["snapshot"].human_future is None for o in observations)
-        decide = agent.model.decide  # what the agent hands the model to decide with
-        monkeypatch.setattr(agent.model, "decide", lambda batch, decisions=None, _decide=decide: (
+        decide = agent.model.decide_with_strength  # what the agent hands the model to decide with
+        monkeypatch.setattr(agent.model, "decide_with_strength", lambda batch, decisions=None, _decide=decide: (
             seen.append(decisions), _decide(batch, decisions))[1])
         agent.plan_batch(observations)
         if cls is DiffVLAOracle:
@@ -181,8 +181,8 @@ def test_oracle_decisions_are_the_labels_on_the_log_and_ignore_the_egos_offset_f
 
     for snapshot in scene_snapshots:  # on the log: the label function itself
         future = snapshot.human_future.poses
-        assert oracle_decisions(snapshot) == decisions_from_future(future, snapshot.ego.speed[-1], snapshot.route,
-                                                                   snapshot.ego_pose)
+        assert oracle_decisions(snapshot) == decisions_from_future(future, snapshot.ego.speed[-1], snapshot.map,
+                                                                   snapshot.route, snapshot.ego_pose)
         # an ego placed 2 m to the left and 10 m behind (a stage-two start) sees the same log, the same decisions
         moved = frames.poses_to_world(np.array([[-10.0, 2.0, 0.0]]), snapshot.ego_pose)[0]
         logged = frames.poses_to_world(future, snapshot.ego_pose)
@@ -243,7 +243,7 @@ def test_an_external_vlm_plugs_in_through_the_text_interface(scene_snapshots):
     from simdrive.agents.diffvla.features import tokenize
     from simdrive.agents.diffvla.vlm import MiniVLMAdapter
 
-    builtin = DiffVLAAgent()
+    builtin = DiffVLAAgent(guidance_margin=0.0)  # text answers carry no margin: they steer at full strength
     observations = [agent_observation(s, builtin) for s in scene_snapshots]
     adapted = DiffVLAAgent(vlm=MiniVLMAdapter(builtin.model.vlm, tokenize))  # the mini-VLM, through text
     for a, b in zip(builtin.plan_batch(observations), adapted.plan_batch(observations), strict=True):
@@ -309,3 +309,38 @@ def test_forcing_a_decision_changes_the_shipped_plan_as_it_should(scene_snapshot
     unguided = load_agent("diffvla", guided_choice=False).model.plan(batch, (torch.tensor([0]), lateral))
     keep = agent.model.plan(batch, (torch.tensor([0]), lateral))
     torch.testing.assert_close(keep, unguided)  # KEEP never overrules the planner's own profile
+
+
+def _answer(monkeypatch, agent, longitudinal: str, lateral: str, margin: float):
+    """Make the agent's VLM answer (longitudinal, lateral), each `margin` more probable than the runner-up."""
+    from simdrive.agents.diffvla.config import LATERAL, LONGITUDINAL
+
+    def logits(names, answer):
+        p = np.full(len(names), (1.0 - margin) / len(names))
+        p[names.index(answer)] += margin
+        return torch.log(torch.tensor(p, dtype=torch.float32))[None]
+
+    monkeypatch.setattr(agent.model.vlm, "decision_logits", lambda camera, prompt: (
+        logits(LONGITUDINAL, longitudinal).expand(len(camera), -1), logits(LATERAL, lateral).expand(len(camera), -1)))
+
+
+def test_guidance_strength_follows_the_vlms_margin(scene_snapshots, monkeypatch):
+    """With `guidance_margin`, an answer barely ahead of its runner-up plans as if there were no VLM, one ahead
+    by the margin or more as the answer itself, and one in between in between: an answer that changes between
+    two frames no longer jumps the plan."""
+    snapshot = scene_snapshots[1]  # t = 2 s, driving
+    observation = [agent_observation(snapshot, load_agent("diffvla"))]
+    margin = 0.4
+    plans = {}
+    for label, answer_margin in (("none", 0.0), ("half", margin / 2), ("full", margin)):
+        agent = load_agent("diffvla", guidance_margin=margin)
+        _answer(monkeypatch, agent, "ACCELERATE", "STRAIGHT", answer_margin)
+        plans[label] = agent.plan_batch(observation)[0].poses
+    no_vlm = load_agent("diffvla_no_vlm").plan_batch(observation)[0].poses
+    np.testing.assert_allclose(plans["none"], no_vlm, atol=1e-5)
+    hard = load_agent("diffvla", guidance_margin=0.0)  # every answer at full strength
+    _answer(monkeypatch, hard, "ACCELERATE", "STRAIGHT", 0.01)
+    np.testing.assert_allclose(plans["full"], hard.plan_batch(observation)[0].poses, atol=1e-5)
+    length = {k: np.hypot(*np.diff(np.r_[[[0.0, 0.0]], v[:, :2]], axis=0).T).sum() for k, v in plans.items()}
+    assert length["none"] + 1.0 < length["full"]  # ACCELERATE at full strength lengthens the plan
+    assert length["none"] < length["half"] < length["full"]

@@ -192,11 +192,12 @@ def _future(speeds, headings=None, lateral=None):
 
 
 def test_decisions_from_future():
-    route = make_snapshot().route
+    snapshot = make_snapshot()
+    world_map, route = snapshot.map, snapshot.route
     pose = np.zeros(3)
 
     def decide(future, speed):
-        lon, lat = F.decisions_from_future(future, speed, route, pose)
+        lon, lat = F.decisions_from_future(future, speed, world_map, route, pose)
         return LONGITUDINAL[lon], LATERAL[lat]
 
     assert decide(_future([0.5] * 8), 1.0) == ("STOP", "STRAIGHT")
@@ -211,9 +212,32 @@ def test_decisions_from_future():
     assert decide(left, 5.0)[1] == "LEFT_TURN"
     right = left * np.array([1, -1, -1])
     assert decide(right, 5.0)[1] == "RIGHT_TURN"
-    # an ego already 4 m left of the route that keeps its offset makes no lane change
-    lon, lat = F.decisions_from_future(_future([10] * 8), 10.0, route, np.array([50.0, 4.0, 0.0]))
+    # an ego already 4 m left of the route (in lane B) that keeps its lane makes no lane change
+    lon, lat = F.decisions_from_future(_future([10] * 8), 10.0, world_map, route, np.array([50.0, 4.0, 0.0]))
     assert LATERAL[lat] == "STRAIGHT"
+    lon, lat = F.decisions_from_future(_future([10] * 8, lateral=-np.linspace(0.5, 4.0, 8)), 10.0, world_map, route,
+                                       np.array([50.0, 4.0, 0.0]))
+    assert LATERAL[lat] == "RIGHT_CHANGE"  # from B back into the route's lane A
+
+
+def test_lane_changes_are_read_across_the_egos_lane_not_from_the_route():
+    """A route whose lanes jump a lane to the left at x = 60 (as routes do before an exit): an ego that keeps
+    lane A makes no lane change, though its offset from the route drops by 4 m; one that moves into B makes a
+    left change, though its offset from the route ends where it began."""
+    snapshot = make_snapshot()
+    a, b = snapshot.map.lanes
+    line = np.concatenate([a.centerline[a.centerline[:, 0] < 60], b.centerline[b.centerline[:, 0] >= 60]])
+    route = Route(lane_ids=("A", "B"), centerline=line,
+                  arc_length=np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))]))
+    pose = np.array([40.0, 0.0, 0.0])
+    for lateral, expected in ((None, "STRAIGHT"), (np.linspace(0.5, 4.0, 8), "LEFT_CHANGE")):
+        lon, lat = F.decisions_from_future(_future([10] * 8, lateral=lateral), 10.0, snapshot.map, route, pose)
+        assert LATERAL[lat] == expected
+    plans = np.stack([_future([10] * 8), _future([10] * 8, lateral=np.linspace(0.5, 4.0, 8)),
+                      _future([10] * 8, lateral=-np.linspace(0.5, 4.0, 8))])
+    assert [LATERAL[i] for i in F.plan_decisions(plans, 10.0, snapshot.map, route, pose)[1]] == [
+        "STRAIGHT", "LEFT_CHANGE", "RIGHT_CHANGE"]
+    assert F.lane_shifts(snapshot.map, route, pose, plans[:, -1, :2]) == pytest.approx([0.0, 4.0, -4.0])
 
 
 def test_prompt_round_trip():

@@ -11,6 +11,7 @@ from simdrive.agents.diffvla.config import BATCH_SPEC, LATERAL, LONGITUDINAL, Di
 from simdrive.agents.diffvla.diffusion import DDIM
 from simdrive.agents.diffvla.model import (
     DiffVLA,
+    blend_poses,
     nearest_anchor,
     redistribute,
     sample_bev,
@@ -435,3 +436,19 @@ def test_minivlm_loss_decide_and_adapter():
     adapter = MiniVLMAdapter(vlm, lambda text: batch["prompt"][0].numpy())
     text = adapter.answer([image], "take the exit on the right")
     assert parse_answer(text) == (int(long_idx[0]), int(lat_idx[0]))
+
+
+def test_blend_poses_goes_the_short_way_round_and_redistribute_blends_the_progress():
+    start = torch.tensor([[[0.0, 0.0, 3.1], [10.0, 0.0, 0.0]]])
+    end = torch.tensor([[[2.0, 4.0, -3.1], [10.0, 2.0, 0.5]]])
+    half = blend_poses(start, end, torch.tensor([0.5]))
+    assert half[0, 0, :2].tolist() == [1.0, 2.0] and half[0, 1, 2] == pytest.approx(0.25)
+    assert abs(float(half[0, 0, 2])) == pytest.approx(3.1 + (2 * np.pi - 6.2) / 2)  # across +-pi, not through 0
+    torch.testing.assert_close(blend_poses(start, end, torch.tensor([0.0])), start)
+    x = torch.linspace(2.0, 40.0, 8, dtype=torch.float64)
+    path = torch.stack([x, torch.zeros(8, dtype=torch.float64), torch.zeros(8, dtype=torch.float64)], -1)[None]
+    speed, braking = torch.tensor([10.0], dtype=torch.float64), (torch.tensor([-5.0]), torch.tensor([-1.0]))
+    free, bounded = redistribute(path, 1.0, speed), redistribute(path, 1.0, speed, braking)
+    middle = redistribute(path, 1.0, speed, braking, strength=torch.tensor([0.5]))
+    torch.testing.assert_close(middle[..., 0], (free[..., 0] + bounded[..., 0]) / 2)  # straight: x is the progress
+    torch.testing.assert_close(redistribute(path, 1.0, speed, braking, strength=torch.tensor([1.0])), bounded)

@@ -126,6 +126,24 @@ def test_all_three_stages_equal_stage_three_on_top_of_the_saved_stage_two(data, 
         assert torch.equal(tensor, second.state_dict()[name]), name
 
 
+def test_relabel_retrains_stage_one_as_from_scratch_under_the_kept_stage_two(data, tmp_path):
+    # labels unchanged: the relabelled VLM is the one a run from scratch trains, so the whole model is that run's
+    whole = train_diffvla(data, tmp_path / "whole.pt", TINY, threads=1, progress=False)
+    stage_two = train_diffvla(data, tmp_path / "two.pt", TINY.replace(guidance_epochs=0, vlm_epochs=2), threads=1,
+                              progress=False)  # a different VLM than `whole`'s
+    relabelled = train_diffvla(data, tmp_path / "three.pt", TINY, threads=1, progress=False, init=stage_two,
+                               relabel=True)
+    (first, _), (second, _), (kept, _) = load_diffvla(whole), load_diffvla(relabelled), load_diffvla(stage_two)
+    vlm = [name for name in first.state_dict() if name.startswith("vlm.")]
+    assert any(not torch.equal(kept.state_dict()[name], first.state_dict()[name]) for name in vlm)
+    assert all(torch.equal(first.state_dict()[name], second.state_dict()[name]) for name in vlm)
+    meta = json.loads(relabelled.with_suffix(".json").read_text())
+    assert meta["init"]["relabel"] is True
+    assert meta["vlm"] == json.loads(whole.with_suffix(".json").read_text())["vlm"]
+    with pytest.raises(ValueError, match="needs `init`"):
+        train_diffvla(data, tmp_path / "four.pt", TINY, threads=1, progress=False, relabel=True)
+
+
 def test_training_writes_a_checkpoint_with_its_metadata_that_loads(data, tmp_path):
     path = train_diffvla(data, tmp_path / "model.pt", TINY, threads=1, progress=False)
     model, config = load_diffvla(path)

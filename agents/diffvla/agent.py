@@ -33,7 +33,7 @@ from simdrive.types import PLAN_DT, Trajectory
 
 # Inference switches that one trained model may run with; everything else must match the checkpoint.
 INFERENCE_SWITCHES = ("use_vlm", "use_sparse", "use_dense", "oracle_decisions", "decelerate", "smooth_speed",
-                      "smooth_path", "guided_choice")
+                      "smooth_path", "guided_choice", "guidance_margin")
 
 
 def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConfig | None = None):
@@ -75,7 +75,8 @@ def oracle_decisions(snapshot) -> tuple[int, int]:
     step = logged[1, :2] - logged[0, :2]
     human_now = np.array([*(logged[0, :2] - step), logged[0, 2]])
     future = frames.poses_to_local(logged, human_now)
-    return decisions_from_future(future, float(np.hypot(*step)) / PLAN_DT, snapshot.route, human_now)
+    return decisions_from_future(future, float(np.hypot(*step)) / PLAN_DT, snapshot.map, snapshot.route,
+                                 human_now)
 
 
 def _decisions(pairs: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -124,9 +125,9 @@ class DiffVLAAgent(Agent):
                        for s, camera in zip(snapshots, batch["camera"].numpy(), strict=True)]
             decisions = _decisions([parse_answer(answer) for answer in answers])
         with torch.no_grad():
-            decisions = self.model.decide(batch, decisions)
+            decisions, strength = self.model.decide_with_strength(batch, decisions)
             choose = guided_choice(snapshots, decisions) if self.model.guided else None
-            poses = self.model.plan(batch, decisions, choose=choose)
+            poses = self.model.plan(batch, decisions, choose=choose, strength=strength)
         return [Trajectory(p) for p in poses.double().numpy()]
 
 
@@ -145,7 +146,7 @@ def guided_choice(snapshots, decisions):
         for index, snapshot in enumerate(snapshots):
             order = torch.argsort(scores[index], descending=True)[:GUIDED_CANDIDATES].numpy()
             _, lateral = plan_decisions(candidates[index, order].double().numpy(), snapshot.ego.speed[-1],
-                                        snapshot.route, snapshot.ego_pose)
+                                        snapshot.map, snapshot.route, snapshot.ego_pose)
             matching = order[lateral == wanted[index]]
             chosen.append(int(matching[0]) if len(matching) else int(order[0]))
         return np.asarray(chosen)

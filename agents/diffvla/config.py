@@ -104,6 +104,8 @@ class DiffVLAConfig:
     smooth_speed: bool = True  # re-distribution: progress refit as a constant acceleration from the current speed
     smooth_path: bool = True  # re-distribution: positions smoothed, headings turned half way (`model.smooth_path`)
     guided_choice: bool = True  # the plan is the best-scoring anchor trajectory that does what the decisions say
+    # the VLM's answers steer with strength min(1, probability margin over the runner-up / this); 0: always full
+    guidance_margin: float = 0.3
     # training (per stage: vlm, planner)
     seed: int = 0
     vlm_epochs: int = 1  # the paper trains its VLM for one epoch

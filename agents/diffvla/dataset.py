@@ -137,10 +137,10 @@ def _add_inputs(rows: dict, features: dict, step: int, source: str) -> None:
     rows["source"].append(SOURCES.index(source))
 
 
-def _add_labels(rows: dict, target: np.ndarray, speed: float, pose: np.ndarray, route, objects: dict,
+def _add_labels(rows: dict, target: np.ndarray, speed: float, pose: np.ndarray, world, objects: dict,
                 step: int) -> None:
     """The labels of a sample at `pose` whose next 4 s are `target`: decisions, the seg future, the target."""
-    longitudinal, lateral = decisions_from_future(target, speed, route, pose)
+    longitudinal, lateral = decisions_from_future(target, speed, world.map, world.route, pose)
     future = seg_future(objects[step + FUTURE_STEPS[0]], objects[step + FUTURE_STEPS[1]], pose)
     rows["target"].append(target)
     rows["longitudinal"].append(longitudinal)
@@ -187,10 +187,10 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
         future_rows = here + STEPS_PER_PLAN_POSE * np.arange(1, PLAN_POSES + 1)
         pose = ego.pose[here]
         target = poses_to_local(ego.pose[future_rows], pose)
-        _add_labels(rows, target, ego.velocity[here, 0], pose, world.route, objects, step)
+        _add_labels(rows, target, ego.velocity[here, 0], pose, world, objects, step)
     for step, pose, speed, features, plan in recovered:
         _add_inputs(rows, features, step, "pdm_closed")
-        _add_labels(rows, plan, speed, pose, world.route, objects, step)
+        _add_labels(rows, plan, speed, pose, world, objects, step)
     return {name: np.asarray(values, dtype=FIELDS[name][1]).reshape(-1, *FIELDS[name][0])
             for name, values in rows.items()}
 

@@ -24,8 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 from PIL import Image, ImageDraw
+from simdrive.agents import pdm_closed as pdm
 
-from simdrive.frames import to_local, wrap_angle
+from simdrive.frames import to_local, to_world, wrap_angle
 from simdrive.observe import BevFrame, _fill, _fill_area, polyline_runs, resample_polyline
 from simdrive.types import Command, MapGeometry, ObjectStates, Route, Snapshot
 
@@ -67,7 +68,8 @@ TYPE_INDEX = {name: index for index, name in enumerate(MAP_TYPES)}
 STOP_SPEED = 2.0  # [m/s] top speed over the next 3 s below this: STOP
 SPEED_CHANGE = 3.0  # [m/s] speed change at 3 s: ACCELERATE / DECELERATE
 TURN_HEADING = 0.5  # [rad] heading change at 4 s: a turn
-LANE_CHANGE = 2.0  # [m] change of the lateral offset from the route centerline: a lane change
+LANE_CHANGE = 2.0  # [m] move across the ego's own lane (`lane_shifts`) at 4 s: a lane change
+LANE_REACH_MARGIN = 20.0  # [m] of lane chain past the farthest plan end, so that its offset is from the lane ahead
 
 assert len(AGENT_FEATURES) == 9 and HISTORY_FRAMES == len(HISTORY_ROWS)
 assert SEG_CLASSES == ("drivable", "centerlines", "vehicles", "vehicles_in_1s", "vehicles_in_2s")
@@ -427,23 +429,64 @@ def features_from_snapshot(snapshot: Snapshot, noise: PerceptionNoise | None = N
 
 
 # -- labels --------------------------------------------------------------------------------------------------
-def route_offset(route: Route, xy_world) -> np.ndarray:
-    """Signed lateral offset (left positive) of world points (K, 2) from the route centerline."""
-    xy = np.atleast_2d(np.asarray(xy_world, dtype=np.float64))
-    line, arc = route.centerline, route.arc_length
-    s = np.atleast_1d(route.project(xy))
-    index = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(arc) - 2)
-    tangent = line[index + 1] - line[index]
-    length = np.maximum(np.hypot(tangent[:, 0], tangent[:, 1]), 1e-9)
-    here = np.stack([np.interp(s, arc, line[:, 0]), np.interp(s, arc, line[:, 1])], axis=-1)
-    d = xy - here
-    return (tangent[:, 0] * d[:, 1] - tangent[:, 1] * d[:, 0]) / length
+def polyline_offsets(line, xy) -> np.ndarray:
+    """Signed lateral offsets (left positive) of points (K, 2) from a polyline (P, 2): from its nearest segment
+    (beyond an end, from the end segment's line)."""
+    line = np.asarray(line, dtype=np.float64)
+    xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+    start, along = line[:-1], np.diff(line, axis=0)
+    length2 = np.maximum((along * along).sum(axis=1), 1e-12)
+    rel = xy[:, None, :] - start[None]  # (K, S, 2)
+    t = np.clip((rel * along).sum(axis=-1) / length2, 0.0, 1.0)
+    nearest = np.argmin(((rel - t[..., None] * along) ** 2).sum(axis=-1), axis=1)
+    d, r = along[nearest], rel[np.arange(len(xy)), nearest]
+    return (d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0]) / np.sqrt(length2[nearest])
 
 
-def decisions_from_future(future_poses, speed_now: float, route: Route, ego_pose) -> tuple[int, int]:
+@dataclass(frozen=True)
+class _EgoAt:
+    """What PDM-Closed's lane lookups (`current_lane`, `lane_chain`) read of a snapshot, for any ego pose."""
+
+    map: MapGeometry
+    route: Route
+    ego_pose: np.ndarray
+
+
+def lane_shifts(world_map: MapGeometry, route: Route, ego_pose, ends) -> np.ndarray:
+    """[m] (K,) how far K plan endpoints (K, 2) in the ego frame end left (positive) of where the ego is in its own
+    lane: their offsets from the centerline of the ego's lane and the successors PDM-Closed drives on, less the
+    ego's (the route's centerline where no lane heads the ego's way). The route alone would not do: at exits and
+    where its lanes jump between lane indices it leaves the lane the ego keeps, and the offset from it changes
+    while the ego drives straight on."""
+    at = _EgoAt(world_map, route, np.asarray(ego_pose, dtype=np.float64))
+    ends = np.atleast_2d(np.asarray(ends, dtype=np.float64))
+    lane = pdm.current_lane(at)
+    if lane is None:
+        line = route.centerline
+    else:
+        reach = float(np.hypot(ends[:, 0], ends[:, 1]).max()) + LANE_REACH_MARGIN
+        _, line, station, *_ = pdm.lane_chain(at, lane, reach)
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+        line = line[: max(2, int(np.searchsorted(arc, station + reach)) + 1)]  # its last lane may run on far
+    offsets = polyline_offsets(line, np.concatenate([at.ego_pose[None, :2], to_world(ends, at.ego_pose)]))
+    return offsets[1:] - offsets[0]
+
+
+def _lateral(turn, shift) -> np.ndarray:
+    """LATERAL indices from the heading change at 4 s and the move across the ego's lane (`lane_shifts`)."""
+    return np.where(turn >= TURN_HEADING, LATERAL.index("LEFT_TURN"),
+                    np.where(turn <= -TURN_HEADING, LATERAL.index("RIGHT_TURN"),
+                             np.where(shift >= LANE_CHANGE, LATERAL.index("LEFT_CHANGE"),
+                                      np.where(shift <= -LANE_CHANGE, LATERAL.index("RIGHT_CHANGE"),
+                                               LATERAL.index("STRAIGHT")))))
+
+
+def decisions_from_future(future_poses, speed_now: float, world_map: MapGeometry, route: Route,
+                          ego_pose) -> tuple[int, int]:
     """(longitudinal, lateral) indices into LONGITUDINAL / LATERAL of a future (8, 3) in the ego frame, after
     Senna: STOP below 2 m/s top speed over 3 s; ACCELERATE / DECELERATE on a >= 3 m/s change at 3 s; a turn on
-    a heading change >= 0.5 rad at 4 s, else a lane change on a >= 2 m change of the offset from the route."""
+    a heading change >= 0.5 rad at 4 s, else a lane change on a >= 2 m move across the ego's own lane
+    (`lane_shifts`)."""
     poses = np.asarray(future_poses, dtype=np.float64)
     points = np.concatenate([np.zeros((1, 2)), poses[:, :2]])
     speeds = np.hypot(*np.diff(points, axis=0).T) / 0.5  # v_1 .. v_8
@@ -455,25 +498,17 @@ def decisions_from_future(future_poses, speed_now: float, route: Route, ego_pose
         longitudinal = "DECELERATE"
     else:
         longitudinal = "KEEP"
-    turn = float(wrap_angle(poses[-1, 2]))
-    if abs(turn) >= TURN_HEADING:
-        lateral = "LEFT_TURN" if turn > 0 else "RIGHT_TURN"
-    else:
-        pose = np.asarray(ego_pose, dtype=np.float64)
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        last = poses[-1, :2]
-        last_world = pose[:2] + np.array([c * last[0] - s * last[1], s * last[0] + c * last[1]])
-        offsets = route_offset(route, np.stack([pose[:2], last_world]))
-        change = offsets[1] - offsets[0]
-        lateral = "LEFT_CHANGE" if change >= LANE_CHANGE else "RIGHT_CHANGE" if change <= -LANE_CHANGE else "STRAIGHT"
-    return LONGITUDINAL.index(longitudinal), LATERAL.index(lateral)
+    turn = wrap_angle(poses[-1:, 2])
+    lateral = _lateral(turn, lane_shifts(world_map, route, ego_pose, poses[-1:, :2]))
+    return LONGITUDINAL.index(longitudinal), int(lateral[0])
 
 
-def plan_decisions(candidates, speed_now: float, route: Route, ego_pose) -> tuple[np.ndarray, np.ndarray]:
+def plan_decisions(candidates, speed_now: float, world_map: MapGeometry, route: Route,
+                   ego_pose) -> tuple[np.ndarray, np.ndarray]:
     """(longitudinal (K,), lateral (K,)) indices of what K candidate plans (K, 8, 3) in the ego frame do, the
     labels' rules read as a plan: STOP when the plan ends below 2 m/s (the labels' STOP also needs the ego
-    slow now, which a plan cannot change); the speed change at 3 s, the heading at 4 s and the change of the
-    offset from the route as in `decisions_from_future`."""
+    slow now, which a plan cannot change); the speed change at 3 s, the heading at 4 s and the move across
+    the ego's lane as in `decisions_from_future`."""
     poses = np.asarray(candidates, dtype=np.float64)
     points = np.concatenate([np.zeros((len(poses), 1, 2)), poses[..., :2]], axis=1)
     speeds = np.linalg.norm(np.diff(points, axis=1), axis=-1) / 0.5  # (K, 8)
@@ -482,18 +517,7 @@ def plan_decisions(candidates, speed_now: float, route: Route, ego_pose) -> tupl
                             np.where(change >= SPEED_CHANGE, LONGITUDINAL.index("ACCELERATE"),
                                      np.where(change <= -SPEED_CHANGE, LONGITUDINAL.index("DECELERATE"),
                                               LONGITUDINAL.index("KEEP"))))
-    pose = np.asarray(ego_pose, dtype=np.float64)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    last = poses[:, -1, :2]
-    last_world = pose[:2] + np.stack([c * last[:, 0] - s * last[:, 1], s * last[:, 0] + c * last[:, 1]], axis=-1)
-    offset = route_offset(route, np.concatenate([pose[None, :2], last_world]))
-    shift = offset[1:] - offset[0]
-    turn = wrap_angle(poses[:, -1, 2])
-    lateral = np.where(turn >= TURN_HEADING, LATERAL.index("LEFT_TURN"),
-                       np.where(turn <= -TURN_HEADING, LATERAL.index("RIGHT_TURN"),
-                                np.where(shift >= LANE_CHANGE, LATERAL.index("LEFT_CHANGE"),
-                                         np.where(shift <= -LANE_CHANGE, LATERAL.index("RIGHT_CHANGE"),
-                                                  LATERAL.index("STRAIGHT")))))
+    lateral = _lateral(wrap_angle(poses[:, -1, 2]), lane_shifts(world_map, route, ego_pose, poses[:, -1, :2]))
     return longitudinal, lateral
 
 
@@ -522,6 +546,6 @@ def seg_target(bev, future) -> np.ndarray:
 __all__ = [
     "PerceptionNoise", "apply_noise", "features_from_snapshot", "ego_status", "current_speed", "plan_decisions",
     "agent_rows", "PROMPT_VOCAB",
-    "prompt_text", "tokenize", "detokenize", "decisions_from_future", "route_offset", "seg_future",
+    "prompt_text", "tokenize", "detokenize", "decisions_from_future", "lane_shifts", "polyline_offsets", "seg_future",
     "seg_target", "boxes_raster", "BEV_FRAME", "CAMERA_FRAME", "FUTURE_STEPS",
 ]

@@ -195,15 +195,27 @@ def decision_bounds(longitudinal, speed) -> tuple[torch.Tensor, torch.Tensor]:
     return low, high
 
 
-def redistribute(poses, factor: float, speed=None, bounds=ACCELERATION_BOUNDS):
+def redistribute(poses, factor: float, speed=None, bounds=ACCELERATION_BOUNDS, strength=None):
     """Trajectory re-distribution: the poses moved along their own path, their progress scaled by `factor`
     (the paper's 2 % deceleration). With `speed` (the ego's current speed, one per plan), the progress is
-    first made physical: `smooth_progress`. poses (..., N, 3) (x, y, heading) in the ego frame (torch or
-    numpy; the same type comes back)."""
+    first made physical: `smooth_progress` within `bounds`; `strength` (one per plan, in [0, 1]) blends it
+    from the progress within ACCELERATION_BOUNDS (0) to that within `bounds` (1). poses (..., N, 3) (x, y,
+    heading) in the ego frame (torch or numpy; the same type comes back)."""
     if factor == 1.0 and speed is None:
         return poses.copy() if isinstance(poses, np.ndarray) else torch.as_tensor(poses).clone()
     progress = path_progress(poses) if speed is None else smooth_progress(poses, speed, bounds)
+    if strength is not None and speed is not None:
+        free = smooth_progress(poses, speed, ACCELERATION_BOUNDS)
+        progress = free + torch.as_tensor(strength, dtype=free.dtype)[..., None] * (progress - free)
     return resample_along_path(poses, factor * progress)
+
+
+def blend_poses(start, end, weight):
+    """Poses (B, N, 3) from `start` (weight 0) to `end` (weight 1, one per plan): positions linearly, headings
+    along the shorter way round."""
+    w = torch.as_tensor(weight, dtype=start.dtype)[:, None, None]
+    turn = torch.atan2(torch.sin(end[..., 2:] - start[..., 2:]), torch.cos(end[..., 2:] - start[..., 2:]))
+    return torch.cat([start[..., :2] + w * (end[..., :2] - start[..., :2]), start[..., 2:] + w * turn], dim=-1)
 
 
 def bev_grid(xy: torch.Tensor) -> torch.Tensor:
@@ -432,7 +444,7 @@ class DiffVLA(nn.Module):
                 keep_dense = ~(drop_d & ~(both & ~coin))
         return keep_vlm, keep_sparse, keep_dense
 
-    def _encode(self, batch, decisions, generator=None, with_seg: bool = True):
+    def _encode(self, batch, decisions, generator=None, with_seg: bool = True, strength=None):
         """-> (per-layer key/value projections, BEV features (see `sample_bev_features`), seg logits or None;
         None too without `with_seg`: the seg head is a training target only)."""
         cfg = self.config
@@ -469,9 +481,11 @@ class DiffVLA(nn.Module):
 
         long_idx, lat_idx = decisions
         keep = keep_vlm[:, None].float()
+        # a decision at strength s enters as s x its one-hot: between none (dropped, 0) and the full answer (1)
+        long_keep, lat_keep = (keep, keep) if strength is None else (keep * strength[:, :1], keep * strength[:, 1:])
         onehots = [F.one_hot(batch["command"].long().clamp(0, COMMANDS - 1), COMMANDS).float(),
-                   F.one_hot(long_idx.long().to(device), len(LONGITUDINAL)).float() * keep,
-                   F.one_hot(lat_idx.long().to(device), len(LATERAL)).float() * keep,
+                   F.one_hot(long_idx.long().to(device), len(LONGITUDINAL)).float() * long_keep,
+                   F.one_hot(lat_idx.long().to(device), len(LATERAL)).float() * lat_keep,
                    ego_status * self.ego_scale]
         ego_tok = self.command_encoder(torch.cat(onehots, dim=-1))
         origin = torch.zeros(b, 1, 2, device=device)
@@ -556,18 +570,36 @@ class DiffVLA(nn.Module):
         """The decisions the planner is conditioned on: `decisions` if given, else the VLM's (zeros without it)."""
         return self._decisions(batch, decisions)
 
+    def decide_with_strength(self, batch, decisions=None):
+        """(decisions, strength): `strength` (B, 2), how strongly the VLM's longitudinal and lateral answers
+        steer: each answer's probability margin over the runner-up divided by `guidance_margin`, at most 1.
+        An answer that changes between frames then changes the plan little (its margin is small there). None
+        (full strength): decisions given, no VLM, or `guidance_margin` 0."""
+        cfg = self.config
+        if decisions is not None or not cfg.use_vlm or cfg.oracle_decisions or cfg.guidance_margin <= 0:
+            return self._decisions(batch, decisions), None
+        logits = self.vlm.decision_logits(batch["camera"], batch["prompt"])
+        top = [torch.topk(part.softmax(-1), 2, dim=-1).values for part in logits]
+        strength = torch.stack([(p[:, 0] - p[:, 1]) / cfg.guidance_margin for p in top], dim=-1).clamp(max=1.0)
+        return (logits[0].argmax(-1), logits[1].argmax(-1)), strength
+
     @torch.inference_mode()
-    def plan(self, batch, decisions=None, generator: torch.Generator | None = None, choose=None) -> torch.Tensor:
+    def plan(self, batch, decisions=None, generator: torch.Generator | None = None, choose=None,
+             strength=None) -> torch.Tensor:
         """Plan (B, 8, 3) (x, y, heading) in metres / radians, ego frame. Deterministic by default (the
         inference noise comes from a generator seeded with config.seed unless one is given, the same for every
         sample of the batch). `choose(candidates (B, K, 8, 3), scores (B, K)) -> (B,)` picks each plan among the
-        K anchors' trajectories (default: the best-scoring one)."""
+        K anchors' trajectories (default: the best-scoring one). `strength` (B, 2) in [0, 1]: how strongly the
+        longitudinal and lateral decisions steer (`decide_with_strength`, which also gives it without
+        `decisions`); at s the decision's one-hot enters scaled by s, the chosen trajectory lies the share s
+        of the way from the best-scoring one, and the speed profile the share s from the unbounded one."""
         was_training = self.training
         if was_training:  # switching every module's mode costs about a tenth of a batch-1 plan: only when needed
             self.eval()
         try:
-            decisions = self._decisions(batch, decisions)
-            kv, bev, _ = self._encode(batch, decisions, with_seg=False)
+            if decisions is None:
+                decisions, strength = self.decide_with_strength(batch)
+            kv, bev, _ = self._encode(batch, decisions, with_seg=False, strength=strength)
             b = batch["ego_status"].shape[0]
             if generator is None:
                 generator = torch.Generator().manual_seed(self.config.seed)
@@ -577,19 +609,23 @@ class DiffVLA(nn.Module):
                 ts = torch.full((b,), t, dtype=torch.long, device=x.device)
                 cls, poses = self._decode(kv, bev, x, ts, all_scores=False)[-1]
                 x = self.ddim.ddim_step(x, poses[..., :2], t, t_prev).clamp(-1.0, 1.0)
+            rows = torch.arange(b, device=poses.device)
             if choose is None:
                 chosen = cls.argmax(-1)
             else:
                 chosen = torch.as_tensor(choose(self.normaliser.denormalise(poses), cls), device=poses.device)
-            out = self.normaliser.denormalise(poses[torch.arange(b, device=poses.device), chosen])
+            out = self.normaliser.denormalise(poses[rows, chosen])
+            if strength is not None and choose is not None:
+                out = blend_poses(self.normaliser.denormalise(poses[rows, cls.argmax(-1)]), out, strength[:, 1])
             if self.config.smooth_path:
                 out = smooth_path(out).to(out.dtype)
             speed = current_speed(batch["ego_status"]) if self.config.smooth_speed else None
-            bounds = ACCELERATION_BOUNDS
+            bounds, bounded = ACCELERATION_BOUNDS, None
             if speed is not None and self.guided:
                 bounds = decision_bounds(decisions[0], speed)  # the decisions steer the speed profile
+                bounded = None if strength is None else strength[:, 0]
             if self.config.decelerate != 1.0 or speed is not None:
-                out = redistribute(out, self.config.decelerate, speed, bounds).to(out.dtype)
+                out = redistribute(out, self.config.decelerate, speed, bounds, bounded).to(out.dtype)
             return out
         finally:
             if was_training:

@@ -284,21 +284,27 @@ def build_model(config: DiffVLAConfig, anchors: np.ndarray, normaliser: Trajecto
                    prompt_vocab_size=len(PROMPT_VOCAB))
 
 
+VLM_FIELDS = ("vlm_epochs", "vlm_lr", "vlm_batch")  # stage 1's training settings (not its architecture)
 GUIDANCE_FIELDS = ("guidance_epochs", "guidance_lr", "guidance_label_rate", "guidance_balance", "guidance_max_weight",
                    "guidance_recovery_share", "guidance_lateral_weight")
 
 
 def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: int = 2, progress: bool = True,
-                  init=None) -> Path:
+                  init=None, relabel: bool = False) -> Path:
     """All three stages; or, with `init` (a DiffVLA checkpoint trained on this data), stage 3 alone on top of
     it: its architecture, anchors, VLM and stage-2 weights and metadata are kept, `config` gives stage 3's
-    settings (`GUIDANCE_FIELDS`)."""
+    settings (`GUIDANCE_FIELDS`). `relabel` (with `init`): for decision labels made anew on the same samples,
+    stage 1 runs again first (`config` gives its `VLM_FIELDS` too), from the same fresh VLM and draws as a run
+    from scratch; stage 2 is kept."""
     config = config or DiffVLAConfig()
+    if relabel and init is None:
+        raise ValueError("relabel retrains stage 1 under a kept stage 2: it needs `init`")
     if init is not None:
         from simdrive.agents.diffvla.agent import load_diffvla  # the agent module imports this one's build_model
 
         model, stored = load_diffvla(init)
-        config = stored.replace(**{name: getattr(config, name) for name in GUIDANCE_FIELDS})
+        asked = GUIDANCE_FIELDS + (VLM_FIELDS if relabel else ())
+        config = stored.replace(**{name: getattr(config, name) for name in asked})
         model.config = config
         for parameter in model.vlm.parameters():
             parameter.requires_grad_(False)
@@ -317,8 +323,17 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
         seconds = {"vlm": round(vlm_seconds, 1), "planner": round(time.time() - started - vlm_seconds, 1)}
         earlier = {}
     else:
+        if base["data"]["samples"] != len(trainer.dataset):
+            raise checkpoint.CheckpointError(f"{init}: trained on {base['data']['samples']} samples, but {data_dir} "
+                                             f"holds {len(trainer.dataset)}: not the same data")
         vlm, planner, seconds = base["vlm"], base["planner"], dict(base["seconds"])
-        earlier = {"init": {"path": str(init), "commit": base.get("commit"), "final": base.get("final")}}
+        earlier = {"init": {"path": str(init), "commit": base.get("commit"), "final": base.get("final"),
+                            "relabel": relabel}}
+        if relabel:
+            fresh = build_model(config, anchors, normaliser)  # the VLM a run from scratch starts from
+            vlm = trainer.train_vlm(fresh)
+            model.vlm.load_state_dict(fresh.vlm.state_dict())
+            seconds["vlm"] = round(time.time() - started, 1)
     stage_two_done = time.time()
     trainer.reseed()  # stage 3 draws the same from here as on top of a saved checkpoint (`init`)
     guidance = trainer.train_guidance(model) if config.guidance_epochs > 0 else None
