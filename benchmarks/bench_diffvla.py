@@ -1,5 +1,5 @@
 """Time DiffVLA's inference: features per frame, one plan at batch 1 on one thread (2 DDIM steps, VLM
-included), batched throughput, and the ego-status MLP for scale.
+included; traced, as the agent runs it, and eager) and batched throughput.
 
 Run: python benchmarks/bench_diffvla.py [--repeat N] [--checkpoint PATH]. Prints milliseconds (median and
 best) and plans per second. No assertions: this is a measurement.
@@ -54,7 +54,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=50)
     parser.add_argument("--checkpoint", default=None)
     args = parser.parse_args()
-    model, _ = load_diffvla(args.checkpoint)
+    eager, _ = load_diffvla(args.checkpoint)
+    model = load_diffvla(args.checkpoint)[0].trace_inference()  # as the agent runs it
     frames = snapshots()
     features = [features_from_snapshot(s) for s in frames]
     print(f"DiffVLA inference, {platform.processor() or platform.machine()}, torch {torch.__version__}, "
@@ -71,6 +72,8 @@ def main() -> None:
             report(f"agent plan (features, guidance), batch 1, {threads} thread(s)",
                    timed(lambda: agent.plan_batch(observation), args.repeat))
             report(f"plan, batch 1, {threads} thread(s)", timed(lambda: model.plan(one), args.repeat))
+            report(f"plan, batch 1, {threads} thread(s), eager (not traced)", timed(lambda: eager.plan(one),
+                                                                                    args.repeat))
             for size in (24, 64):
                 batch = _stack([features[i % len(features)] for i in range(size)])
                 report(f"plan, batch {size}, {threads} thread(s), per plan",

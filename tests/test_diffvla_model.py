@@ -452,3 +452,39 @@ def test_blend_poses_goes_the_short_way_round_and_redistribute_blends_the_progre
     middle = redistribute(path, 1.0, speed, braking, strength=torch.tensor([0.5]))
     torch.testing.assert_close(middle[..., 0], (free[..., 0] + bounded[..., 0]) / 2)  # straight: x is the progress
     torch.testing.assert_close(redistribute(path, 1.0, speed, braking, strength=torch.tensor([1.0])), bounded)
+
+
+@pytest.mark.parametrize("switches", [{}, {"use_vlm": False}, {"use_sparse": False}, {"use_dense": False},
+                                      {"guidance_margin": 0.0}])
+def test_traced_inference_plans_exactly_as_eager(fitted, switches):
+    eager = _model(fitted, perturb=True, **switches).eval()
+    traced = _model(fitted, perturb=True, **switches).trace_inference()
+    for batch in (_batch(1), _batch(3, seed=4), _batch(1, seed=5)):  # graphs traced at batch 1 serve batch 3
+        with torch.no_grad():
+            decisions, strength = eager.decide_with_strength(batch)
+            again, strength_again = traced.decide_with_strength(batch)
+        assert all(torch.equal(a, b) for a, b in zip(decisions, again, strict=True))
+        assert (strength is None and strength_again is None) or torch.equal(strength, strength_again)
+        last = lambda candidates, scores: torch.full((scores.shape[0],), scores.shape[1] - 1)  # noqa: E731
+        assert torch.equal(eager.plan(batch), traced.plan(batch))
+        assert torch.equal(eager.plan(batch, decisions, choose=last, strength=strength),
+                           traced.plan(batch, decisions, choose=last, strength=strength))
+        forced = _decisions(len(batch["ego_status"]))
+        assert torch.equal(eager.plan(batch, forced), traced.plan(batch, forced))
+    assert traced._graphs  # the plans above did come from graphs
+
+
+def test_traced_inference_ends_with_training_and_survives_pickling(fitted):
+    import pickle
+
+    model = _model(fitted, perturb=True).trace_inference()
+    batch = _batch(2)
+    plan = model.plan(batch)
+    assert torch.equal(pickle.loads(pickle.dumps(model)).plan(batch), plan)  # a copy traces its own graphs
+    model.train()
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.reg_head[-1].bias.add_(0.5)
+    model.eval()
+    assert model._graphs is None
+    assert not torch.allclose(model.plan(batch), plan)  # eager again: the changed weights count

@@ -106,6 +106,7 @@ class DiffVLAAgent(Agent):
         self.noise = noise if noise is not None and noise.active else None
         self.vlm = vlm
         self.model, self.config = load_diffvla(checkpoint_path, {**VARIANTS[self.name], **overrides})
+        self.model.trace_inference()  # the same plans, faster
         if self.config.oracle_decisions and not self.privileged:
             raise ValueError("oracle decisions need the privileged agent `diffvla_oracle`")
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -386,6 +387,7 @@ class DiffVLA(nn.Module):
             raise ValueError(f"anchors must be ({config.anchors}, {PLAN_POSES}, 2), got {tuple(anchors.shape)}")
         self.config = config
         self.normaliser = normaliser
+        self._graphs = None  # traced inference graphs, see `trace_inference`
         self.prompt_vocab_size = prompt_vocab_size
         self.ddim = DDIM.from_config(config)
         d, c = config.d_model, config.bev_channels
@@ -423,6 +425,46 @@ class DiffVLA(nn.Module):
         self.config = self.config.replace(**overrides)
         return self
 
+    def trace_inference(self) -> DiffVLA:
+        """Run inference (`decide_with_strength`, `plan`) through TorchScript graphs traced on first use: the
+        same operators and numbers as eager (tested), a quarter to a third less time at batch 1, where a model
+        this small spends most of its time in Python between operators (docs/benchmarks.md). For a model whose
+        weights stay as they are: `train()` drops the graphs, and the model runs eager until traced anew.
+        (`torch.jit.freeze` would fold the weights in, but its folding changes the rounding.)"""
+        self.eval()
+        self._graphs = {}
+        return self
+
+    def train(self, mode: bool = True) -> DiffVLA:
+        if mode:
+            self._graphs = None  # the weights may change from here
+        return super().train(mode)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        if state.get("_graphs"):
+            state["_graphs"] = {}  # graphs do not pickle; a copy traces its own
+        return state
+
+    def _graph(self, name, function, *args):
+        """`function(*args)` (tensors or None), through its traced graph where `trace_inference` is on and no
+        gradient is wanted. One graph per function, switch setting and set of None arguments: tracing records
+        one path (batch sizes are not baked in)."""
+        graphs = self._graphs
+        if graphs is None or torch.is_grad_enabled():
+            return function(*args)
+        cfg = self.config
+        present = tuple(arg is not None for arg in args)
+        tensors = tuple(arg for arg in args if arg is not None)
+        key = (name, cfg.use_vlm, cfg.use_sparse, cfg.use_dense, present)  # the switches the graphs read
+        if key not in graphs:
+            with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # constants are constants here
+                warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit; torch 2.13 (pinned) has it all
+                graphs[key] = torch.jit.trace(_Traced(self, function, present).eval(),
+                                              tuple(t.clone() for t in tensors), check_trace=False)
+        return graphs[key](*tensors)
+
     def parameter_counts(self) -> dict[str, int]:
         total = sum(p.numel() for p in self.parameters())
         vlm = sum(p.numel() for p in self.vlm.parameters())
@@ -431,8 +473,8 @@ class DiffVLA(nn.Module):
     # -- encoding --------------------------------------------------------------------------------
     def _keep_masks(self, b: int, device, generator):
         cfg = self.config
-        ones = torch.ones(b, dtype=torch.bool, device=device)
-        keep_vlm, keep_sparse, keep_dense = ones & cfg.use_vlm, ones & cfg.use_sparse, ones & cfg.use_dense
+        keep_vlm, keep_sparse, keep_dense = ((torch.ones if flag else torch.zeros)(b, dtype=torch.bool, device=device)
+                                             for flag in (cfg.use_vlm, cfg.use_sparse, cfg.use_dense))
         p = cfg.branch_dropout
         if self.training and p > 0:
             r = torch.rand((b, 4), generator=generator).to(device)
@@ -578,10 +620,24 @@ class DiffVLA(nn.Module):
         cfg = self.config
         if decisions is not None or not cfg.use_vlm or cfg.oracle_decisions or cfg.guidance_margin <= 0:
             return self._decisions(batch, decisions), None
-        logits = self.vlm.decision_logits(batch["camera"], batch["prompt"])
+        logits = self._graph("vlm", self.vlm.decision_logits, batch["camera"], batch["prompt"])
         top = [torch.topk(part.softmax(-1), 2, dim=-1).values for part in logits]
         strength = torch.stack([(p[:, 0] - p[:, 1]) / cfg.guidance_margin for p in top], dim=-1).clamp(max=1.0)
         return (logits[0].argmax(-1), logits[1].argmax(-1)), strength
+
+    def _denoise(self, keys, noise, longitudinal, lateral, strength, *tensors):
+        """The network part of `plan`: encoding, then the DDIM steps from the noised anchors `noise` (1, K, 8, 2)
+        -> the last step's scores (B, K) and normalised poses (B, K, 8, 3). The batch comes as its `keys` and
+        their tensors (what a traced graph takes)."""
+        batch = dict(zip(keys, tensors, strict=True))
+        kv, bev, _ = self._encode(batch, (longitudinal, lateral), with_seg=False, strength=strength)
+        b = batch["ego_status"].shape[0]
+        x = noise.expand(b, -1, -1, -1)
+        for t, t_prev in self.ddim.schedule():
+            ts = torch.full((b,), t, dtype=torch.long, device=x.device)
+            cls, poses = self._decode(kv, bev, x, ts, all_scores=False)[-1]
+            x = self.ddim.ddim_step(x, poses[..., :2], t, t_prev).clamp(-1.0, 1.0)
+        return cls, poses
 
     @torch.inference_mode()
     def plan(self, batch, decisions=None, generator: torch.Generator | None = None, choose=None,
@@ -599,16 +655,14 @@ class DiffVLA(nn.Module):
         try:
             if decisions is None:
                 decisions, strength = self.decide_with_strength(batch)
-            kv, bev, _ = self._encode(batch, decisions, with_seg=False, strength=strength)
             b = batch["ego_status"].shape[0]
             if generator is None:
                 generator = torch.Generator().manual_seed(self.config.seed)
             # one noise draw shared by every sample: a frame's plan does not depend on the batch it is in
-            x = self.ddim.noise_infer(self.anchors_norm[None], generator).expand(b, -1, -1, -1)
-            for t, t_prev in self.ddim.schedule():
-                ts = torch.full((b,), t, dtype=torch.long, device=x.device)
-                cls, poses = self._decode(kv, bev, x, ts, all_scores=False)[-1]
-                x = self.ddim.ddim_step(x, poses[..., :2], t, t_prev).clamp(-1.0, 1.0)
+            noise = self.ddim.noise_infer(self.anchors_norm[None], generator)
+            keys = tuple(batch)
+            cls, poses = self._graph(("denoise", keys), functools.partial(self._denoise, keys), noise, decisions[0],
+                                     decisions[1], strength, *(batch[key] for key in keys))
             rows = torch.arange(b, device=poses.device)
             if choose is None:
                 chosen = cls.argmax(-1)
@@ -630,3 +684,18 @@ class DiffVLA(nn.Module):
         finally:
             if was_training:
                 self.train()
+
+
+class _Traced(nn.Module):
+    """`function` of `model` as a module over its arguments that are not None (`present`): what
+    `torch.jit.trace` takes."""
+
+    def __init__(self, model: DiffVLA, function, present: tuple[bool, ...]):
+        super().__init__()
+        self.model = model
+        self.function = function
+        self.present = present
+
+    def forward(self, *tensors):
+        given = iter(tensors)
+        return self.function(*(next(given) if present else None for present in self.present))
