@@ -12,6 +12,7 @@ from simdrive.agents.diffvla.diffusion import DDIM
 from simdrive.agents.diffvla.model import (
     DiffVLA,
     blend_poses,
+    lane_pose,
     nearest_anchor,
     redistribute,
     sample_bev,
@@ -388,6 +389,64 @@ def test_oracle_requires_decisions(fitted):
     with pytest.raises(ValueError, match="oracle"):
         model.plan(_batch(1))
     assert model.plan(_batch(1), (torch.tensor([2]), torch.tensor([1]))).shape == (1, 8, 3)
+
+
+def _map(*polylines):
+    """A one-sample map input of (type index, points (P, 2)) polylines, resampled to 20 points."""
+    points, types, mask = torch.zeros(1, 48, 20, 2), torch.zeros(1, 48, dtype=torch.long), torch.zeros(1, 48, dtype=bool)
+    for row, (kind, line) in enumerate(polylines):
+        line = np.asarray(line, dtype=np.float64)
+        s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(line, axis=0).T))]
+        grid = np.linspace(0.0, s[-1], 20)
+        points[0, row] = torch.as_tensor(np.stack([np.interp(grid, s, line[:, 0]), np.interp(grid, s, line[:, 1])], -1))
+        types[0, row], mask[0, row] = kind, True
+    return points, types, mask
+
+
+CENTERLINE, ROUTE = 0, 6
+
+
+def test_lane_pose_reads_the_ego_against_the_nearest_lane_heading_its_way():
+    tilt = math.atan(0.05)
+    ahead = [[-30.0, -0.8 - 30 * 0.05], [60.0, -0.8 + 60 * 0.05]]  # passes 0.8 m to the right, turned left
+    oncoming = [[60.0, 0.3], [-30.0, 0.3]]  # nearer, but heading the other way: not the ego's lane
+    right_far = [[-30.0, -4.5], [60.0, -4.5]]
+    route = [[-30.0, 3.0], [60.0, 3.0]]
+    pose = lane_pose(*_map((CENTERLINE, oncoming), (CENTERLINE, right_far), (CENTERLINE, ahead), (ROUTE, route)))
+    offset = 0.8 * math.cos(tilt)  # perpendicular to the lane, left of it positive
+    torch.testing.assert_close(pose[0], torch.tensor([offset * 0.5, tilt * 5, 1.0, -3.0 * 0.25, 0.0, 1.0]),
+                               atol=1e-4, rtol=0)
+    # on a left curve of radius 21 m passing 1 m right of the ego: the nearest segment, to the chord error
+    angles = np.linspace(-0.6, 1.2, 200)
+    curve = np.stack([21.0 * np.sin(angles), 20.0 - 21.0 * np.cos(angles)], -1)
+    pose = lane_pose(*_map((CENTERLINE, curve)))
+    assert float(pose[0, 0]) * 2 == pytest.approx(1.0, abs=0.1) and abs(float(pose[0, 1])) / 5 < 0.1
+    # nothing heading the ego's way, no route: zeros, flagged
+    assert torch.equal(lane_pose(*_map((CENTERLINE, oncoming)))[0], torch.zeros(6))
+
+
+@given(shift=st.floats(-3.0, 3.0), turn=st.floats(-0.6, 0.6))
+def test_lane_pose_offset_follows_the_lane_moved_sideways(shift, turn):
+    line = np.array([[-30.0, 0.0], [60.0, 0.0]]) @ np.array([[math.cos(turn), math.sin(turn)],
+                                                            [-math.sin(turn), math.cos(turn)]])
+    line[:, 1] += shift / math.cos(turn)  # the lane's line moved `shift` metres across itself
+    pose = lane_pose(*_map((CENTERLINE, line)))[0]
+    assert float(pose[0]) == pytest.approx(-shift * 0.5, abs=1e-3)
+    assert float(pose[1]) == pytest.approx(turn * 5, abs=1e-4) and float(pose[2]) == 1.0
+
+
+def test_lane_token_counts_only_with_the_sparse_branch(fitted):
+    model = _model(fitted, perturb=True)  # the lane encoder starts at zero: plans as without a lane token
+    batch = _batch(1)
+    batch["map_points"], batch["map_types"], batch["map_mask"] = _map((CENTERLINE, [[-30.0, -1.0], [60.0, -1.0]]))
+    decisions = _decisions(1)
+    unread = model.plan(batch, decisions)
+    torch.nn.init.normal_(model.lane_encoder.weight, std=0.5)
+    assert not torch.allclose(model.plan(batch, decisions), unread)
+    model.set_variant(use_sparse=False)
+    without_sparse = model.plan(batch, decisions)
+    torch.nn.init.zeros_(model.lane_encoder.weight)
+    torch.testing.assert_close(model.plan(batch, decisions), without_sparse)
 
 
 # -- the mini-VLM ----------------------------------------------------------------------------------

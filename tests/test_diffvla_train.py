@@ -10,9 +10,9 @@ import torch
 from simdrive.agents.diffvla import checkpoint
 from simdrive.agents.diffvla.agent import load_diffvla, load_ego_mlp
 from simdrive.agents.diffvla.config import DiffVLAConfig
-from simdrive.agents.diffvla.dataset import collect
+from simdrive.agents.diffvla.dataset import DiffVLADataset, collect
 from simdrive.agents.diffvla.model import DiffVLA
-from simdrive.agents.diffvla.train import decision_weights, train_diffvla, train_ego_mlp, with_share
+from simdrive.agents.diffvla.train import _grown, decision_weights, train_diffvla, train_ego_mlp, with_share
 from simdrive.agents.diffvla.vlm import MiniVLM
 
 TINY = DiffVLAConfig(d_model=32, heads=2, bev_channels=16, vlm_d_model=32, vlm_layers=1, vlm_epochs=1,
@@ -114,6 +114,25 @@ def test_stage_three_on_top_of_a_checkpoint_keeps_its_vlm_and_stage_two_metadata
     assert meta["init"]["path"] == str(first) and meta["planner"] == meta_before["planner"]
     assert [row["epoch"] for row in meta["guidance"]["curve"]] == [1, 2]
     assert meta["guidance"]["drawn"]["lateral"].keys() == meta_before["vlm"]["val_f1"]["lateral"].keys()
+
+
+def test_stage_three_grows_a_lane_token_onto_a_checkpoint_without_one(data, tmp_path):
+    old = train_diffvla(data, tmp_path / "old.pt", TINY.replace(lane_token=False, guidance_epochs=0), threads=1,
+                        progress=False)
+    payload = checkpoint.read(old, "diffvla")
+    del payload["config"]["lane_token"]  # as checkpoints from before the field were written
+    torch.save(payload, old)
+    before, stored = load_diffvla(old)
+    assert not stored.lane_token and not hasattr(before, "lane_encoder")
+    grown = _grown(before, stored.replace(lane_token=True))
+    batch = {key: torch.as_tensor(value) for key, value in DiffVLADataset(data).batch(np.arange(4))[0].items()}
+    assert grown.lane_encoder.weight.abs().sum() == 0 and torch.equal(grown.plan(batch), before.plan(batch))
+    on_top = train_diffvla(data, tmp_path / "grown.pt", TINY, threads=1, progress=False, init=old)
+    after, config = load_diffvla(on_top)
+    assert config.lane_token and after.lane_encoder.weight.abs().sum() > 0  # it trained
+    assert json.loads(on_top.with_suffix(".json").read_text())["init"]["grown"] == ["lane_token"]
+    kept = before.state_dict()
+    assert all(torch.equal(kept[name], after.state_dict()[name]) for name in kept if name.startswith("vlm."))
 
 
 def test_all_three_stages_equal_stage_three_on_top_of_the_saved_stage_two(data, tmp_path):

@@ -83,6 +83,9 @@ class DiffVLAConfig:
     bev_channels: int = 64  # BEV feature map channels (at 32 x 32)
     vlm_d_model: int = 96
     vlm_layers: int = 3
+    # the ego's pose against the lanes of its map input (`model.lane_pose`) joins the ego/command token: the way
+    # back from stage two's off-centre starts depends on the offset from the lane centre
+    lane_token: bool = True
     # trajectory vocabulary and diffusion
     anchors: int = 32
     train_timesteps: int = 1000
@@ -141,6 +144,7 @@ class DiffVLAConfig:
     @classmethod
     def from_dict(cls, values: dict) -> DiffVLAConfig:
         values = dict(values)
+        values.setdefault("lane_token", False)  # checkpoints from before 2026-12-22 have no lane token
         if "infer_timesteps" in values:
             values["infer_timesteps"] = tuple(values["infer_timesteps"])
         return cls().replace(**values)

@@ -52,6 +52,8 @@ _BEV_X_CENTRE = BEV_SIZE * BEV_RESOLUTION / 2.0 - BEV_BEHIND  # +16 m: the raste
 _AGENT_SCALE = (1 / 32, 1 / 32, 1.0, 1.0, 1 / 10, 1 / 10, 1 / 5, 1 / 5, 1.0)
 _EGO_FRAME_SCALE = (1 / 10, 1 / 10, 1 / 2, 1 / 2, 1.0, 1.0, 1.0, 1.0)
 _MAP_SCALE = 1 / 32
+_CENTERLINE, _ROUTE = MAP_TYPES.index("centerline"), MAP_TYPES.index("route")
+LANE_POSE_FEATURES = 6
 
 
 # -- pure functions ----------------------------------------------------------------------------------
@@ -267,6 +269,34 @@ def sample_bev_features(bev, xy: torch.Tensor) -> torch.Tensor:
     return sample_bev_flat(flat, b, h, w, xy)
 
 
+def lane_pose(map_points, map_types, map_mask, max_heading: float = 0.8) -> torch.Tensor:
+    """Where the ego (the origin) stands against the lanes of its map input: (B, 6) = for the nearest centerline
+    segment heading the ego's way (within `max_heading` rad) and for the nearest route segment, the ego's signed
+    lateral offset from the segment's line (left of it positive; clipped to +-4 m and +-8 m), the segment's
+    heading, and whether there is one; scaled to about unit range. Read from the same polylines the map tokens
+    are made of (nothing privileged). Through the map tokens alone, the planner made only 0.7 of its recovery
+    labels' lateral move (docs/diffvla.md, "Training")."""
+    points = map_points.float()
+    start = points[:, :, :-1]
+    along = points[:, :, 1:] - start  # (B, M, S, 2)
+    length2 = (along * along).sum(-1)
+    t = ((-start * along).sum(-1) / length2.clamp(min=1e-6)).clamp(0.0, 1.0)
+    foot = start + t[..., None] * along
+    distance2 = (foot * foot).sum(-1)
+    offset = (along[..., 1] * start[..., 0] - along[..., 0] * start[..., 1]) / length2.clamp(min=1e-6).sqrt()
+    heading = torch.atan2(along[..., 1], along[..., 0])
+    usable = map_mask.bool()[..., None] & (length2 > 1e-6) & (heading.abs() < max_heading)
+    features = []
+    for kind, clip, scale in ((_CENTERLINE, 4.0, 0.5), (_ROUTE, 8.0, 0.25)):
+        chosen = usable & (map_types.long() == kind)[..., None]
+        score = torch.where(chosen, distance2, torch.full_like(distance2, 1e9)).flatten(1)
+        best = score.argmin(-1, keepdim=True)
+        valid = (score.gather(1, best) < 1e8).float()
+        features += [offset.flatten(1).gather(1, best).clamp(-clip, clip) * scale * valid,
+                     heading.flatten(1).gather(1, best) * 5.0 * valid, valid]
+    return torch.cat(features, dim=-1)
+
+
 def sine_embed(x: torch.Tensor, freqs: int = 8, temperature: float = 1000.0) -> torch.Tensor:
     """(..., D) -> (..., D * 2 * freqs) sin/cos features at 2 pi / temperature^(k / freqs) frequencies."""
     k = torch.arange(freqs, dtype=x.dtype, device=x.device)
@@ -408,6 +438,10 @@ class DiffVLA(nn.Module):
         self.ego_bev = nn.Linear(c, d)
         # command encoder: one Linear over [command, longitudinal, lateral one-hots, ego status]
         self.command_encoder = nn.Linear(COMMANDS + len(LONGITUDINAL) + len(LATERAL) + EGO_STATUS_DIM, d)
+        if config.lane_token:  # zero at first: a model grown from one without it plans the same until trained
+            self.lane_encoder = nn.Linear(LANE_POSE_FEATURES, d)
+            nn.init.zeros_(self.lane_encoder.weight)
+            nn.init.zeros_(self.lane_encoder.bias)
         # planner
         self.query_mlp = nn.Sequential(nn.Linear(PLAN_POSES * 2 * 16, d), nn.ReLU(), nn.Linear(d, d))
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
@@ -530,6 +564,9 @@ class DiffVLA(nn.Module):
                    F.one_hot(lat_idx.long().to(device), len(LATERAL)).float() * lat_keep,
                    ego_status * self.ego_scale]
         ego_tok = self.command_encoder(torch.cat(onehots, dim=-1))
+        if cfg.lane_token and cfg.use_sparse:  # read from the map polylines: part of the sparse branch
+            lane = lane_pose(batch["map_points"], batch["map_types"], batch["map_mask"])
+            ego_tok = ego_tok + self.lane_encoder(lane * keep_sparse[:, None].to(lane.dtype))
         origin = torch.zeros(b, 1, 2, device=device)
         ego_tok = ego_tok[:, None] + self.ego_bev(sample_bev_features(bev_flat, origin))
         ego_kv = (torch.cat([null[2], ego_tok], 1), torch.cat([no_mask, no_mask], 1))

@@ -285,6 +285,7 @@ def build_model(config: DiffVLAConfig, anchors: np.ndarray, normaliser: Trajecto
 
 
 VLM_FIELDS = ("vlm_epochs", "vlm_lr", "vlm_batch")  # stage 1's training settings (not its architecture)
+GROWN_FIELDS = ("lane_token",)  # inputs a model without them gains, zero-initialised, when stage 3 goes on from it
 GUIDANCE_FIELDS = ("guidance_epochs", "guidance_lr", "guidance_label_rate", "guidance_balance", "guidance_max_weight",
                    "guidance_recovery_share", "guidance_lateral_weight")
 
@@ -303,8 +304,10 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
         from simdrive.agents.diffvla.agent import load_diffvla  # the agent module imports this one's build_model
 
         model, stored = load_diffvla(init)
-        asked = GUIDANCE_FIELDS + (VLM_FIELDS if relabel else ())
+        grown = [name for name in GROWN_FIELDS if getattr(config, name) and not getattr(stored, name)]
+        asked = GUIDANCE_FIELDS + (VLM_FIELDS if relabel else ()) + tuple(grown)
         config = stored.replace(**{name: getattr(config, name) for name in asked})
+        model = _grown(model, config) if grown else model
         model.config = config
         for parameter in model.vlm.parameters():
             parameter.requires_grad_(False)
@@ -328,7 +331,7 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
                                              f"holds {len(trainer.dataset)}: not the same data")
         vlm, planner, seconds = base["vlm"], base["planner"], dict(base["seconds"])
         earlier = {"init": {"path": str(init), "commit": base.get("commit"), "final": base.get("final"),
-                            "relabel": relabel}}
+                            "relabel": relabel, "grown": grown}}
         if relabel:
             fresh = build_model(config, anchors, normaliser)  # the VLM a run from scratch starts from
             vlm = trainer.train_vlm(fresh)
@@ -351,6 +354,16 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
     path = checkpoint.save(out, "diffvla", config.to_dict(), model, extra, metadata)
     plot_training(path.with_suffix(".json"))
     return path
+
+
+def _grown(model: DiffVLA, config: DiffVLAConfig) -> DiffVLA:
+    """`model` rebuilt with the inputs `config` adds (`GROWN_FIELDS`), every weight it had kept, the new ones as
+    initialised (zero where they enter, so that the grown model plans the same)."""
+    grown = build_model(config, model.anchors.numpy(), model.normaliser)
+    result = grown.load_state_dict(model.state_dict(), strict=False)
+    if result.unexpected_keys:
+        raise ValueError(f"growing lost weights: {result.unexpected_keys}")
+    return grown.train(model.training)
 
 
 def train_ego_mlp(data_dir, out, seed: int = 0, epochs: int = 20, batch: int = 256, lr: float = 1e-3,
