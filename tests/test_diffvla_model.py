@@ -393,7 +393,8 @@ def test_oracle_requires_decisions(fitted):
 
 def _map(*polylines):
     """A one-sample map input of (type index, points (P, 2)) polylines, resampled to 20 points."""
-    points, types, mask = torch.zeros(1, 48, 20, 2), torch.zeros(1, 48, dtype=torch.long), torch.zeros(1, 48, dtype=bool)
+    points, types = torch.zeros(1, 48, 20, 2), torch.zeros(1, 48, dtype=torch.long)
+    mask = torch.zeros(1, 48, dtype=torch.bool)
     for row, (kind, line) in enumerate(polylines):
         line = np.asarray(line, dtype=np.float64)
         s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(line, axis=0).T))]
