@@ -70,7 +70,7 @@ collect: $(DATA)/meta.json
 $(DATA)/meta.json: | setup
 	$(VENV)/bin/simdrive collect --split navtrain --out $(DATA) --workers 2
 
-# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: about 100 min
+# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: about 110 min
 # on 2 cores (the shipped DiffVLA was made in steps, docs/diffvla.md, "Training").
 train: setup collect
 	$(VENV)/bin/simdrive train ego_mlp --data $(DATA) --threads 2

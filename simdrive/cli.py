@@ -456,7 +456,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     train.add_argument("--vlm-epochs", type=int, default=None)
     train.add_argument("--planner-epochs", type=int, default=None)
-    train.add_argument("--guidance-epochs", type=int, default=None, help="stage 3 epochs (0: none)")
+    train.add_argument("--guidance-epochs", type=int, default=None, help="stage 3 epochs (0: none; with --init, "
+                       "its stage 3 is kept: --relabel --guidance-epochs 0 retrains the VLM alone)")
     train.add_argument("--init", default=None, help="a DiffVLA checkpoint trained on this data: keep its stages 1 "
                        "and 2 and run stage 3 (guidance) on top of it")
     train.add_argument("--relabel", action="store_true", help="with --init: the decision labels were made anew on "

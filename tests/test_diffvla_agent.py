@@ -287,8 +287,8 @@ def test_the_protocol_hands_diffvla_no_human_future(tiny):
 
 def test_forcing_a_decision_changes_the_shipped_plan_as_it_should(scene_snapshots):
     """The counterfactual: the same scene planned with each longitudinal decision forced. STOP ends the plan
-    below 2 m/s and shortens it; ACCELERATE lengthens it; DECELERATE lies in between; the VLM's own KEEP
-    leaves the planner's profile."""
+    below 2 m/s and shortens it; DECELERATE lies in between; the VLM's own KEEP leaves the planner's profile;
+    ACCELERATE lengthens it when its bound is on (`guide_accelerate`; off by default: the VLM adds braking only)."""
     from simdrive.agents.diffvla.agent import _stack, guided_choice
     from simdrive.agents.diffvla.config import LONGITUDINAL
 
@@ -297,18 +297,40 @@ def test_forcing_a_decision_changes_the_shipped_plan_as_it_should(scene_snapshot
     batch = _stack([features_from_snapshot(snapshot)])
     lateral = agent.model.decide(batch)[1]
     ends, last_speed = {}, {}
-    for name in LONGITUDINAL:
-        decisions = (torch.tensor([LONGITUDINAL.index(name)]), lateral)
-        plan = agent.model.plan(batch, decisions, choose=guided_choice([snapshot], decisions))[0].double().numpy()
+    for name in (*LONGITUDINAL, "ACCELERATE guided"):
+        model = load_agent("diffvla", guide_accelerate=True).model if name.endswith("guided") else agent.model
+        decisions = (torch.tensor([LONGITUDINAL.index(name.split()[0])]), lateral)
+        plan = model.plan(batch, decisions, choose=guided_choice([snapshot], decisions))[0].double().numpy()
         ends[name] = np.hypot(*np.diff(np.r_[[[0.0, 0.0]], plan[:, :2]], axis=0).T).sum()
         last_speed[name] = np.hypot(*(plan[-1, :2] - plan[-2, :2])) / 0.5
     speed = snapshot.ego.speed[-1]
     assert speed > 5.0 and last_speed["STOP"] < max(2.0, speed - 5.0 * 3.75) + 0.1  # the last 0.5 s: as hard as allowed
-    assert ends["STOP"] < 0.75 * ends["KEEP"] and ends["ACCELERATE"] > ends["KEEP"] + 1.0
-    assert ends["STOP"] < ends["DECELERATE"] < ends["KEEP"]
+    assert ends["STOP"] < 0.75 * ends["KEEP"] and ends["STOP"] < ends["DECELERATE"] < ends["KEEP"]
+    # unguided, ACCELERATE reaches the plan through the command encoder only; guided, its bound adds metres
+    assert ends["ACCELERATE guided"] > max(ends["KEEP"], ends["ACCELERATE"]) + 1.0
     unguided = load_agent("diffvla", guided_choice=False).model.plan(batch, (torch.tensor([0]), lateral))
     keep = agent.model.plan(batch, (torch.tensor([0]), lateral))
     torch.testing.assert_close(keep, unguided)  # KEEP never overrules the planner's own profile
+
+
+def test_forcing_a_lane_change_moves_the_plan_to_that_side(scene_snapshots):
+    """The lateral counterfactual: with every anchor a candidate for the guided choice (`guided_candidates`
+    = the number of anchors), forcing LEFT_CHANGE / RIGHT_CHANGE ends the plan a lane's share to that side of
+    STRAIGHT's. (The shipped 4 candidates keep the plan close to the planner's own choice.)"""
+    from simdrive.agents.diffvla.agent import _stack, guided_choice
+    from simdrive.agents.diffvla.config import LATERAL
+
+    agent = load_agent("diffvla")
+    snapshot = scene_snapshots[1]  # t = 2 s on a highway
+    batch = _stack([features_from_snapshot(snapshot)])
+    longitudinal = agent.model.decide(batch)[0]
+    end_y = {}
+    for name in ("STRAIGHT", "LEFT_CHANGE", "RIGHT_CHANGE"):
+        decisions = (longitudinal, torch.tensor([LATERAL.index(name)]))
+        choose = guided_choice([snapshot], decisions, candidates=agent.config.anchors)
+        end_y[name] = float(agent.model.plan(batch, decisions, choose=choose)[0, -1, 1])
+    assert end_y["LEFT_CHANGE"] > end_y["STRAIGHT"] + 1.5  # ego frame: y left
+    assert end_y["RIGHT_CHANGE"] < end_y["STRAIGHT"] - 1.5
 
 
 def _answer(monkeypatch, agent, longitudinal: str, lateral: str, margin: float):
@@ -334,13 +356,13 @@ def test_guidance_strength_follows_the_vlms_margin(scene_snapshots, monkeypatch)
     plans = {}
     for label, answer_margin in (("none", 0.0), ("half", margin / 2), ("full", margin)):
         agent = load_agent("diffvla", guidance_margin=margin)
-        _answer(monkeypatch, agent, "ACCELERATE", "STRAIGHT", answer_margin)
+        _answer(monkeypatch, agent, "STOP", "STRAIGHT", answer_margin)
         plans[label] = agent.plan_batch(observation)[0].poses
     no_vlm = load_agent("diffvla_no_vlm").plan_batch(observation)[0].poses
     np.testing.assert_allclose(plans["none"], no_vlm, atol=1e-5)
     hard = load_agent("diffvla", guidance_margin=0.0)  # every answer at full strength
-    _answer(monkeypatch, hard, "ACCELERATE", "STRAIGHT", 0.01)
+    _answer(monkeypatch, hard, "STOP", "STRAIGHT", 0.01)
     np.testing.assert_allclose(plans["full"], hard.plan_batch(observation)[0].poses, atol=1e-5)
     length = {k: np.hypot(*np.diff(np.r_[[[0.0, 0.0]], v[:, :2]], axis=0).T).sum() for k, v in plans.items()}
-    assert length["none"] + 1.0 < length["full"]  # ACCELERATE at full strength lengthens the plan
-    assert length["none"] < length["half"] < length["full"]
+    assert length["full"] + 1.0 < length["none"]  # STOP at full strength shortens the plan
+    assert length["full"] < length["half"] < length["none"]

@@ -163,6 +163,18 @@ def test_relabel_retrains_stage_one_as_from_scratch_under_the_kept_stage_two(dat
         train_diffvla(data, tmp_path / "four.pt", TINY, threads=1, progress=False, relabel=True)
 
 
+def test_a_vlm_only_relabel_keeps_the_planner_and_its_stage_three(data, tmp_path):
+    parent = train_diffvla(data, tmp_path / "parent.pt", TINY, threads=1, progress=False)
+    relabelled = train_diffvla(data, tmp_path / "vlm.pt", TINY.replace(guidance_epochs=0, vlm_epochs=2), threads=1,
+                               progress=False, init=parent, relabel=True)
+    (old, old_config), (new, new_config) = load_diffvla(parent), load_diffvla(relabelled)
+    assert new_config == old_config.replace(vlm_epochs=2)  # stage 3's settings stay the parent's
+    changed = {name for name, tensor in new.state_dict().items() if not torch.equal(tensor, old.state_dict()[name])}
+    assert changed and all(name.startswith("vlm.") for name in changed)
+    old_meta, new_meta = (json.loads(p.with_suffix(".json").read_text()) for p in (parent, relabelled))
+    assert new_meta["guidance"] == old_meta["guidance"] and new_meta["vlm"] != old_meta["vlm"]
+
+
 def test_training_writes_a_checkpoint_with_its_metadata_that_loads(data, tmp_path):
     path = train_diffvla(data, tmp_path / "model.pt", TINY, threads=1, progress=False)
     model, config = load_diffvla(path)

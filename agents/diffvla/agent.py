@@ -33,7 +33,8 @@ from simdrive.types import PLAN_DT, Trajectory
 
 # Inference switches that one trained model may run with; everything else must match the checkpoint.
 INFERENCE_SWITCHES = ("use_vlm", "use_sparse", "use_dense", "oracle_decisions", "decelerate", "smooth_speed",
-                      "smooth_path", "guided_choice", "guidance_margin")
+                      "smooth_path", "guided_choice", "guidance_margin", "guide_accelerate",
+                      "guided_candidates")
 
 
 def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConfig | None = None):
@@ -127,26 +128,24 @@ class DiffVLAAgent(Agent):
             decisions = _decisions([parse_answer(answer) for answer in answers])
         with torch.no_grad():
             decisions, strength = self.model.decide_with_strength(batch, decisions)
-            choose = guided_choice(snapshots, decisions) if self.model.guided else None
+            choose = (guided_choice(snapshots, decisions, self.config.guided_candidates) if self.model.guided
+                      else None)
             poses = self.model.plan(batch, decisions, choose=choose, strength=strength)
         return [Trajectory(p) for p in poses.double().numpy()]
 
 
-GUIDED_CANDIDATES = 4  # the lateral decision picks among the planner's best-scoring few, never an implausible one
-
-
-def guided_choice(snapshots, decisions):
-    """The plan the lateral decision asks for: of the planner's GUIDED_CANDIDATES best-scoring anchor
+def guided_choice(snapshots, decisions, candidates: int = 4):
+    """The plan the lateral decision asks for: of the planner's `candidates` best-scoring anchor
     trajectories, the best-scoring one that does what the decision says (`plan_decisions`: straight on, a
     lane change or a turn to a side); the best-scoring one when none does. (The longitudinal decision acts on
     the speed profile: `model.decision_bounds`.)"""
     wanted = decisions[1].cpu().numpy()
 
-    def choose(candidates, scores):
+    def choose(trajectories, scores):
         chosen = []
         for index, snapshot in enumerate(snapshots):
-            order = torch.argsort(scores[index], descending=True)[:GUIDED_CANDIDATES].numpy()
-            _, lateral = plan_decisions(candidates[index, order].double().numpy(), snapshot.ego.speed[-1],
+            order = torch.argsort(scores[index], descending=True)[:candidates].numpy()
+            _, lateral = plan_decisions(trajectories[index, order].double().numpy(), snapshot.ego.speed[-1],
                                         snapshot.map, snapshot.route, snapshot.ego_pose)
             matching = order[lateral == wanted[index]]
             chosen.append(int(matching[0]) if len(matching) else int(order[0]))

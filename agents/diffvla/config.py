@@ -107,11 +107,13 @@ class DiffVLAConfig:
     smooth_speed: bool = True  # re-distribution: progress refit as a constant acceleration from the current speed
     smooth_path: bool = True  # re-distribution: positions smoothed, headings turned half way (`model.smooth_path`)
     guided_choice: bool = True  # the plan is the best-scoring anchor trajectory that does what the decisions say
+    guided_candidates: int = 4  # ... among the planner's best-scoring few (never an implausible one)
     # the VLM's answers steer with strength min(1, probability margin over the runner-up / this); 0: always full
     guidance_margin: float = 0.3
+    guide_accelerate: bool = False  # ACCELERATE also raises the speed profile's lower bound (else braking only)
     # training (per stage: vlm, planner)
     seed: int = 0
-    vlm_epochs: int = 1  # the paper trains its VLM for one epoch
+    vlm_epochs: int = 4  # the paper's pretrained VLM is tuned for one epoch; the mini-VLM starts from scratch
     vlm_lr: float = 5e-4
     vlm_batch: int = 256
     planner_epochs: int = 5  # 5 passes over navtrain with its recovery samples (about 75 k samples)

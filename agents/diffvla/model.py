@@ -181,17 +181,18 @@ def smooth_path(poses, weight: float = PATH_SMOOTHING, heading_share: float = 0.
     return torch.cat([xy, heading[..., None]], dim=-1)
 
 
-def decision_bounds(longitudinal, speed) -> tuple[torch.Tensor, torch.Tensor]:
+def decision_bounds(longitudinal, speed, accelerate: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """The acceleration bounds (low, high) (B,) of the re-distributed progress under the longitudinal
-    decisions (B,) (indices into LONGITUDINAL), as the labels define them: DECELERATE and ACCELERATE a speed
-    change of at least 3 m/s in 3 s, STOP ending below 2 m/s; KEEP leaves the plan its own (braking for a
-    leader is never overruled)."""
+    decisions (B,) (indices into LONGITUDINAL), as the labels define them: DECELERATE a speed change of at least
+    3 m/s in 3 s, STOP ending below 2 m/s; KEEP leaves the plan its own (braking for a leader is never
+    overruled), and so does ACCELERATE unless `accelerate` (then at least +3 m/s in 3 s)."""
     low_bound, high_bound = ACCELERATION_BOUNDS
     v0 = torch.as_tensor(speed, dtype=torch.float64)
     index = torch.as_tensor(longitudinal)
     low = torch.full_like(v0, low_bound)
     high = torch.full_like(v0, high_bound)
-    low = torch.where(index == LONGITUDINAL.index("ACCELERATE"), torch.full_like(v0, 1.0), low)
+    if accelerate:
+        low = torch.where(index == LONGITUDINAL.index("ACCELERATE"), torch.full_like(v0, 1.0), low)
     high = torch.where(index == LONGITUDINAL.index("DECELERATE"), torch.full_like(v0, -1.0), high)
     stop = ((2.0 - v0) / PLAN_TIMES[-1]).clamp(low_bound, 0.0)  # ends below 2 m/s
     high = torch.where(index == LONGITUDINAL.index("STOP"), stop, high)
@@ -713,7 +714,8 @@ class DiffVLA(nn.Module):
             speed = current_speed(batch["ego_status"]) if self.config.smooth_speed else None
             bounds, bounded = ACCELERATION_BOUNDS, None
             if speed is not None and self.guided:
-                bounds = decision_bounds(decisions[0], speed)  # the decisions steer the speed profile
+                # the decisions steer the speed profile
+                bounds = decision_bounds(decisions[0], speed, self.config.guide_accelerate)
                 bounded = None if strength is None else strength[:, 0]
             if self.config.decelerate != 1.0 or speed is not None:
                 out = redistribute(out, self.config.decelerate, speed, bounds, bounded).to(out.dtype)

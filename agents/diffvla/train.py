@@ -300,12 +300,13 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
     config = config or DiffVLAConfig()
     if relabel and init is None:
         raise ValueError("relabel retrains stage 1 under a kept stage 2: it needs `init`")
+    adds_guidance = config.guidance_epochs > 0  # with `init`, else its stage 3 and their settings are kept
     if init is not None:
         from simdrive.agents.diffvla.agent import load_diffvla  # the agent module imports this one's build_model
 
         model, stored = load_diffvla(init)
         grown = [name for name in GROWN_FIELDS if getattr(config, name) and not getattr(stored, name)]
-        asked = GUIDANCE_FIELDS + (VLM_FIELDS if relabel else ()) + tuple(grown)
+        asked = (GUIDANCE_FIELDS if adds_guidance else ()) + (VLM_FIELDS if relabel else ()) + tuple(grown)
         config = stored.replace(**{name: getattr(config, name) for name in asked})
         model = _grown(model, config) if grown else model
         model.config = config
@@ -339,8 +340,12 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
             seconds["vlm"] = round(time.time() - started, 1)
     stage_two_done = time.time()
     trainer.reseed()  # stage 3 draws the same from here as on top of a saved checkpoint (`init`)
-    guidance = trainer.train_guidance(model) if config.guidance_epochs > 0 else None
-    seconds["guidance"] = round(time.time() - stage_two_done, 1)
+    if adds_guidance:
+        guidance = trainer.train_guidance(model)
+        seconds["guidance"] = round(time.time() - stage_two_done, 1)
+    else:  # a run on top of a checkpoint that adds no stage 3 (a VLM-only relabel) keeps the parent's
+        guidance = None if init is None else base.get("guidance")
+        seconds.setdefault("guidance", 0.0)
     final = (guidance or planner)["curve"][-1]
     metadata = trainer.metadata({
         "parameters": {"total": sum(p.numel() for p in model.parameters()),
