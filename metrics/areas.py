@@ -8,10 +8,16 @@ import shapely
 from .context import FrameContext, register
 
 # Displacements summed per window: NAVSIM's slice [t - 10, t] inclusive over its 1.0 s horizon, i.e. 11
-# displacements (a NAVSIM quirk: 1.1 s of travel).
-DDC_WINDOW_STEPS = 11
+# displacements at 10 Hz (a NAVSIM quirk: 1.1 s of travel); at other step lengths int(1.0 / dt) + 1.
+DDC_HORIZON_S = 1.0
+DDC_WINDOW_STEPS = int(DDC_HORIZON_S / 0.1) + 1
 DDC_COMPLIANT_M = 2.0
 DDC_VIOLATION_M = 6.0
+
+
+def ddc_horizon_steps(dt: float) -> int:
+    """NAVSIM's DDC horizon in steps, ``int(driving_direction_horizon / interval_length)``."""
+    return int(DDC_HORIZON_S / dt)
 
 
 @register("drivable_area_compliance")
@@ -22,18 +28,20 @@ def drivable_area_compliance(ctx: FrameContext) -> float:
 
 
 def wrong_way_distance(ctx: FrameContext) -> float:
-    """Maximum over NAVSIM's 1.0 s windows (steps t-10 .. t, 11 displacements) of the ego-centre travel while
-    outside on-route lanes and intersections [m]. Step t's displacement |c_t - c_(t-1)| counts when the
-    centre at t is off-route."""
+    """Maximum over NAVSIM's 1.0 s windows (steps t-h .. t, h = int(1.0 / dt): 11 displacements at 10 Hz) of the
+    ego-centre travel while outside on-route lanes and intersections [m]. Step t's displacement |c_t - c_(t-1)|
+    counts when the centre at t is off-route."""
     center = ctx.ego_center
     step = np.zeros(len(center))
-    step[1:] = np.hypot(*(center[1:] - center[:-1]).T)
+    step[1:] = np.linalg.norm(center[1:] - center[:-1], axis=-1)  # NAVSIM's norm, not hypot (rounds otherwise)
     center_on_route, in_intersection = ctx.center_areas
     step[center_on_route | in_intersection] = 0.0
-    padded = np.concatenate([np.zeros(DDC_WINDOW_STEPS - 1), step])
-    # summed per window as NAVSIM sums its slices (a running sum would round differently at the thresholds)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, DDC_WINDOW_STEPS).sum(axis=-1)
-    return float(windows.max())
+    if not step.any():
+        return 0.0
+    horizon = ddc_horizon_steps(ctx.inputs.dt)
+    # each window summed as NAVSIM sums its slice (numpy's pairwise sum over exactly that slice: a running sum or a
+    # zero-padded window would round differently at the thresholds)
+    return float(max(step[max(0, t - horizon): t + 1].sum() for t in range(len(step))))
 
 
 @register("driving_direction_compliance")

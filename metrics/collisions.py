@@ -11,9 +11,11 @@ NAVSIM quirks replicated (navsim 0a380a9, pdm_scorer.py / pdm_observation.py):
 - "Object stopped" is judged from the object as it was first seen in the frame (NAVSIM keeps each track
   as first seen in ``unique_objects``), not at the collision step.
 - TTC's "ego in an intersection" is tested at the rear axle; DDC and LK test the box centre.
-Bearings (ahead < 30 deg, behind > 150 deg) are the unsigned angle between the ego heading and the
-direction from the ego's rear axle to the object's box centre; in TTC the rear axle is the one at step t
-and the object centre the one at t + offset.
+Bearings (ahead < 30 deg, behind > 150 deg) are nuPlan's ``get_agent_relative_angle`` from the ego's rear axle
+to the centroid of the object's polygon (``geometry.relative_angle``: arccos in radians, NaN -> neither ahead nor
+behind); in TTC the rear axle is the one at step t and the centroid the one at t + offset. Contacts are GEOS's
+``intersects`` on the boxes NAVSIM builds (touching counts); the projected TTC boxes are shifted by
+(cos(heading) * speed) * (offset * dt), NAVSIM's operations.
 """
 
 from __future__ import annotations
@@ -23,12 +25,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from .context import FrameContext, register
-from .geometry import candidate_pairs, convex_intersect, relative_bearing_deg
+from .geometry import (
+    AHEAD_RAD,
+    BEHIND_RAD,
+    box_centroids,
+    boxes_intersect,
+    candidate_pairs,
+    relative_angle,
+    segment_intersects_box,
+)
 
 STOPPED_SPEED_NC = 5e-2  # m/s, nuPlan's stopped_speed_threshold for collision classification
 STOPPED_SPEED_TTC = 5e-3  # m/s, NAVSIM's stopped_speed_threshold for TTC
-BEHIND_DEG = 150.0
-AHEAD_DEG = 30.0
 TTC_OFFSETS = (0, 3, 6, 9)  # look-ahead steps (0 .. 0.9 s)
 
 EGO_STOPPED = "ego_stopped"
@@ -89,11 +97,11 @@ def nc_details(ctx: FrameContext) -> CollisionResult:
         ego_stopped = ctx.ego_speed[steps] <= STOPPED_SPEED_NC
         object_stopped = static | (first_seen_speed(objects)[indices] <= STOPPED_SPEED_NC)
         rear_axle = np.stack([ego.x, ego.y], axis=-1)
-        bearing = relative_bearing_deg(rear_axle[steps], ego.heading[steps], ctx.object_center[steps, indices])
-        rear = bearing > BEHIND_DEG
+        object_corners = ctx.object_corners[steps, indices]
+        angle = relative_angle(rear_axle[steps], ego.heading[steps], box_centroids(object_corners))
+        rear = angle > BEHIND_RAD
         corners = ctx.ego_corners[steps]
-        bumper = np.stack([corners[:, 0], corners[:, 3], corners[:, 3], corners[:, 0]], axis=1)
-        front = convex_intersect(bumper, ctx.object_corners[steps, indices])
+        front = segment_intersects_box(corners[:, 0], corners[:, 3], object_corners)  # front-left to front-right
         risky = (areas.multiple_lanes | areas.non_drivable)[steps]
         at_fault = ~ego_stopped & (object_stopped | (~rear & (front | risky)))
         # first not-at-fault hit of each object: from then on it is ignored
@@ -142,8 +150,8 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     speed = ctx.ego_speed
     starts = np.arange(n_start)
     offsets = np.asarray(TTC_OFFSETS)
-    direction = np.stack([np.cos(ego.heading), np.sin(ego.heading)], axis=-1)  # (T, 2)
-    shift = (speed[:n_start, None, None] * offsets[None, :, None] * ctx.inputs.dt) * direction[:n_start, None, :]
+    velocity = np.stack([np.cos(ego.heading) * speed, np.sin(ego.heading) * speed], axis=-1)  # (T, 2)
+    shift = velocity[:n_start, None, :] * (offsets * ctx.inputs.dt)[None, :, None]  # (S, O, 2)
     target_steps = starts[:, None] + offsets[None, :]  # (S, O)
     moved_center = ctx.ego_center[:n_start, None] + shift  # (S, O, 2)
     candidates = objects.valid[target_steps] & candidate_pairs(
@@ -157,7 +165,7 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     if len(s_idx) == 0:
         return 1.0, ()
     moved = ctx.ego_corners[s_idx] + shift[s_idx, o_idx][:, None, :]
-    keep = convex_intersect(moved, ctx.object_corners[target_steps[s_idx, o_idx], n_idx])
+    keep = boxes_intersect(moved, ctx.object_corners[target_steps[s_idx, o_idx], n_idx])
     s_idx, o_idx, n_idx = s_idx[keep], o_idx[keep], n_idx[keep]
     if len(s_idx) == 0:  # (s, o, n) stay in time order, then offset, then object
         return 1.0, ()
@@ -168,11 +176,10 @@ def ttc_details(ctx: FrameContext) -> tuple[float, tuple[tuple[int, int, int], .
     s_idx, o_idx, n_idx = s_idx[first], o_idx[first], n_idx[first]
     areas = ctx.areas
     rear_axle = np.stack([ego.x, ego.y], axis=-1)
-    bearing = relative_bearing_deg(
-        rear_axle[s_idx], ego.heading[s_idx], ctx.object_center[target_steps[s_idx, o_idx], n_idx]
-    )
+    target_corners = ctx.object_corners[target_steps[s_idx, o_idx], n_idx]
+    angle = relative_angle(rear_axle[s_idx], ego.heading[s_idx], box_centroids(target_corners))
     risky_area = (areas.multiple_lanes | areas.non_drivable | areas.rear_axle_in_intersection)[s_idx]
-    fail = (bearing < AHEAD_DEG) | (risky_area & ~(bearing > BEHIND_DEG))
+    fail = (angle < AHEAD_RAD) | (risky_area & ~(angle > BEHIND_RAD))
     if not fail.any():
         return 1.0, ()
     j = int(np.flatnonzero(fail)[np.argmin(first[fail])])

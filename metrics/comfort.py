@@ -2,16 +2,17 @@
 
 How this matches nuPlan's ``ego_is_comfortable`` (as used by NAVSIM's ``pdm_comfort_metrics``):
 
-Signals (n = number of states, dt = 0.1 s):
+Signals (n = number of states, dt the step, 0.1 s in simdrive's own frames):
   * Longitudinal / lateral acceleration: the rear-axle acceleration (a_lon, a_lat) shifted to the box
-    centre with nuPlan's ``get_acceleration_shifted`` for the displacement (d, 0): a_x += d * (yaw_rate^2 +
-    yaw_acc), a_y unchanged (nuPlan's formula, kept as is), with d the Pacifica's 1.461 m as NAVSIM has it
-    (``NAVSIM_CENTER_SHIFT``), not the scored ego's rear axle to centre.
+    centre with nuPlan's ``get_acceleration_shifted`` for the displacement (d, 0): a_x + d * yaw_rate^2 +
+    d * yaw_acc in that order, a_y unchanged (nuPlan's formula, kept as is), with d the Pacifica's 1.461 m as
+    NAVSIM has it (``NAVSIM_CENTER_SHIFT``), not the scored ego's rear axle to centre.
   * Acceleration magnitude: hypot of the *rear-axle* (a_lon, a_lat), as NAVSIM does.
   * Accelerations are Savitzky-Golay filtered (scipy ``savgol_filter``, mode 'interp'), polynomial
     order 2, window ``min(8, n)``, then rounded to 8 decimals. The window is passed to scipy as is,
     like nuPlan and NAVSIM do: scipy accepts the even window 8, no odd adjustment happens.
-  * Jerk (magnitude and longitudinal): first derivative (delta = dt) of the filtered, rounded
+  * Jerk (magnitude and longitudinal): first derivative (delta = the mean step of ``arange(n) * dt``, as
+    nuPlan's ``_approximate_derivatives`` takes it) of the filtered, rounded
     accelerations by Savitzky-Golay, order 2, window ``min(15, n)``, rounded to 8 decimals.
   * Yaw rate: first derivative of the phase-unwrapped heading, order 2, window ``min(5, n)``
     (nuPlan's default window; NAVSIM's ``window_length=15`` argument is not passed on), rounded.
@@ -26,10 +27,13 @@ HC runs this over the ego's past followed by the 41 simulated states, built as N
 like nuPlan's ``InterpolatedTrajectory`` (linear in position, velocity and acceleration, headings
 unwrapped; the interpolated states carry yaw rate and yaw acceleration 0, as ``EgoState`` rebuilt from a
 split state does) at ``arange(start, end, 0.1 s)[:-1]``, i.e. t = -1.5 .. -0.2 s (14 states), and joined
-to the simulated states as if the 0.2 s gap to t = 0 were one 0.1 s step (a NAVSIM quirk, replicated).
+to the simulated states as if the 0.2 s gap to t = 0 were one step (a NAVSIM quirk, replicated). The past is
+interpolated every 0.1 s whatever the frame's step, and all states are then time-stamped ``dt`` apart (so at
+dt = 0.2 the past runs at twice its speed: NAVSIM's code, replicated).
 
-EC (NAVSIM's ``ego_is_two_frame_extended_comfort``): the later plan's states [:-5] and the earlier
-plan's states [5:] (36 overlapping states for 41-state frames) each give four features, computed on
+EC (NAVSIM's ``ego_is_two_frame_extended_comfort``): the later plan's states [:-g] and the earlier
+plan's states [g:], g = round(0.5 / dt) (5 at 10 Hz: 36 overlapping states for 41-state frames), each give
+four features, computed on
 the overlapping slice alone: acceleration magnitude (filtered as above), jerk magnitude, yaw rate,
 and yaw acceleration (second derivative with polynomial order 2, window 5, as NAVSIM's
 ``extract_features`` calls it). EC passes when the RMS over time of each feature difference is
@@ -39,6 +43,7 @@ frame score drops its weight.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -68,7 +73,9 @@ EC_ACCELERATION = 0.7
 EC_JERK = 0.5
 EC_YAW_RATE = 0.1
 EC_YAW_ACCEL = 0.1
-EC_FRAME_GAP = 5  # steps between the two plans (0.5 s)
+EC_FRAME_GAP = 5  # steps between the two plans (0.5 s) at 10 Hz; other step lengths: ec_frame_gap
+EC_FRAME_INTERVAL_S = 0.5  # NAVSIM's observation interval between the two frames
+HISTORY_QUERY_US = int(0.1 * 1e6)  # NAVSIM interpolates the past every 0.1 s, whatever the step length
 
 HC_BOUNDS = ("lon_acceleration", "lat_acceleration", "jerk", "lon_jerk", "yaw_acceleration", "yaw_rate")
 EC_FEATURES = ("acceleration", "jerk", "yaw_rate", "yaw_acceleration")
@@ -82,77 +89,132 @@ def _unwrap(heading: np.ndarray) -> np.ndarray:
     return heading - two_pi * adjust
 
 
+# The cached operator's result differs from scipy's own by at most ~70 eps * (|M| @ |y|) (measured over random
+# windows, orders, steps and scales); SLACK keeps a wide margin over that.
+SLACK = 1024 * np.finfo(np.float64).eps
+SCALE = 10.0**DECIMALS  # np.round(x, 8) is rint(x * 1e8) / 1e8
+
+
 @lru_cache(maxsize=256)
-def _savgol_operator(n: int, window: int, order: int, deriv: int, dt: float) -> np.ndarray:
-    """(n, n) matrix M with M @ y == savgol_filter(y, ...) (mode 'interp' is linear in y)."""
-    operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, deriv=deriv, delta=dt, axis=0)
+def _savgol_operator(n: int, window: int, order: int, deriv: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M, |M|), (n, n): M @ y is savgol_filter(y, ...) up to rounding in the last bits (mode 'interp' is linear)."""
+    kwargs = {"deriv": deriv, "delta": dt} if deriv else {}
+    operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, axis=0, **kwargs)
+    magnitude = np.abs(operator)
     operator.setflags(write=False)
-    return operator
+    magnitude.setflags(write=False)
+    return operator, magnitude
 
 
 def _filter(values: np.ndarray, window: int, order: int, deriv: int = 0, dt: float = 1.0) -> np.ndarray:
-    """scipy's savgol_filter (mode 'interp') along the last axis, then rounding to 8 decimals.
+    """scipy's savgol_filter (mode 'interp') along the last axis, window ``min(window, n)``, then rounding to 8
+    decimals, as nuPlan / NAVSIM call it on this (batch, time) array, bit for bit."""
+    return _filter_each([values], window, order, deriv, dt)[0]
 
-    Applied as a cached linear operator built from scipy itself: equal to calling savgol_filter up
-    to floating-point summation order (~1e-15), far below the 8-decimal rounding.
-    """
-    n = values.shape[-1]
+
+def _filter_each(signals: Sequence[np.ndarray], window: int, order: int, deriv: int = 0, dt: float = 1.0
+                 ) -> list[np.ndarray]:
+    """``_filter`` of each (B, n) signal, as if each were filtered alone.
+
+    A cached linear operator gives all the values at once, fast; it rounds differently from scipy in the last bits,
+    which matters only where a value lies at a rounding half-point of the 8 decimals (2.3999999950000004 must round
+    as scipy's own result does: that can decide a bound). So a signal whose operator result comes within its error
+    bound of a half-point is filtered by scipy itself, alone, in the same (batch, time) layout as NAVSIM filters it
+    (scipy's edge fit rounds differently for other batch sizes)."""
+    n = signals[0].shape[-1]
     window = min(window, n)
     if order >= window:
         raise ValueError(f"comfort needs more than {order} states, got {n}")
-    out = values @ _savgol_operator(n, window, order, deriv, float(dt)).T
-    return np.round(out, DECIMALS)
+    operator, magnitude = _savgol_operator(n, window, order, deriv, float(dt))
+    stacked = np.concatenate(signals, axis=0)
+    scaled = (stacked @ operator.T) * SCALE
+    margin = (SLACK * SCALE) * (np.abs(stacked) @ magnitude.T) + 4.0 * np.spacing(np.abs(scaled))
+    risky = np.abs(scaled - np.floor(scaled) - 0.5) <= margin
+    rounded = np.rint(scaled) / SCALE
+    out, row = [], 0
+    for values in signals:
+        rows = slice(row, row + len(values))
+        row += len(values)
+        if risky[rows].any():
+            kwargs = {"deriv": deriv, "delta": dt} if deriv else {}
+            out.append(np.round(savgol_filter(values, window_length=window, polyorder=order, axis=-1, **kwargs),
+                                DECIMALS))
+        else:
+            out.append(rounded[rows])
+    return out
 
 
-def _yaw_signals(heading: np.ndarray, dt: float, accel_order: int) -> tuple[np.ndarray, np.ndarray]:
+def sample_spacing(n: int, dt: float) -> float:
+    """The ``delta`` NAVSIM's ``_approximate_derivatives`` passes to the filters: the mean difference of the time
+    points ``arange(n) * dt`` (which may differ from ``dt`` in the last bits)."""
+    if n < 2:
+        return dt
+    return float(np.diff(np.arange(n) * dt).mean())
+
+
+def _rows(values) -> np.ndarray:
+    """(B, n): the layout NAVSIM filters in (proposals x time); scipy's edge fit rounds differently for other
+    batch sizes, so each signal is filtered as its own (B, n) array, never stacked with another signal."""
+    return np.atleast_2d(np.asarray(values, dtype=np.float64))
+
+
+def comfort_signals_batch(states: Sequence[EgoStates], dt: float) -> dict[str, np.ndarray]:
+    """The six filtered nuPlan comfort signals, each (B, n), of B state sequences of one length ``dt`` apart,
+    filtered together as NAVSIM's ``ego_is_comfortable`` filters its proposals."""
+    a_lon, a_lat, yaw_rate, yaw_acc, heading = (_rows([getattr(e, k) for e in states])
+                                                for k in ("a_lon", "a_lat", "yaw_rate", "yaw_acc", "heading"))
+    spacing = sample_spacing(a_lon.shape[-1], dt)
+    d = NAVSIM_CENTER_SHIFT
+    # nuPlan's get_acceleration_shifted, in its order of operations
+    lon, lat, magnitude = _filter_each([a_lon + d * yaw_rate**2 + d * yaw_acc, a_lat, np.hypot(a_lon, a_lat)],
+                                       ACC_WINDOW, 2)
+    jerk, lon_jerk = _filter_each([magnitude, lon], JERK_WINDOW, 2, deriv=1, dt=spacing)
     unwrapped = _unwrap(heading)
-    rate = _filter(unwrapped, YAW_WINDOW, 2, deriv=1, dt=dt)
-    accel = _filter(unwrapped, YAW_WINDOW, accel_order, deriv=2, dt=dt)
-    return rate, accel
+    return {
+        "lon_acceleration": lon,
+        "lat_acceleration": lat,
+        "jerk": jerk,
+        "lon_jerk": lon_jerk,
+        "yaw_acceleration": _filter(unwrapped, YAW_WINDOW, 3, deriv=2, dt=spacing),
+        "yaw_rate": _filter(unwrapped, YAW_WINDOW, 2, deriv=1, dt=spacing),
+    }
+
+
+def comfort_bounds_batch(states: Sequence[EgoStates], dt: float) -> dict[str, np.ndarray]:
+    """(B,) per bound: whether it holds over the whole of each sequence (strict bounds)."""
+    s = comfort_signals_batch(states, dt)
+    return {
+        "lon_acceleration": np.all((s["lon_acceleration"] > MIN_LON_ACCEL) & (s["lon_acceleration"] < MAX_LON_ACCEL),
+                                   axis=-1),
+        "lat_acceleration": np.all(np.abs(s["lat_acceleration"]) < MAX_ABS_LAT_ACCEL, axis=-1),
+        "jerk": np.all(np.abs(s["jerk"]) < MAX_ABS_MAG_JERK, axis=-1),
+        "lon_jerk": np.all(np.abs(s["lon_jerk"]) < MAX_ABS_LON_JERK, axis=-1),
+        "yaw_acceleration": np.all(np.abs(s["yaw_acceleration"]) < MAX_ABS_YAW_ACCEL, axis=-1),
+        "yaw_rate": np.all(np.abs(s["yaw_rate"]) < MAX_ABS_YAW_RATE, axis=-1),
+    }
 
 
 def comfort_signals(ego: EgoStates, dt: float) -> dict[str, np.ndarray]:
-    """The six filtered nuPlan comfort signals of a state sequence, each (n,)."""
-    d = NAVSIM_CENTER_SHIFT
-    lon_center = ego.a_lon + d * (ego.yaw_rate**2 + ego.yaw_acc)
-    acc = _filter(np.stack([lon_center, ego.a_lat, np.hypot(ego.a_lon, ego.a_lat)]), ACC_WINDOW, 2)
-    jerk = _filter(acc[[2, 0]], JERK_WINDOW, 2, deriv=1, dt=dt)
-    yaw_rate, yaw_accel = _yaw_signals(ego.heading, dt, accel_order=3)
-    return {
-        "lon_acceleration": acc[0],
-        "lat_acceleration": acc[1],
-        "jerk": jerk[0],
-        "lon_jerk": jerk[1],
-        "yaw_acceleration": yaw_accel,
-        "yaw_rate": yaw_rate,
-    }
+    """The six filtered nuPlan comfort signals of one state sequence, each (n,), the states ``dt`` apart."""
+    return {k: v[0] for k, v in comfort_signals_batch([ego], dt).items()}
 
 
 def comfort_bounds(ego: EgoStates, dt: float) -> dict[str, bool]:
     """Which of the six nuPlan comfort bounds hold over the whole sequence (strict bounds)."""
-    s = comfort_signals(ego, dt)
-    return {
-        "lon_acceleration": bool(
-            np.all((s["lon_acceleration"] > MIN_LON_ACCEL) & (s["lon_acceleration"] < MAX_LON_ACCEL))
-        ),
-        "lat_acceleration": bool(np.all(np.abs(s["lat_acceleration"]) < MAX_ABS_LAT_ACCEL)),
-        "jerk": bool(np.all(np.abs(s["jerk"]) < MAX_ABS_MAG_JERK)),
-        "lon_jerk": bool(np.all(np.abs(s["lon_jerk"]) < MAX_ABS_LON_JERK)),
-        "yaw_acceleration": bool(np.all(np.abs(s["yaw_acceleration"]) < MAX_ABS_YAW_ACCEL)),
-        "yaw_rate": bool(np.all(np.abs(s["yaw_rate"]) < MAX_ABS_YAW_RATE)),
-    }
+    return {k: bool(v[0]) for k, v in comfort_bounds_batch([ego], dt).items()}
 
 
-def interpolated_past(past: EgoStates, past_dt: float, dt: float) -> EgoStates | None:
+def interpolated_past(past: EgoStates, past_dt: float) -> EgoStates | None:
     """NAVSIM's history states from the ego's past ``past`` (oldest first, ``past_dt`` apart, the last at
-    t = 0): interpolated at ``dt`` from the first past time up to, not including, the last two samples of
-    ``arange(start, 0, dt)``; None for fewer than 2 past states (nuPlan cannot interpolate those)."""
+    t = 0): interpolated every 0.1 s (NAVSIM's fixed ``int(0.1 * 1e6)`` us, whatever the frame's step) from the
+    first past time up to, not including, the last two samples of ``arange(start, 0, 0.1 s)``; None for fewer than
+    2 past states (nuPlan cannot interpolate those)."""
     n = len(past)
     if n < 2:
         return None
     # integer microseconds, as nuPlan's TimePoints
     times = np.round((np.arange(n) - (n - 1)) * past_dt * 1e6)
-    query = np.arange(times[0], times[-1], round(dt * 1e6), dtype=np.int64)[:-1].astype(np.float64)
+    query = np.arange(times[0], times[-1], HISTORY_QUERY_US, dtype=np.int64)[:-1].astype(np.float64)
     if len(query) == 0:
         return None
 
@@ -166,11 +228,13 @@ def interpolated_past(past: EgoStates, past_dt: float, dt: float) -> EgoStates |
     ])
 
 
-def history_states(ctx: FrameContext) -> EgoStates | None:
-    """The past (see ``interpolated_past``) followed by the simulated states; None without a past."""
+def history_states(ctx: FrameContext, ego: EgoStates | None = None) -> EgoStates | None:
+    """The past (see ``interpolated_past``) followed by the simulated states (the frame's, or ``ego``); None without
+    a past. NAVSIM then time-stamps all of them ``dt`` apart (the 0.1 s past included: a quirk at other step
+    lengths, replicated)."""
     history = ctx.inputs.history
-    past = None if history is None else interpolated_past(history, ctx.inputs.history_dt, ctx.inputs.dt)
-    return None if past is None else EgoStates.concatenate([past, ctx.ego])
+    past = None if history is None else interpolated_past(history, ctx.inputs.history_dt)
+    return None if past is None else EgoStates.concatenate([past, ctx.ego if ego is None else ego])
 
 
 @register("history_comfort")
@@ -180,37 +244,47 @@ def history_comfort(ctx: FrameContext) -> float:
     states = history_states(ctx)
     if states is None:
         return 1.0
-    return 1.0 if all(comfort_bounds(states, ctx.inputs.dt).values()) else 0.0
+    # NAVSIM filters the proposals together, [reference, agent], and the filters' rounding depends on the batch:
+    # the reference's states as proposal 0, or the agent's own where only the reference's numbers are known
+    batch = [history_states(ctx, ctx.reference_ego) if ctx.reference_ego is not None else states, states]
+    return 1.0 if all(bool(ok[1]) for ok in comfort_bounds_batch(batch, ctx.inputs.dt).values()) else 0.0
 
 
-def _ec_features(a_lon: np.ndarray, a_lat: np.ndarray, heading: np.ndarray, dt: float) -> dict[str, np.ndarray]:
-    """NAVSIM's four EC features of (already sliced) sequences; arrays (..., n), time last."""
-    acc = _filter(np.hypot(a_lon, a_lat), ACC_WINDOW, 2)
-    jerk = _filter(acc, JERK_WINDOW, 2, deriv=1, dt=dt)
-    yaw_rate, yaw_accel = _yaw_signals(heading, dt, accel_order=2)
-    return {"acceleration": acc, "jerk": jerk, "yaw_rate": yaw_rate, "yaw_acceleration": yaw_accel}
+def _ec_features(frames: Sequence[EgoStates], dt: float) -> list[dict[str, np.ndarray]]:
+    """NAVSIM's four EC features of each (already sliced) state sequence, each (1, n): ``extract_features`` of a
+    single frame, as ``ego_is_two_frame_extended_comfort`` calls it for each frame alone."""
+    magnitudes = _filter_each([_rows(np.hypot(e.a_lon, e.a_lat)) for e in frames], ACC_WINDOW, 2)
+    jerks = _filter_each(magnitudes, JERK_WINDOW, 2, deriv=1, dt=dt)
+    unwrapped = [_unwrap(_rows(e.heading)) for e in frames]
+    yaw_rates = _filter_each(unwrapped, YAW_WINDOW, 2, deriv=1, dt=dt)
+    yaw_accels = _filter_each(unwrapped, YAW_WINDOW, 2, deriv=2, dt=dt)
+    return [{"acceleration": a, "jerk": j, "yaw_rate": r, "yaw_acceleration": y}
+            for a, j, r, y in zip(magnitudes, jerks, yaw_rates, yaw_accels, strict=True)]
 
 
-def extended_comfort_features(ego: EgoStates, dt: float) -> dict[str, np.ndarray]:
-    """NAVSIM's four EC features of one (already sliced) state sequence."""
-    return _ec_features(ego.a_lon, ego.a_lat, ego.heading, dt)
+def ec_frame_gap(dt: float) -> int:
+    """NAVSIM's overlap offset of two frames 0.5 s apart, ``round(observation_interval / interval_length)``
+    (Python's round: half to even, 0.5 / 0.2 -> 2)."""
+    return round(EC_FRAME_INTERVAL_S / dt)
 
 
-def extended_comfort_rms(later: EgoStates, earlier: EgoStates, dt: float, gap: int = EC_FRAME_GAP) -> dict[str, float]:
-    """RMS over the overlap of each EC feature difference: later[:-gap] against earlier[gap:].
+def extended_comfort_rms(later: EgoStates, earlier: EgoStates, dt: float, gap: int | None = None) -> dict[str, float]:
+    """RMS over the overlap of each EC feature difference: later[:-gap] against earlier[gap:] (``gap`` by default
+    NAVSIM's ``ec_frame_gap(dt)``).
 
-    Each slice's features are computed on the slice alone (as NAVSIM does); both slices go through
-    the filters together, stacked."""
+    Each slice's features are computed on the slice alone, each through the filters by itself (as NAVSIM does:
+    filtering the two together rounds differently)."""
+    gap = ec_frame_gap(dt) if gap is None else gap
     if len(later) != len(earlier):
         raise ValueError(f"EC needs frames of equal length, got {len(later)} and {len(earlier)}")
     if len(later) <= gap:
         raise ValueError(f"EC needs more than {gap} states per frame")
-    both = [np.stack([getattr(later, k)[:-gap], getattr(earlier, k)[gap:]]) for k in ("a_lon", "a_lat", "heading")]
-    features = _ec_features(*both, dt)
-    return {k: float(np.sqrt(np.mean((features[k][0] - features[k][1]) ** 2))) for k in EC_FEATURES}
+    now, before = _ec_features([later.slice(slice(None, -gap)), earlier.slice(slice(gap, None))],
+                               sample_spacing(len(later) - gap, dt))
+    return {k: float(np.sqrt(np.mean((now[k] - before[k]) ** 2))) for k in EC_FEATURES}
 
 
-def two_frame_extended_comfort_value(later: EgoStates, earlier: EgoStates, dt: float, gap: int = EC_FRAME_GAP
+def two_frame_extended_comfort_value(later: EgoStates, earlier: EgoStates, dt: float, gap: int | None = None
                                      ) -> float:
     """EC in {0, 1} of a frame pair planned `gap` steps apart (NAVSIM's 0.5 s; the long closed loop's replanning
     interval)."""

@@ -14,7 +14,7 @@ from functools import cached_property
 import numpy as np
 import shapely
 
-from .geometry import candidate_pairs, convex_intersect
+from .geometry import boxes_intersect, candidate_pairs
 from .inputs import EgoStates, FrameInputs, Reference
 
 METRICS: dict[str, Callable[[FrameContext], float]] = {}
@@ -30,6 +30,13 @@ def register(name: str):
         return fn
 
     return decorator
+
+
+def _in_any(polygons: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(...) whether each point (..., 2) lies strictly inside at least one of ``polygons``."""
+    flat = points.reshape(-1, 2)
+    inside = shapely.contains_xy(polygons[:, None], flat[None, :, 0], flat[None, :, 1])
+    return inside.any(axis=0).reshape(points.shape[:-1])
 
 
 @dataclass(frozen=True)
@@ -61,11 +68,13 @@ class FrameContext:
         reference: Reference | None = None,
         partner: EgoStates | None = None,
         partner_is_earlier: bool = True,
+        reference_ego: EgoStates | None = None,
     ):
         self.inputs = inputs
         self.reference = reference
         self.partner = partner
         self.partner_is_earlier = partner_is_earlier
+        self.reference_ego = reference_ego  # the reference's states where known: NAVSIM's proposal 0 (HC's batch)
 
     def value(self, name: str) -> float:
         """The registered metric ``name`` on this frame, computed once."""
@@ -115,7 +124,7 @@ class FrameContext:
         lane_corners = corner_in[:n_lanes]  # NAVSIM: lane and lane-connector polygons only
         touched = lane_corners.any(axis=-1).sum(axis=0) > 1
         none_holds_all = ~lane_corners.all(axis=-1).any(axis=0)
-        corner_inside_drivable = shapely.contains_xy(geometry["drivable"], corners[..., 0], corners[..., 1])
+        corner_inside_drivable = _in_any(geometry["drivable_polygons"], corners)
         on_route = self.inputs.map.lane_on_route
         return EgoAreas(
             multiple_lanes=touched & none_holds_all,
@@ -143,12 +152,11 @@ class FrameContext:
         """(T,) a corner lies outside the drivable area (DAC)."""
         if "areas" in self.__dict__:
             return self.areas.non_drivable
-        corners = self.ego_corners
-        return ~shapely.contains_xy(self.inputs.map.geometry["drivable"], corners[..., 0], corners[..., 1]).all(-1)
+        return ~_in_any(self.inputs.map.geometry["drivable_polygons"], self.ego_corners).all(-1)
 
     @cached_property
     def collision_hits(self) -> np.ndarray:
-        """(T, N) bool: the ego box intersects object n at step t (valid objects only)."""
+        """(T, N) bool: the ego box intersects object n at step t (valid objects only; touching counts)."""
         objects = self.inputs.objects
         if len(objects) == 0:
             return np.zeros((len(self.ego_corners), 0), dtype=bool)
@@ -162,7 +170,7 @@ class FrameContext:
         steps, indices = np.nonzero(candidates)
         hits = np.zeros_like(candidates)
         if len(steps):
-            hits[steps, indices] = convex_intersect(self.ego_corners[steps], self.object_corners[steps, indices])
+            hits[steps, indices] = boxes_intersect(self.ego_corners[steps], self.object_corners[steps, indices])
         return hits
 
     @cached_property

@@ -21,6 +21,9 @@ EGO_LENGTH = 5.0
 EGO_WIDTH = 2.0
 EGO_REAR_AXLE_TO_CENTER = 1.5  # rear axle 1.0 m ahead of the rear bumper, box centre 2.5 m ahead of it
 OBJECT_TYPES = ("vehicle", "static")
+# NAVSIM names its red-light polygons "red_light_<connector>" in the same occupancy maps as the objects, and NC and
+# TTC skip any token containing this text, TLC any starting with it: an object so named would be read as a light.
+RESERVED_ID_TEXT = "red_light"
 
 
 class InputError(ValueError):
@@ -86,6 +89,11 @@ def _polyline(name: str, coords) -> shapely.LineString:
     if line.length <= 0.0:
         raise InputError(name, "polyline has zero length")
     return line
+
+
+def reserved_id_message(ident: str) -> str:
+    return (f"id {ident!r} contains {RESERVED_ID_TEXT!r}, which NAVSIM's scorer reads as a red light's token "
+            "(no collision, a red light if it starts with it): rename the object")
 
 
 def wrap_angle(angle):
@@ -195,20 +203,27 @@ class EgoStates:
 
 
 def box_corners(center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """Corners (..., 4, 2) of oriented boxes: front-left, rear-left, rear-right, front-right."""
+    """Corners (..., 4, 2) of oriented boxes: front-left, rear-left, rear-right, front-right.
+
+    With nuPlan's float operations (``translate_longitudinally_and_laterally``, NAVSIM's ``translate_lon_and_lat``):
+    centre + ((lat * cos(heading + pi/2)) + (lon * cos(heading)), (lat * sin(heading + pi/2)) + (lon * sin(heading))),
+    so that corners which touch or lie on a map edge in NAVSIM do so here, bit for bit.
+    """
     c, s = np.cos(heading), np.sin(heading)
-    hl, hw = 0.5 * length, 0.5 * width
-    lon_c, lon_s, lat_c, lat_s = hl * c, hl * s, hw * c, hw * s
+    lateral = np.asarray(heading) + np.pi / 2.0
+    cl, sl = np.cos(lateral), np.sin(lateral)
+    hl, hw = length / 2.0, width / 2.0
+    lon_x, lon_y, lat_x, lat_y = hl * c, hl * s, hw * cl, hw * sl  # -(a * b) == (-a) * b exactly
     out = np.empty((*np.shape(heading), 4, 2))
     cx, cy = center[..., 0], center[..., 1]
-    out[..., 0, 0] = cx + lon_c - lat_s
-    out[..., 0, 1] = cy + lon_s + lat_c
-    out[..., 1, 0] = cx - lon_c - lat_s
-    out[..., 1, 1] = cy - lon_s + lat_c
-    out[..., 2, 0] = cx - lon_c + lat_s
-    out[..., 2, 1] = cy - lon_s - lat_c
-    out[..., 3, 0] = cx + lon_c + lat_s
-    out[..., 3, 1] = cy + lon_s - lat_c
+    out[..., 0, 0] = cx + (lat_x + lon_x)
+    out[..., 0, 1] = cy + (lat_y + lon_y)
+    out[..., 1, 0] = cx + (lat_x + -lon_x)
+    out[..., 1, 1] = cy + (lat_y + -lon_y)
+    out[..., 2, 0] = cx + (-lat_x + -lon_x)
+    out[..., 2, 1] = cy + (-lat_y + -lon_y)
+    out[..., 3, 0] = cx + (-lat_x + lon_x)
+    out[..., 3, 1] = cy + (-lat_y + lon_y)
     return out
 
 
@@ -254,6 +269,9 @@ class Objects:
             raise InputError("objects.ids", f"{len(ids)} ids for {shape[1]} objects")
         if len(set(ids)) != len(ids):
             raise InputError("objects.ids", "ids are not unique")
+        for i, ident in enumerate(ids):
+            if RESERVED_ID_TEXT in ident:
+                raise InputError(f"objects.ids[{i}]", reserved_id_message(ident))
         if len(types) != shape[1]:
             raise InputError("objects.types", f"{len(types)} types for {shape[1]} objects")
         for i, t in enumerate(types):
@@ -332,12 +350,15 @@ class MapGeometry:
             raise InputError("map.lane_on_route", f"{len(on_route)} flags for {len(lanes)} lanes")
         intersections = tuple(_polygon(f"map.intersections[{i}]", p) for i, p in enumerate(self.intersections))
         if self.drivable_area is None:
-            drivable = shapely.union_all(lanes + intersections)
+            parts = lanes
         else:  # intersections count as drivable either way (NAVSIM's drivable layers include them)
             parts = tuple(_polygon(f"map.drivable_area[{i}]", p) for i, p in enumerate(self.drivable_area))
             if not parts:
                 raise InputError("map.drivable_area", "empty")
-            drivable = shapely.union_all(parts + intersections)
+        # NAVSIM tests each corner against each drivable polygon (a strict contains), not against their union: a
+        # corner exactly on the edge two polygons share is in neither (off-road)
+        drivable_polygons = np.array(parts + intersections, dtype=object)
+        shapely.prepare(drivable_polygons)
         route = _polyline("map.route_centerline", self.route_centerline)
         connectors = tuple(_polygon(f"map.connectors[{i}]", p) for i, p in enumerate(self.connectors))
         connector_on_route = _bool_array(
@@ -354,7 +375,6 @@ class MapGeometry:
 
         area_polygons = np.array(lanes + intersections, dtype=object)
         shapely.prepare(area_polygons)
-        shapely.prepare(drivable)
         centerline_array = np.array(centerlines, dtype=object)
         shapely.prepare(centerline_array)
         connector_array = np.array(connectors, dtype=object)
@@ -364,7 +384,7 @@ class MapGeometry:
             "lane_polygons": np.array(lanes, dtype=object),
             "area_polygons": area_polygons,  # lanes then intersections
             "n_lanes": len(lanes),
-            "drivable": drivable,
+            "drivable_polygons": drivable_polygons,
             "centerlines": centerline_array,
             "route": route,
             "connectors": connector_array,
@@ -375,7 +395,7 @@ class MapGeometry:
 
     @property
     def geometry(self) -> dict:
-        """Cached shapely geometry (prepared): lane_polygons, area_polygons, drivable, centerlines, ..."""
+        """Cached shapely geometry (prepared): lane_polygons, area_polygons, drivable_polygons, centerlines, ..."""
         return self._cache  # type: ignore[attr-defined]
 
     @property

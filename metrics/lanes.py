@@ -8,8 +8,14 @@ import shapely
 from .context import FrameContext, register
 
 LK_DEVIATION_M = 0.5
-LK_WINDOW_STEPS = 20  # 2.0 s at 10 Hz
+LK_HORIZON_S = 2.0
+LK_WINDOW_STEPS = 20  # 2.0 s at 10 Hz; other step lengths: lk_window_steps
 EXACT_WITHIN_M = 10.0  # centerline_deviation is exact up to this distance, and at least this beyond it
+
+
+def lk_window_steps(dt: float) -> int:
+    """NAVSIM's consecutive steps for an LK failure, ``ceil(lane_keeping_horizon_window / interval_length)``."""
+    return int(np.ceil(LK_HORIZON_S / dt))
 
 
 def centerline_deviation(ctx: FrameContext) -> np.ndarray:
@@ -18,15 +24,28 @@ def centerline_deviation(ctx: FrameContext) -> np.ndarray:
     it can tell apart.
 
     NAVSIM measures to its single PDM centerline, the route's lane chain from the ego's starting lane
-    (the line EP measures progress on), not to the nearest lane: a lane change leaves it. The line is first
-    clipped to the centres' bounding box grown by ``EXACT_WITHIN_M``: a kilometre-long route otherwise costs
-    each point a pass over all its vertices (8x the time, PDM-Closed's largest cost)."""
+    (the line EP measures progress on), not to the nearest lane: a lane change leaves it. Only the route's
+    segments near the centres' bounding box grown by ``EXACT_WITHIN_M`` are measured: a kilometre-long route
+    otherwise costs each point a pass over all its vertices (8x the time, PDM-Closed's largest cost)."""
     centers = ctx.ego_center
     low, high = centers.min(axis=0) - EXACT_WITHIN_M, centers.max(axis=0) + EXACT_WITHIN_M
-    near = shapely.clip_by_rect(ctx.inputs.map.geometry["route"], low[0], low[1], high[0], high[1])
-    if near.is_empty:
+    near = _segments_near(ctx.inputs.map.geometry["route"], low, high)
+    if near is None:
         return np.full(len(centers), np.inf)
     return shapely.distance(near, shapely.points(centers))
+
+
+def _segments_near(route: shapely.LineString, low: np.ndarray, high: np.ndarray) -> shapely.MultiLineString | None:
+    """The route's whole segments whose bounding boxes meet the box [low, high], or None. Whole segments, not a
+    clip: the distance to a cut segment would round differently from NAVSIM's distance to the full line."""
+    xy = shapely.get_coordinates(route)
+    a, b = xy[:-1], xy[1:]
+    meets = np.all((np.minimum(a, b) <= high) & (np.maximum(a, b) >= low), axis=-1)
+    if not meets.any():
+        return None
+    if meets.all():
+        return route
+    return shapely.multilinestrings(shapely.linestrings(np.stack([a[meets], b[meets]], axis=1)))
 
 
 def longest_deviation_run(ctx: FrameContext) -> int:
@@ -45,5 +64,5 @@ def longest_deviation_run(ctx: FrameContext) -> int:
 @register("lane_keeping")
 def lane_keeping(ctx: FrameContext) -> float:
     """LK in {0, 1}: 0 if the centre is > 0.5 m from the reference centerline for >= 20 consecutive
-    (non-intersection) steps. No lane-change exception."""
-    return 0.0 if longest_deviation_run(ctx) >= LK_WINDOW_STEPS else 1.0
+    (non-intersection) steps (2 s at 10 Hz: ceil(2.0 / dt) steps). No lane-change exception."""
+    return 0.0 if longest_deviation_run(ctx) >= lk_window_steps(ctx.inputs.dt) else 1.0

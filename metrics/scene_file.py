@@ -19,7 +19,19 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from .inputs import DT, HISTORY_DT, OBJECT_TYPES, EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
+from .inputs import (
+    DT,
+    HISTORY_DT,
+    OBJECT_TYPES,
+    RESERVED_ID_TEXT,
+    EgoStates,
+    FrameInputs,
+    InputError,
+    MapGeometry,
+    Objects,
+    Reference,
+    reserved_id_message,
+)
 from .score import METRIC_NAMES, FrameScores, score_frame
 
 FORMAT = "simdrive-metric-scene/1"
@@ -29,6 +41,7 @@ EGO_SCALARS = ("length", "width", "rear_axle_to_center")
 MAX_MAGNITUDE = 1e7  # any number in a scene file: 10,000 km, 115 days, far beyond any speed
 MIN_DT, MAX_DT = 1e-3, 10.0  # [s] a sampling interval
 OBJECT_ARRAYS = ("x", "y", "heading", "vx", "vy")
+NAVSIM_HISTORY_STATES = 4  # NAVSIM's past: t = -1.5, -1.0, -0.5, 0 s at 2 Hz (HISTORY_DT)
 
 
 class SceneFileError(ValueError):
@@ -152,7 +165,9 @@ class _Reader:
         if len(invalid):
             self.fail(fields[invalid[0]], f"invalid polygon ({shapely.is_valid_reason(geometries[invalid[0]])})")
 
-    def ego(self, obj, where: str, length: int | None) -> EgoStates:
+    def ego(self, obj, where: str, length: int | None, vehicle: EgoStates | None = None) -> EgoStates:
+        """An ego block. With ``vehicle`` (the scene's ego), omitted dimensions are the ego's and differing ones
+        are refused: NAVSIM scores every proposal (reference, agent, human) with one vehicle."""
         if not isinstance(obj, dict):
             self.fail(where, "expected an object")
         arrays = {}
@@ -172,7 +187,32 @@ class _Reader:
                 scalars[key] = self.scalar(value, f"{where}.{key}")
                 if scalars[key] <= 0 and key != "rear_axle_to_center":
                     self.fail(f"{where}.{key}", "must be positive")
+            if vehicle is not None:
+                own = getattr(vehicle, key)
+                if value is not None and scalars[key] != own:
+                    self.fail(f"{where}.{key}", f"{scalars[key]:g} differs from ego.{key} ({own:g}): NAVSIM scores "
+                                                "every block with the ego's one vehicle; omit it or repeat the ego's")
+                scalars[key] = own
         return EgoStates(**arrays, **scalars, name=where)
+
+    def history_fits(self, history: EgoStates, history_dt: float, explicit: bool) -> None:
+        """Refuse a past whose length or spacing does not fit ``history_dt``: a 10 Hz past read as 2 Hz would feed
+        history comfort a past five times too slow, silently. Without an explicit ``history_dt`` the past must be
+        NAVSIM's 4 states at 2 Hz; any past must travel, between two states, what its speeds say (within 3x, for
+        steps of more than 1 m)."""
+        if not explicit and len(history) != NAVSIM_HISTORY_STATES:
+            self.fail("history", f"{len(history)} states without 'history_dt': NAVSIM's past is "
+                                 f"{NAVSIM_HISTORY_STATES} states at 2 Hz (t = -1.5 .. 0 s); give 'history_dt' "
+                                 "for another spacing")
+        travelled = np.hypot(np.diff(history.x), np.diff(history.y))
+        speed = history.speed
+        expected = 0.5 * (speed[1:] + speed[:-1]) * history_dt
+        misfit = (np.maximum(travelled, expected) > 1.0) & ~(
+            (travelled <= 3.0 * expected) & (expected <= 3.0 * travelled))
+        if misfit.any():
+            i = int(np.flatnonzero(misfit)[0])
+            self.fail("history", f"states {i} and {i + 1} are {travelled[i]:.3g} m apart, but their speeds over "
+                                 f"history_dt = {history_dt:g} s give {expected[i]:.3g} m: is 'history_dt' right?")
 
     def objects(self, value, where: str, n_steps: int) -> Objects:
         if not isinstance(value, list):
@@ -190,6 +230,8 @@ class _Reader:
                 self.fail(f"{w}.id", "expected a string or integer id")
             if str(ident) in ids:
                 self.fail(f"{w}.id", f"duplicate id {ident!r}")
+            if RESERVED_ID_TEXT in str(ident):
+                self.fail(f"{w}.id", reserved_id_message(str(ident)))
             ids.append(str(ident))
             kind = self.get(obj, "type", w)
             if kind not in OBJECT_TYPES:
@@ -287,12 +329,14 @@ def load_scene(path: str | Path) -> Scene:
         objects = reader.objects(reader.get(data, "objects", ""), "objects", n_steps)
         geometry, red = reader.map(reader.get(data, "map", ""), n_steps)
         history = data.get("history")
-        history = None if history is None else reader.ego(history, "history", None)
+        history = None if history is None else reader.ego(history, "history", None, ego)
         if history is not None and len(history) < 2:  # history comfort cannot interpolate one state: HC would be 1
             reader.fail("history", f"{len(history)} state(s), at least 2 needed")
         history_dt = reader.scalar(data["history_dt"], "history_dt") if "history_dt" in data else HISTORY_DT
         if not MIN_DT <= history_dt <= MAX_DT:
             reader.fail("history_dt", f"must be between {MIN_DT:g} and {MAX_DT:g} s")
+        if history is not None:
+            reader.history_fits(history, history_dt, "history_dt" in data)
         inputs = FrameInputs(ego=ego, objects=objects, map=geometry, red=red, history=history, dt=dt,
                              history_dt=history_dt)
 
@@ -302,7 +346,7 @@ def load_scene(path: str | Path) -> Scene:
             if not isinstance(ref, dict):
                 reader.fail("reference", "expected an object")
             if "ego" in ref:  # scored against the frame's own objects, as NAVSIM scores the PDM-Closed proposal
-                reference = inputs.with_ego(reader.ego(ref["ego"], "reference.ego", n_steps))
+                reference = inputs.with_ego(reader.ego(ref["ego"], "reference.ego", n_steps, ego))
             else:
                 reference = Reference(
                     reader.scalar(reader.get(ref, "progress", "reference"), "reference.progress"),
@@ -311,7 +355,7 @@ def load_scene(path: str | Path) -> Scene:
         human = None
         hum = data.get("human")
         if hum is not None:
-            human_ego = reader.ego(reader.get(hum, "ego", "human"), "human.ego", n_steps)
+            human_ego = reader.ego(reader.get(hum, "ego", "human"), "human.ego", n_steps, ego)
             human_objects = (
                 objects if hum.get("objects") is None else reader.objects(hum["objects"], "human.objects", n_steps)
             )
@@ -319,7 +363,7 @@ def load_scene(path: str | Path) -> Scene:
         partner, earlier = None, True
         par = data.get("partner")
         if par is not None:
-            partner = reader.ego(reader.get(par, "ego", "partner"), "partner.ego", n_steps)
+            partner = reader.ego(reader.get(par, "ego", "partner"), "partner.ego", n_steps, ego)
             earlier = reader.flag(par.get("earlier", True), "partner.earlier")
         human_filter = reader.flag(data.get("human_filter", True), "human_filter")
         expected = data.get("expected") or {}

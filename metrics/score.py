@@ -138,7 +138,8 @@ def score_frame(
     planned 0.5 s before this one (`prev` is the earlier one of stage one's pair, `orig` the later).
     """
     ref = _reference(reference)
-    ctx = FrameContext(inputs, ref, partner, partner_is_earlier)
+    ref_ego = reference.ego if isinstance(reference, FrameInputs) else None
+    ctx = FrameContext(inputs, ref, partner, partner_is_earlier, reference_ego=ref_ego)
     raw = evaluate(ctx)
     human_values: SubMetrics | None = None
     if human is not None and human_filter_on:

@@ -72,18 +72,19 @@ def ego_const(v, x0=0.0, y0=0.0, heading=0.0, times=TIMES):
     return ego_track(x, y, np.full(len(times), heading), np.full(len(times), v))
 
 
-def obj(ident, x, y, vx=0.0, vy=0.0, heading=0.0, kind="vehicle", length=4.5, width=1.8, valid=None):
-    """Object moving at constant (vx, vy) from (x, y) at t = 0."""
+def obj(ident, x, y, vx=0.0, vy=0.0, heading=0.0, kind="vehicle", length=4.5, width=1.8, valid=None, times=TIMES):
+    """Object moving at constant (vx, vy) from (x, y) at t = 0 (at the given step times)."""
+    n = len(times)
     o = {
         "id": ident,
         "type": kind,
         "length": length,
         "width": width,
-        "x": L(x + vx * TIMES),
-        "y": L(y + vy * TIMES),
-        "heading": L(np.full(T, heading)),
-        "vx": L(np.full(T, vx)),
-        "vy": L(np.full(T, vy)),
+        "x": L(x + vx * times),
+        "y": L(y + vy * times),
+        "heading": L(np.full(n, heading)),
+        "vx": L(np.full(n, vx)),
+        "vy": L(np.full(n, vy)),
     }
     if valid is not None:
         o["valid"] = [bool(v) for v in valid]
@@ -1047,6 +1048,382 @@ hf_scene(
     score=0.0,
     objects=[obj("stopped", 30.0, 0.0)],
     human_filter=False,
+)
+
+
+# ---------------------------------------------------------------- edges (where simdrive disagreed with NAVSIM)
+# Scenes at the exact edges an independent review found simdrive and NAVSIM's code to disagree on. Their expected
+# values are NAVSIM's (reasoned from its code, confirmed by tests/metrics/navsim_reference.py --write-labels).
+
+
+# DAC on a seam. NAVSIM tests each ego corner against each drivable polygon with shapely's strict `contains`
+# (PDMDrivableMap.points_in_polygons), not against their union: a corner exactly on an edge two polygons share lies in
+# neither of them -> non-drivable -> DAC 0.
+def seam_scene(name, description, value, ego, map_):
+    scene(name, description, {"drivable_area_compliance": value}, ego=ego, map_=map_, history=None)
+
+
+seam_scene(
+    "edge_dac_seam_lanes",
+    "Two lanes side by side (y -2..2 and 2..6, no drivable_area: each lane is also a roadblock), the ego at 10 m/s "
+    "with its rear axle at y = 1: its box spans y 0..2 exactly, the left corners lie on the shared edge y = 2 at every "
+    "step. NAVSIM tests each corner against each drivable polygon with a strict contains: a corner on the seam is in "
+    "no polygon -> DAC 0 (in the union of the two lanes it is an interior point).",
+    0.0,
+    ego_const(10.0, y0=1.0),
+    base_map(),
+)
+seam_scene(
+    "edge_dac_seam_lanes_control",
+    "As edge_dac_seam_lanes with the rear axle at y = 0.99: the left corners 1 cm inside lane 0 (y 1.99) -> DAC 1.",
+    1.0,
+    ego_const(10.0, y0=0.99),
+    base_map(),
+)
+# Positions on a 0.25 m grid (2.5 m/s): the front corners (4 m ahead of the rear axle) reach x = 10 exactly at step 24.
+SEAM_EGO = ego_track(0.25 * np.arange(T), v_lon=np.full(T, 2.5))
+seam_scene(
+    "edge_dac_seam_lane_intersection",
+    "A lane (x -100..10, y -2..2) meets an intersection polygon (x 10..60) end to end; the ego drives at 2.5 m/s on a "
+    "0.25 m grid, its front corners at x = 10 exactly at step 24 (x 4 + 0.25 k). On the shared edge a corner is in "
+    "neither polygon (strict contains, polygon by polygon) -> DAC 0.",
+    0.0,
+    SEAM_EGO,
+    {
+        "lanes": [{"polygon": rect(-100, 10, -2, 2), "centerline": [[-100, 0], [10, 0]], "on_route": True}],
+        "intersections": [rect(10, 60, -2, 2)],
+        "route_centerline": ROUTE,
+    },
+)
+SPLIT_AREA = [rect(-100, 10, -2, 10), rect(10, 400, -2, 10)]
+seam_scene(
+    "edge_dac_seam_drivable_area",
+    "An explicit drivable_area in two parts sharing the edge x = 10 (x -100..10 and 10..400, y -2..10); the ego as in "
+    "edge_dac_seam_lane_intersection, its front corners on x = 10 at step 24: in neither part -> DAC 0.",
+    0.0,
+    SEAM_EGO,
+    base_map(drivable_area=SPLIT_AREA),
+)
+seam_scene(
+    "edge_dac_seam_drivable_area_control",
+    "As edge_dac_seam_drivable_area with the ego 1 cm further back (rear axle x = -0.01 + 0.25 k): no corner ever lies "
+    "on the seam (the front corners pass x 9.99 -> 10.24) -> DAC 1.",
+    1.0,
+    ego_track(-0.01 + 0.25 * np.arange(T), v_lon=np.full(T, 2.5)),
+    base_map(drivable_area=SPLIT_AREA),
+)
+
+# Boxes touching at one corner. The ego (heading 0) drives at 2.5 m/s on a 0.25 m grid, its rear axle at x = 0 at
+# step 20 (box x -1..4, y -1..1); a stopped 4 x 2 m object with centre (6, 2) (box x 4..8, y 1..3) exists up to
+# step 20 only: at step 20 the boxes share exactly the point (4, 1). NAVSIM queries with shapely's `intersects`,
+# which counts a touch.
+TOUCH_EGO = ego_track(0.25 * (np.arange(T) - 20), v_lon=np.full(T, 2.5))
+for kind, nc in (("vehicle", 0.0), ("static", 0.5)):
+    scene(
+        f"edge_touch_corner_{kind}",
+        f"A stopped {'vehicle' if kind == 'vehicle' else 'static object'} (4 x 2 m, centre (6, 2), present at steps "
+        "0..20) touches the ego (2.5 m/s, rear axle x = 0 at step 20) at the single point (4, 1) at step 20, and "
+        "nowhere else. NAVSIM's `intersects` counts the touch: "
+        f"the ego moving, the object stopped -> at fault, NC {nc:g} ({'an agent' if nc == 0 else 'a static object'}). "
+        "TTC 0: at step 11 the 0.9 s projection (front-left corner 1.75 + 2.25 = 4) touches the object of step 20 "
+        "at the same point, its centre 13.6 deg off the heading (ahead); so do the 0.6, 0.3 and 0 s projections of "
+        "steps 14, 17 and 20. Every other projection misses the object or meets it at steps where it no longer "
+        "exists: without counting touches NC 1, TTC 1.",
+        {"no_at_fault_collisions": nc, "time_to_collision_within_bound": 0.0},
+        ego=TOUCH_EGO,
+        objects=[obj("touch", 6.0, 2.0, kind=kind, length=4.0, width=2.0, valid=np.arange(T) <= 20)],
+        history=None,
+    )
+
+
+scene(
+    "edge_touch_corner_same_size",
+    "As edge_touch_corner_vehicle with a stopped car of the ego's own size (5 x 2 m, centre (6.5, 2)): the boxes share "
+    "only the point (4, 1) at step 20, their centres 5 m and 2 m apart, so the distance between them squared (29) "
+    "exceeds the sum of their bounding radii squared by rounding alone (hypot(5, 2)^2 = 28.999999999999996). A "
+    "bounding-circle prefilter without slack drops the pair (NC 1, TTC 1); NAVSIM's `intersects` counts the touch: "
+    "the ego moving, the car stopped -> at fault, NC 0; TTC 0 (the 0.9 s projection of step 11 touches it too).",
+    {"no_at_fault_collisions": 0.0, "time_to_collision_within_bound": 0.0},
+    ego=TOUCH_EGO,
+    objects=[obj("touch", 6.5, 2.0, length=5.0, width=2.0, valid=np.arange(T) <= 20)],
+    history=None,
+)
+
+
+# TTC bearing on a rotated road. nuPlan's get_agent_relative_angle is arccos(heading . unit(direction)); for a car
+# exactly on the heading line of a rotated road the dot product can round to 1.0000000000000002: NaN, neither ahead
+# (< 30 deg) nor behind (> 150 deg). TTC then ignores the car for the rest of the frame (outside intersections).
+def rotated(points, angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return [[c * x - s * y, s * x + c * y] for x, y in points]
+
+
+def rotated_map(angle):
+    lanes = [
+        {**lane, "polygon": rotated(lane["polygon"], angle), "centerline": rotated(lane["centerline"], angle)}
+        for lane in (LANE0, LANE1, LANE2)
+    ]
+    return {"lanes": lanes, "route_centerline": rotated(ROUTE, angle)}
+
+
+ROAD_ANGLE = math.atan2(3, 4)  # heading (0.8, 0.6) as floats allow
+for d0, value, how in (
+    (7.3125, 1.0, "rounds to 1.0000000000000002: arccos gives NaN, the car is neither ahead nor behind (and the ego is "
+     "in no intersection, in one lane): TTC ignores it for the rest of the frame -> 1"),
+    (7.25, 0.0, "rounds to 1.0: angle 0, ahead -> TTC 0 (ttc_ahead rotated)"),
+):
+    c, s = math.cos(ROAD_ANGLE), math.sin(ROAD_ANGLE)
+    straight_ego = ego_piecewise(10.0, 4.0, 8.0)
+    scene(
+        f"edge_ttc_heading_line_{'nan' if value else 'ahead'}",
+        "ttc_ahead on a road rotated by atan2(3, 4): the ego (rear axle at the origin at t = 0) brakes at 4 m/s2 from "
+        f"10 to 8 m/s behind a car at 8 m/s on its heading line (centre {d0} m ahead at t = 0, gap {d0 - 6.25} m, "
+        "shrinking to "
+        f"{d0 - 6.75} m: no collision, NC 1). First TTC encounter: step 0, the 0.6 s projection (10 m/s) meets the car "
+        "of step 6; nuPlan's get_agent_relative_angle from the rear axle (the origin) to the car's polygon centroid: "
+        f"the dot product {how}.",
+        {"time_to_collision_within_bound": value, "no_at_fault_collisions": 1.0},
+        ego={**straight_ego, "x": L(c * np.array(straight_ego["x"])), "y": L(s * np.array(straight_ego["x"])),
+             "heading": L(np.full(T, ROAD_ANGLE))},
+        objects=[obj("ahead", d0 * c, d0 * s, vx=8.0 * c, vy=8.0 * s, heading=ROAD_ANGLE)],
+        map_=rotated_map(ROAD_ANGLE),
+        history=None,
+    )
+
+# Bearings at 30 / 150 deg as floats allow. nuPlan compares arccos(...) in radians with np.deg2rad(30) / (150);
+# these placements (found by scanning floats near the line with nuPlan's own functions) compare the other way in
+# degrees, np.degrees(np.arctan2(|cross|, dot)) against 30 / 150.
+for cy, value, nav, deg in (
+    (2.8884833967556984, 0.0, "< deg2rad(30): ahead", ">= 30"),
+    (2.889638097294077, 1.0, ">= deg2rad(30): not ahead", "< 30"),
+):
+    cx = 5.003 if value == 0.0 else 5.005
+    scene(
+        f"edge_ttc_30deg_{'ahead' if value == 0 else 'not_ahead'}",
+        f"Ego at 1 m/s braking at 8 m/s2 (stops after 6.25 cm, front at 4.06); a stopped car across its path "
+        f"front-left, centre ({cx}, {cy!r}) (box x {cx - 0.9:.3f}..{cx + 0.9:.3f}), its centroid 30 deg off the "
+        "heading as floats allow. First TTC encounter: step 0, the 0.3 s projection (front 4.3). nuPlan's angle "
+        f"arccos(dot) {nav} -> TTC {value:g} (in degrees, arctan2(|cross|, dot) {deg}, the other way). "
+        "No contact: NC 1.",
+        {"time_to_collision_within_bound": value, "no_at_fault_collisions": 1.0},
+        ego=decel_track(1.0, 8.0),
+        objects=[obj("side", cx, cy, heading=math.pi / 2)],
+        history=None,
+    )
+# 150 deg: the ego straddles lanes 0 and 1 (rear axle y = 1.5, 2.5 m/s on a 0.25 m grid: x = 2.5 at step 10); a car
+# at 5 m/s from behind-left first touches its rear-left at step 10. Behind (> 150 deg) -> rear collision, not at
+# fault; otherwise a lateral collision, at fault with the ego in two lanes.
+STRADDLE_EGO = ego_track(0.25 * np.arange(T), y=np.full(T, 1.5), v_lon=np.full(T, 2.5))
+for cx, cy, value, nav, deg in (
+    (-0.738, 3.369460171636007, 0.0, "<= deg2rad(150): not behind -> lateral, the ego in two lanes -> at fault",
+     "> 150"),
+    (-0.734, 3.367150770559249, 1.0, "> deg2rad(150): behind -> rear collision, not at fault", "<= 150"),
+):
+    scene(
+        f"edge_nc_150deg_{'lateral' if value == 0 else 'rear'}",
+        "Ego at 2.5 m/s straddling lanes 0 and 1 (rear axle y = 1.5, box y 0.5..2.5: in multiple lanes); a car "
+        f"(4.5 x 1.8) at 5 m/s from behind-left first touches its rear-left corner at step 10 with centre ({cx}, "
+        f"{cy!r}), its centroid 150 deg from the heading (seen from the rear axle (2.5, 1.5)) as floats allow. "
+        f"nuPlan's angle arccos(dot) {nav} -> NC {value:g} (in degrees, arctan2(|cross|, dot) {deg}, the other way).",
+        {"no_at_fault_collisions": value},
+        ego=STRADDLE_EGO,
+        objects=[obj_track("behind", cx + 5.0 * (TIMES - TIMES[10]), np.full(T, 5.0), y=cy)],  # exactly cx at step 10
+        history=None,
+    )
+
+# HC at a rounding half-point: 2.3999999950000004 (just above 2.399999995) rounds to 2.4 itself, but NAVSIM's
+# savgol_filter of the constant gives at most 2.3999999949999995, which np.round(., 8) takes to 2.39999999 < 2.40.
+HALF = 2.3999999950000004
+assert np.round(HALF, 8) == 2.4 and oracle_hc(np.full(N_ALL, HALF))["lon_max"] < 2.4
+hc_scene(
+    "edge_hc_lon_accel_half_point",
+    f"Constant longitudinal acceleration {HALF!r} (past and frame): rounded itself to 8 decimals it is 2.4 "
+    "(not < 2.40), but NAVSIM filters first: scipy's savgol_filter (window 8, order 2) gives 2.3999999949999995 "
+    "at most, which np.round(., 8) takes to 2.39999999 -> HC 1.",
+    1.0,
+    a_lon=np.full(N_ALL, HALF),
+)
+
+
+# Frames with dt other than 0.1 s (T = 4 / dt + 1 states). NAVSIM derives its windows from the interval length:
+# DDC int(1.0 / dt) steps back (slice [t - h : t + 1]), LK ceil(2.0 / dt) consecutive steps, EC an overlap of
+# round(0.5 / dt) states (Python's round: round(2.5) = 2); TTC projects at future indices 0, 3, 6, 9 whatever dt,
+# i.e. 0.9 / 0.1 x dt seconds, and only from the steps that have 9 more; HC interpolates the past at 0.1 s but
+# timestamps the joined sequence dt apart.
+def dt_times(dt):
+    return np.arange(int(round(4.0 / dt)) + 1) * dt
+
+
+for dt, v, value, why in (
+    (0.2, 1.5, 1.0, "6 displacements of 0.3 m = 1.8 m < 2 (11 would hold 3.3 m -> 0.5)"),
+    (0.2, 1.75, 0.5, "6 displacements of 0.35 m = 2.1 m >= 2 (5 would hold 1.75 m -> 1)"),
+    (0.05, 2.0, 0.5, "21 displacements of 0.1 m = 2.1 m >= 2 (11 would hold 1.1 m -> 1)"),
+    (0.5, 1.5, 0.5, "3 displacements of 0.75 m = 2.25 m >= 2 (2 would hold 1.5 m -> 1; all 8 of the frame 6 m -> 0)"),
+):
+    h = int(1.0 / dt)
+    scene(
+        f"edge_dt_{dt:g}_ddc_{v:g}".replace(".", "_"),
+        f"dt = {dt} s ({len(dt_times(dt))} states). Ego drives the wrong way in the oncoming lane at {v} m/s. NAVSIM's "
+        f"DDC window is int(1.0 / dt) = {h} steps back, the slice [t - {h} : t + 1]: {why} -> DDC {value:g}.",
+        {"driving_direction_compliance": value},
+        ego=ego_const(v, x0=50.0, y0=8.0, heading=math.pi, times=dt_times(dt)),
+        history=None,
+        dt=dt,
+    )
+
+
+def lk_ego_dt(dt, offset_steps, offset=0.6):
+    e = ego_const(10.0, times=dt_times(dt))
+    y = np.zeros(len(dt_times(dt)))
+    y[list(offset_steps)] = offset
+    e["y"] = L(y)
+    return e
+
+
+for dt, first, count, value in ((0.2, 5, 10, 0.0), (0.2, 5, 9, 1.0), (0.05, 10, 39, 1.0), (0.05, 10, 40, 0.0)):
+    need = int(np.ceil(2.0 / dt))
+    scene(
+        f"edge_dt_{dt:g}_lk_{count}_steps".replace(".", "_"),
+        f"dt = {dt} s. Ego centre 0.6 m off the centerline for steps {first}..{first + count - 1} "
+        f"({count} consecutive, {count * dt:g} s). NAVSIM needs ceil(2.0 / dt) = {need} consecutive steps -> "
+        f"LK {value:g} (a fixed 20-step window gives {float(count < 20):g}).",
+        {"lane_keeping": value},
+        ego=lk_ego_dt(dt, range(first, first + count)),
+        history=None,
+        dt=dt,
+    )
+
+
+def _sg_dt(y, window, order, deriv, dt):
+    from scipy.signal import savgol_filter
+
+    y = np.asarray(y, float)
+    return np.round(savgol_filter(y, window_length=min(window, len(y)), polyorder=order, deriv=deriv, delta=dt), 8)
+
+
+def oracle_ec_heading(later, earlier, dt):
+    """RMS yaw-rate and yaw-acceleration differences of NAVSIM's EC features for two overlapping heading arrays."""
+    return (float(np.sqrt(np.mean((_sg_dt(later, 5, 2, 1, dt) - _sg_dt(earlier, 5, 2, 1, dt)) ** 2))),
+            float(np.sqrt(np.mean((_sg_dt(later, 5, 2, 2, dt) - _sg_dt(earlier, 5, 2, 2, dt)) ** 2))))
+
+
+def weave(dt, start, n, v=5.0):
+    """Ego weaving (heading 0.2 sin(2 pi t / 2 s)) at v, sampled at steps start .. start + n - 1 of a dt grid."""
+    t = (start + np.arange(n)) * dt
+    heading = 0.2 * np.sin(math.pi * t)
+    return ego_track(v * t, heading=heading, v_lon=np.full(n, v))
+
+
+for dt in (0.2, 0.25):
+    n = len(dt_times(dt))
+    overlap = round(0.5 / dt)
+    later, earlier = weave(dt, overlap, n), weave(dt, 0, n)  # later[k] = earlier[k + overlap]
+    assert later["heading"][:-overlap] == earlier["heading"][overlap:]
+    shifted = oracle_ec_heading(np.array(later["heading"][:-5]), np.array(earlier["heading"][5:]), dt)
+    shifted3 = oracle_ec_heading(np.array(later["heading"][:-3]), np.array(earlier["heading"][3:]), dt)
+    assert min(shifted) > 0.1 and min(shifted3) > 0.1
+    scene(
+        f"edge_dt_{dt:g}_ec_overlap".replace(".", "_"),
+        f"dt = {dt} s. A weaving ego (heading 0.2 sin(pi t)) and its partner planned 0.5 s earlier, the later plan "
+        f"equal to the earlier one {overlap} steps on. NAVSIM overlaps round(0.5 / dt) = round({0.5 / dt:g}) = "
+        f"{overlap} states (Python's round): the compared states are identical -> EC 1. Overlapping 5 states "
+        f"(0.1 s frames) gives yaw-rate / yaw-acceleration RMS {shifted[0]:.3f} / {shifted[1]:.3f}, 3 states "
+        f"{shifted3[0]:.3f} / {shifted3[1]:.3f} (bounds 0.1) -> 0.",
+        {"two_frame_extended_comfort": 1.0},
+        ego=later,
+        history=None,
+        partner={"ego": earlier, "earlier": True},
+        dt=dt,
+    )
+
+# HC at dt = 0.2 s: the past (interpolated at 0.1 s) is timestamped 0.2 s apart, so its yaw rate looks half as fast.
+HC_DT = 0.2
+_turn_end = -0.5  # the past's 1.2 rad/s turn ends at t = -0.5 s; straight at 3 m/s from there on
+_past_heading = np.minimum(1.2 * (PAST_TIMES - _turn_end), 0.0)
+_fine = np.linspace(-1.5, 0.0, 1501)
+_fine_heading = np.minimum(1.2 * (_fine - _turn_end), 0.0)
+_fine_x = np.r_[0.0, np.cumsum(3.0 * np.cos(_fine_heading[:-1]) * np.diff(_fine))]
+_fine_y = np.r_[0.0, np.cumsum(3.0 * np.sin(_fine_heading[:-1]) * np.diff(_fine))]
+_knot_idx = [0, 500, 1000, 1500]
+hc_turn_past = ego_track(
+    _fine_x[_knot_idx] - _fine_x[-1], _fine_y[_knot_idx] - _fine_y[-1], _past_heading, np.full(4, 3.0)
+)
+_seen = np.r_[np.interp(PAST_QUERY, PAST_TIMES, _past_heading), np.zeros(len(dt_times(HC_DT)))]  # what NAVSIM joins
+_rate, _acc = np.abs(_sg_dt(_seen, 5, 2, 1, HC_DT)).max(), np.abs(_sg_dt(_seen, 5, 3, 2, HC_DT)).max()
+assert _rate < 0.95 and _acc < 1.93 and np.abs(_sg_dt(_seen, 5, 2, 1, 0.1)).max() >= 0.95
+scene(
+    "edge_dt_0_2_hc_past_turn",
+    "dt = 0.2 s. The 2 Hz past ends a 1.2 rad/s turn at t = -0.5 s (heading -1.2, -0.6, 0, 0 at t = -1.5, -1, -0.5, "
+    "0), then the ego drives straight at 3 m/s. NAVSIM interpolates the past at 0.1 s (t = -1.5 .. -0.2) but "
+    "timestamps the joined sequence dt = 0.2 s apart: the past's heading rises 0.12 rad per 0.2 s, a filtered yaw rate "
+    f"of at most {_rate:.2f} < 0.95, yaw acceleration at most {_acc:.2f} < 1.93 -> HC 1 (at the true 0.1 s spacing "
+    "the past's rate is 1.2 -> 0).",
+    {"history_comfort": 1.0},
+    ego=ego_const(3.0, times=dt_times(HC_DT)),
+    history=hc_turn_past,
+    dt=HC_DT,
+)
+
+
+def braking(v0, decel, times):
+    tt = np.minimum(times, v0 / decel)
+    return ego_track(v0 * tt - 0.5 * decel * tt**2, v_lon=np.maximum(v0 - decel * times, 0.0),
+                     a_lon=np.where(times < v0 / decel, -decel, 0.0))
+
+
+scene(
+    "edge_dt_0_2_ttc_long_projection",
+    "dt = 0.2 s. Ego at 10 m/s brakes at 8 m/s2 (stops after 6.25 m, front at 10.25) behind a stopped car whose rear "
+    "is 13 m ahead of its front (rear x 17). NAVSIM projects at future indices 0, 3, 6, 9 whatever dt: 0, 0.6, 1.2, "
+    "1.8 s here; from step 0 the 1.8 s projection (18 m) meets the car ahead -> TTC 0 (a 0.9 s look-ahead, 9 m, "
+    "would not: 1). No contact: NC 1.",
+    {"time_to_collision_within_bound": 0.0, "no_at_fault_collisions": 1.0},
+    ego=braking(10.0, 8.0, dt_times(0.2)),
+    objects=[obj("stopped", 19.25, 0.0, times=dt_times(0.2))],
+    history=None,
+    dt=0.2,
+)
+scene(
+    "edge_dt_0_5_ttc_not_evaluated",
+    "dt = 0.5 s (9 states). Ego at 10 m/s brakes to 8 m/s in the first step behind a car at 8 m/s whose rear is 1 m "
+    "ahead of its front (the gap shrinks to 0.5 m; as ttc_ahead, which gives TTC 0 at 0.1 s). NAVSIM evaluates TTC "
+    "only from the steps with 9 more after them (num_poses - 9 = -1 here): none -> TTC 1. No contact: NC 1.",
+    {"time_to_collision_within_bound": 1.0, "no_at_fault_collisions": 1.0},
+    ego=ego_track(np.array([0.0, 4.5, 8.5, 12.5, 16.5, 20.5, 24.5, 28.5, 32.5]), v_lon=np.r_[10.0, np.full(8, 8.0)],
+                  a_lon=np.r_[-4.0, np.zeros(8)]),
+    objects=[obj("lead", 7.25, 0.0, vx=8.0, times=dt_times(0.5))],
+    history=None,
+    dt=0.5,
+)
+
+# Dimensions given once. NAVSIM scores every proposal of a frame (the PDM-Closed reference, the agent, the human)
+# with the one vehicle of the scorer: a reference or human block without dimension keys has the ego's dimensions.
+SMALL = {"length": 4.0, "width": 1.5, "rear_axle_to_center": 1.0}  # front bumper 3.0 m ahead of the rear axle
+small_agent = {**ego_const(5.0, y0=4.0), **SMALL}
+scene(
+    "edge_dims_reference",
+    "Ego 4.0 x 1.5 m (rear axle 1.0 m behind the centre: front 3.0 m ahead) in lane 1 at 5 m/s (20 m). The reference "
+    "(no dimension keys) drives lane 0 at 10 m/s to x = 40, where a stopped car's rear is at 43.5: with the ego's box "
+    "its front stops at 43.0 (NC 1, 40 m) -> EP 20 / 40 = 0.5; a default 5 x 2 m box (front 4.0 ahead, 44.0) would "
+    "hit the car (NC 0) and leave the agent's own 20 m as the maximum -> EP 1.",
+    {"ego_progress": 0.5, "no_at_fault_collisions": 1.0},
+    ego=small_agent,
+    objects=[obj("parked", 45.75, 0.0)],
+    reference={"ego": ego_const(10.0)},
+    history=None,
+)
+small_agent = {**ego_const(10.0), **SMALL}
+scene(
+    "edge_dims_human",
+    "Ego 4.0 x 1.5 m (front 3.0 m ahead of the rear axle) at 10 m/s into a stopped car (rear x 27.75): NC 0. The "
+    "human (no dimension keys) drives at 6.0625 m/s to x = 24.25: with the ego's box its front ends at 27.25, 0.5 m "
+    "short of the car -> human NC 1, the agent's NC 0 stays (filtered 0); a default 5 x 2 m box (front 28.25) would "
+    "touch the car at the last step -> human NC 0 -> filtered 1.",
+    {"raw": {"no_at_fault_collisions": 0.0}, "filtered": {"no_at_fault_collisions": 0.0}},
+    ego=small_agent,
+    objects=[obj("parked", 30.0, 0.0)],
+    human={"ego": ego_const(6.0625)},
+    history=None,
 )
 
 

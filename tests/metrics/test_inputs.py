@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import shapely
 from metric_helpers import T, const_ego, objects_from, straight_map
 from simdrive.metrics import EgoStates, FrameInputs, InputError, MapGeometry, Objects, Reference
 
@@ -86,6 +87,9 @@ def test_reference_refuses_bad_values():
         Reference(progress=1.0, multiplicative=float("nan"))
 
 
-def test_default_drivable_area_is_union_of_lanes_and_intersections():
+def test_default_drivable_area_is_the_lanes_and_intersections_each_on_its_own():
+    """DAC tests each polygon separately, as NAVSIM does (a corner on a shared edge is in none of them)."""
     m = straight_map(n_lanes=1, intersections=[[[10, 2], [20, 2], [20, 8], [10, 8]]])
-    assert m.geometry["drivable"].area == pytest.approx(500 * 4 + 10 * 6)
+    polygons = m.geometry["drivable_polygons"]
+    assert len(polygons) == 2
+    assert shapely.union_all(polygons).area == pytest.approx(500 * 4 + 10 * 6)

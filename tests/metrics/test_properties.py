@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 import shapely
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from metric_helpers import DT, T
 from simdrive.metrics import EgoStates, FrameInputs, MapGeometry, Objects, Reference, score_frame
 from simdrive.metrics.comfort import _filter
-from simdrive.metrics.geometry import convex_intersect
+from simdrive.metrics.geometry import boxes_intersect, convex_intersect
 from simdrive.metrics.inputs import box_corners
 
 SETTINGS = settings(max_examples=40, deadline=None)
@@ -217,34 +217,76 @@ def boxes(draw):
 
 @settings(max_examples=300, deadline=None)
 @given(boxes(), boxes())
-def test_separating_axis_matches_shapely(a, b):
+def test_separating_axis_prefilter_never_drops_a_contact(a, b):
+    """The separating-axis test with its tolerance keeps every pair GEOS says intersects (touches included), and
+    separates pairs clearly apart; boxes_intersect then gives exactly GEOS's answer."""
     ca = box_corners(a[0][None], np.array([a[1]]), np.array([a[2]]), np.array([a[3]]))[0]
     cb = box_corners(b[0][None], np.array([b[1]]), np.array([b[2]]), np.array([b[3]]))[0]
     pa, pb = shapely.Polygon(ca), shapely.Polygon(cb)
-    if pa.distance(pb) < 1e-9 and not pa.intersects(pb):
-        return  # touching within rounding: either answer is right
-    if pa.intersects(pb) and pa.intersection(pb).area < 1e-12 and pa.distance(pb) == 0:
-        return
-    assert bool(convex_intersect(ca, cb)) == pa.intersects(pb)
+    if pa.intersects(pb):
+        assert bool(convex_intersect(ca, cb, tolerance=1e-6))
+    elif pa.distance(pb) > 1e-3:
+        assert not bool(convex_intersect(ca, cb, tolerance=1e-6))
+    assert bool(boxes_intersect(ca, cb)) == pa.intersects(pb)
 
 
-@settings(max_examples=50, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(8, 60))
-def test_cached_savgol_operator_equals_scipy(seed, n):
+@settings(max_examples=100, deadline=None)
+@given(st.integers(-40, 40), st.integers(-40, 40), st.sampled_from([0.0, math.pi / 2, math.pi, -math.pi / 2]),
+       st.integers(2, 20), st.integers(2, 10), st.sampled_from([0, 1, 2, 3]))
+def test_boxes_touching_at_a_corner_on_a_grid_intersect(i, j, heading, length_q, width_q, corner):
+    """Two boxes on a 0.25 m grid that share exactly one corner point count as intersecting (NAVSIM's GEOS
+    query does), however the bounding-circle prefilter rounds."""
+    from simdrive.metrics.context import FrameContext
+
+    length, width = 0.25 * length_q, 0.25 * width_q
+    ego = EgoStates(x=np.full(T, 0.25 * i), y=np.full(T, 0.25 * j), heading=np.full(T, heading), v_lon=np.ones(T),
+                    length=4.0, width=2.0, rear_axle_to_center=1.5)
+    touch = box_corners(ego.center[:1], ego.heading[:1], np.array([4.0]), np.array([2.0]))[0, corner]
+    sign = np.sign(touch - ego.center[0])  # the object lies diagonally beyond that corner
+    center = touch + sign * np.array([length, width]) / 2.0
+    objects = Objects(*(np.full((T, 1), v) for v in (center[0], center[1], 0.0, length, width, 0.0, 0.0)),
+                      valid=np.ones((T, 1), bool), ids=("o",), types=("vehicle",))
+    world = MapGeometry(lanes=LANES, centerlines=CENTERLINES, lane_on_route=[True] * 3, route_centerline=[[-200, 0],
+                                                                                                      [400, 0]])
+    hits = FrameContext(FrameInputs(ego=ego, objects=objects, map=world)).collision_hits
+    corners = ego.corners()[0]
+    other = box_corners(center[None], np.zeros(1), np.array([length]), np.array([width]))[0]
+    assume(shapely.Polygon(corners).intersects(shapely.Polygon(other)))  # rotated, the corners may round apart
+    assert hits.all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(5, 90), st.integers(1, 3), st.sampled_from([0.05, 0.1, 0.2, 0.5]),
+       st.sampled_from(["noise", "half_points", "constant_half_point", "ramp"]))
+def test_comfort_filter_equals_scipys_savgol_filter_bit_for_bit(seed, n, rows, dt, kind):
+    """The comfort filters give what scipy's savgol_filter gives on the same (batch, time) array, rounded to 8
+    decimals, exactly (no tolerance: the rounding is where a bound is decided), also on signals built to sit on
+    the rounding half-points, where the fast operator alone would round the other way."""
     from scipy.signal import savgol_filter
 
-    y = np.random.default_rng(seed).normal(size=n) * 3.0
+    rng = np.random.default_rng(seed)
+    if kind == "noise":
+        y = rng.normal(size=(rows, n)) * 3.0
+    elif kind == "half_points":  # values k * 1e-8 + 5e-9: every one a half-point of the 8 decimals
+        y = (rng.integers(-400_000_000, 400_000_000, size=(rows, n)) + 0.5) * 1e-8
+    elif kind == "constant_half_point":
+        y = np.full((rows, n), 2.3999999950000004)
+    else:
+        y = np.round(np.cumsum(rng.normal(size=(rows, n)), axis=-1), 2) + 0.000000005
     for window, order, deriv in ((8, 2, 0), (15, 2, 1), (5, 2, 1), (5, 3, 2), (5, 2, 2)):
         w = min(window, n)
-        expected = np.round(savgol_filter(y, window_length=w, polyorder=order, deriv=deriv, delta=DT), 8)
-        assert np.array_equal(_filter(y, window, order, deriv, DT), expected)
+        if order >= w:
+            continue
+        kwargs = {"deriv": deriv, "delta": dt} if deriv else {}
+        expected = np.round(savgol_filter(y, window_length=w, polyorder=order, axis=-1, **kwargs), 8)
+        assert np.array_equal(_filter(y, window, order, deriv, dt), expected)
 
 
 @SETTINGS
 @given(seed=st.integers(0, 2**31 - 1), spread=st.floats(0.1, 60.0), bend=st.floats(-30.0, 30.0))
-def test_lane_keeping_s_clipped_deviation_equals_the_full_distance_where_it_can_matter(seed, spread, bend):
-    """The deviation is measured to the route clipped around the ego: exact below EXACT_WITHIN_M, at least that
-    beyond it, so no threshold below it (LK's 0.5 m) can tell the difference."""
+def test_lane_keeping_s_near_deviation_equals_the_full_distance_where_it_can_matter(seed, spread, bend):
+    """The deviation is measured to the route's segments near the ego: bit for bit the distance to the whole line
+    below EXACT_WITHIN_M, at least that beyond it, so no threshold below it (LK's 0.5 m) can tell the difference."""
     from simdrive.metrics.context import FrameContext
     from simdrive.metrics.lanes import EXACT_WITHIN_M, centerline_deviation
 
@@ -256,7 +298,7 @@ def test_lane_keeping_s_clipped_deviation_equals_the_full_distance_where_it_can_
     world = MapGeometry(lanes=LANES, centerlines=CENTERLINES, lane_on_route=[True] * 3, route_centerline=route)
     ctx = FrameContext(FrameInputs(ego=ego, objects=Objects.empty(T), map=world))
     exact = shapely.distance(shapely.LineString(route), shapely.points(ctx.ego_center))
-    clipped = centerline_deviation(ctx)
+    measured = centerline_deviation(ctx)
     near = exact < EXACT_WITHIN_M
-    np.testing.assert_allclose(clipped[near], exact[near], atol=1e-9)
-    assert np.all(clipped[~near] >= EXACT_WITHIN_M - 1e-9)
+    np.testing.assert_array_equal(measured[near], exact[near])
+    assert np.all(measured[~near] >= EXACT_WITHIN_M - 1e-9)

@@ -219,3 +219,62 @@ def test_input_that_used_to_crash_gets_a_field_error(tmp_path):
         path.write_text(json.dumps(scene))
         with pytest.raises(SceneFileError, match=message):
             load_scene(path)
+
+
+@pytest.mark.parametrize("ident", ["red_light", "red_light_3", "my_red_light_car"])
+def test_object_id_that_navsim_reads_as_a_red_light_refused(capsys, tmp_path, ident):
+    """NAVSIM skips any token containing 'red_light' in NC and TTC and counts one starting with it as a red light
+    in TLC: such an id is refused by name, not scored as something else."""
+    data = json.loads((GOLDEN / "nc_front.json").read_text())
+    data["objects"][0]["id"] = ident
+    line = _error(capsys, tmp_path, data)
+    assert "field 'objects[0].id'" in line and "red_light" in line and "rename" in line
+
+
+def test_blocks_without_dimensions_score_with_the_ego_s_vehicle(tmp_path):
+    """NAVSIM scores the reference, the agent and the human with one vehicle: a block that omits the dimensions
+    gets the ego's, not the 5 x 2 m default."""
+    from simdrive.metrics.scene_file import load_scene
+
+    data = json.loads((GOLDEN / "hf_nc.json").read_text())
+    data["ego"].update(length=4.0, width=1.5, rear_axle_to_center=1.0)
+    for block in ("human", "reference", "partner"):
+        if block in data:
+            for key in ("length", "width", "rear_axle_to_center"):
+                data[block]["ego"].pop(key, None)
+    scene = load_scene(write(tmp_path, data))
+    assert (scene.human.ego.length, scene.human.ego.width, scene.human.ego.rear_axle_to_center) == (4.0, 1.5, 1.0)
+
+
+@pytest.mark.parametrize("block", ["human", "history"])
+def test_block_with_other_dimensions_refused(capsys, tmp_path, block):
+    data = json.loads((GOLDEN / "hf_nc.json").read_text())
+    target = data[block]["ego"] if block == "human" else data[block]
+    target["length"] = 4.2
+    field = "human.ego.length" if block == "human" else "history.length"
+    line = _error(capsys, tmp_path, data)
+    assert f"field '{field}'" in line and "one vehicle" in line
+
+
+def test_ten_hz_history_without_its_spacing_refused(capsys, tmp_path):
+    """A 10 Hz past (16 states) without history_dt would be read as 2 Hz: refused, naming the field; with
+    history_dt 0.1 it is accepted."""
+    data = json.loads((GOLDEN / "ec_no_partner.json").read_text())
+    v = data["ego"]["v_lon"][0]
+    times = [round(-1.5 + 0.1 * i, 10) for i in range(16)]
+    data["history"] = {"x": [v * t for t in times], "y": [0.0] * 16, "heading": [0.0] * 16, "v_lon": [v] * 16}
+    data.pop("history_dt", None)
+    assert "field 'history': 16 states without 'history_dt'" in _error(capsys, tmp_path, data)
+    data["history_dt"] = 0.1
+    assert main([write(tmp_path, data)]) == 0
+
+
+def test_history_whose_spacing_contradicts_its_speeds_refused(capsys, tmp_path):
+    """Four states 0.1 s apart in position but declared 0.5 s apart: the speeds say 5x the distance."""
+    data = json.loads((GOLDEN / "ec_no_partner.json").read_text())
+    v = 10.0
+    data["history"] = {"x": [v * t for t in (-0.3, -0.2, -0.1, 0.0)], "y": [0.0] * 4, "heading": [0.0] * 4,
+                       "v_lon": [v] * 4}
+    data["history_dt"] = 0.5
+    line = _error(capsys, tmp_path, data)
+    assert "field 'history': states 0 and 1 are 1 m apart" in line and "give 5 m" in line
