@@ -270,7 +270,7 @@ def runs(tmp_path):
 
 
 def test_leaderboard_ranks_by_epdms_within_split_and_merges(runs):
-    df = leaderboard(runs)
+    df = leaderboard(runs, allow_mixed=True)
     assert list(df.columns) == list(LEADERBOARD_COLUMNS)
     assert list(zip(df["split"], df["agent"], df["rank"], strict=True)) == [
         ("navtest", "cv", 1),
@@ -289,16 +289,33 @@ def test_leaderboard_ranks_by_epdms_within_split_and_merges(runs):
 
 
 def test_leaderboard_rejects_two_runs_of_one_entry(tmp_path, runs):
-    again = write_run(tmp_path / "more", "cv", [scene("a", "highway")], agent="cv")
+    again = write_run(tmp_path / "more", "cv", [scene("a", "highway"), scene("b", "highway")], agent="cv")
     with pytest.raises(ReportError, match="two runs"):
         leaderboard([runs[0], again])
-    other = write_run(tmp_path / "more", "cl", [scene("a", "highway")], agent="cv", protocol="closed-loop")
-    assert len(leaderboard([runs[0], other])) == 2
+
+
+def test_leaderboard_refuses_runs_that_do_not_compare_unless_mixed_is_allowed(tmp_path, runs, capsys):
+    """Other protocols, splits or scene sets in one ranked table are refused, naming both runs; --allow-mixed ranks
+    each split x protocol on its own."""
+    closed = write_run(tmp_path / "more", "cl", [scene("a", "highway"), scene("b", "highway")], agent="cv",
+                       protocol="closed-loop")
+    subset = write_run(tmp_path / "more", "pdm4", [scene("a", "highway", 1.0)], agent="pdm_closed")
+    with pytest.raises(ReportError, match="different protocols"):
+        leaderboard([runs[0], closed])
+    with pytest.raises(ReportError, match="different splits"):
+        leaderboard([runs[0], runs[3]])
+    with pytest.raises(ReportError, match=r"scored different scenes \(2 and 1, 1 in common\)"):
+        leaderboard([runs[0], subset])
+    assert leaderboard_main([str(runs[0]), str(subset)]) == 2
+    assert "--allow-mixed" in capsys.readouterr().err
+    df = leaderboard([runs[0], closed, runs[1]], allow_mixed=True)
+    assert sorted(zip(df["protocol"], df["agent"], df["rank"], strict=True)) == [
+        ("closed-loop", "cv", 1), ("two-stage", "cv", 2), ("two-stage", "pdm_closed", 1)]
 
 
 def test_write_leaderboard_is_deterministic(tmp_path, runs):
-    write_leaderboard(runs, tmp_path / "a" / "board")
-    write_leaderboard(list(reversed(runs)), tmp_path / "b" / "board")
+    write_leaderboard(runs, tmp_path / "a" / "board", allow_mixed=True)
+    write_leaderboard(list(reversed(runs)), tmp_path / "b" / "board", allow_mixed=True)
     for ext in ("csv", "md"):
         assert (tmp_path / "a" / f"board.{ext}").read_bytes() == (tmp_path / "b" / f"board.{ext}").read_bytes()
     text = (tmp_path / "a" / "board.csv").read_text()
@@ -307,7 +324,7 @@ def test_write_leaderboard_is_deterministic(tmp_path, runs):
 
 
 def test_leaderboard_main_prints_and_writes(tmp_path, runs, capsys):
-    assert leaderboard_main([str(r) for r in runs] + ["--out", str(tmp_path / "lb")]) == 0
+    assert leaderboard_main([str(r) for r in runs] + ["--out", str(tmp_path / "lb"), "--allow-mixed"]) == 0
     out = capsys.readouterr().out
     assert out == (tmp_path / "lb.md").read_text()
     assert "| Rank |" in out and "pdm_closed" in out and "1/2" in out
@@ -321,7 +338,7 @@ def test_leaderboard_main_errors_on_missing_metadata(tmp_path, runs, capsys):
 
 
 def test_leaderboard_intervals_of_the_three_scores(runs):
-    df = leaderboard(runs)
+    df = leaderboard(runs, allow_mixed=True)
     assert list(df.columns[-len(INTERVAL_COLUMNS):]) == list(INTERVAL_COLUMNS)
     human = df[df["agent"] == "human"].iloc[0]
     scenes = [scene("a", "highway", 0.8), scene("b", "merge", 0.9)]  # as the fixture's human run
@@ -335,7 +352,7 @@ def test_leaderboard_intervals_of_the_three_scores(runs):
 
 
 def test_leaderboard_markdown_shows_the_intervals(tmp_path, runs):
-    df = write_leaderboard(runs, tmp_path / "board")
+    df = write_leaderboard(runs, tmp_path / "board", allow_mixed=True)
     cells = table_cells((tmp_path / "board.md").read_text())
     pdm = next(row for row in cells if row[1] == "navtest-mini" and row[2] == "pdm_closed")
     entry = df[(df["split"] == "navtest-mini") & (df["agent"] == "pdm_closed")].iloc[0]
@@ -459,7 +476,7 @@ def test_compare_takes_exactly_two_runs_and_nothing_else(tmp_path, mixed_scenes,
 
 
 def test_regress_catches_a_planted_drop(tmp_path, runs, capsys):
-    write_leaderboard(runs, tmp_path / "base")
+    write_leaderboard(runs, tmp_path / "base", allow_mixed=True)
     board = pd.read_csv(tmp_path / "base.csv")
     row = (board["agent"] == "human") & (board["split"] == "navtest-mini")
     board.loc[row, "ego_progress_stage_one"] -= 0.05
@@ -477,8 +494,31 @@ def test_regress_catches_a_planted_drop(tmp_path, runs, capsys):
     assert capsys.readouterr().out.startswith("OK:")
 
 
+def test_regress_fails_when_a_score_is_missing_from_either_side(tmp_path, runs, capsys):
+    """A baseline without the EPDMS columns used to pass whatever the candidate's EPDMS did (0.72 -> 0.90)."""
+    write_leaderboard(runs, tmp_path / "full", allow_mixed=True)
+    board = pd.read_csv(tmp_path / "full.csv")
+    board.drop(columns=["extended_pdm_score_combined"]).to_csv(tmp_path / "base.csv", index=False)
+    board["extended_pdm_score_combined"] += 0.18
+    board.to_csv(tmp_path / "cand.csv", index=False)
+    assert regress_main(["--baseline", str(tmp_path / "base.csv"), "--candidate", str(tmp_path / "cand.csv")]) == 1
+    out = capsys.readouterr().out
+    assert "extended_pdm_score_combined" in out and "missing in baseline" in out
+    assert regress_main(["--baseline", str(tmp_path / "full.csv"), "--candidate", str(tmp_path / "base.csv")]) == 1
+    assert "missing column" in capsys.readouterr().out
+
+
+def test_regress_refuses_an_unknown_column(tmp_path, runs, capsys):
+    write_leaderboard(runs, tmp_path / "base", allow_mixed=True)
+    board = pd.read_csv(tmp_path / "base.csv").rename(columns={"ego_progress_stage_one": "ego_progres_stage_one"})
+    board.to_csv(tmp_path / "cand.csv", index=False)
+    assert regress_main(["--baseline", str(tmp_path / "base.csv"), "--candidate", str(tmp_path / "cand.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "cand.csv: unknown column 'ego_progres_stage_one'" in err and len(err.strip().splitlines()) == 1
+
+
 def test_regress_passes_within_tolerance(tmp_path, runs, capsys):
-    base = leaderboard(runs)
+    base = leaderboard(runs, allow_mixed=True)
     cand = base.copy()
     cand["extended_pdm_score_combined"] += 0.009
     assert compare(base, cand, 0.01) == []
@@ -491,8 +531,8 @@ def test_regress_passes_within_tolerance(tmp_path, runs, capsys):
 
 
 def test_regress_reports_a_missing_agent(tmp_path, runs, capsys):
-    write_leaderboard(runs, tmp_path / "base")
-    write_leaderboard([r for r in runs if r.name != "human"], tmp_path / "cand")
+    write_leaderboard(runs, tmp_path / "base", allow_mixed=True)
+    write_leaderboard([r for r in runs if r.name != "human"], tmp_path / "cand", allow_mixed=True)
     code = regress_main(["--baseline", str(tmp_path / "base.csv"), "--candidate", str(tmp_path / "cand.csv")])
     out = capsys.readouterr().out
     assert code == 1
@@ -505,7 +545,7 @@ def test_regress_reports_a_missing_agent(tmp_path, runs, capsys):
 
 
 def test_nan_equals_nan_but_not_a_number(runs):
-    base = leaderboard(runs)
+    base = leaderboard(runs, allow_mixed=True)
     assert base["two_frame_extended_comfort_stage_two"].isna().all()
     assert compare(base, base.copy(), 0.0) == []
     cand = base.copy()
@@ -517,7 +557,7 @@ def test_nan_equals_nan_but_not_a_number(runs):
 
 
 def test_regress_flags_changed_scene_counts(runs):
-    base = leaderboard(runs)
+    base = leaderboard(runs, allow_mixed=True)
     cand = base.copy()
     cand.loc[2, "valid_scenes"] = cand.loc[2, "valid_scenes"] - 1
     diffs = compare(base, cand, 0.01)
@@ -525,7 +565,7 @@ def test_regress_flags_changed_scene_counts(runs):
 
 
 def test_leaderboard_csv_round_trips_into_regress(tmp_path, runs, capsys):
-    df = write_leaderboard(runs, tmp_path / "board")
+    df = write_leaderboard(runs, tmp_path / "board", allow_mixed=True)
     assert compare(df, read_leaderboard(tmp_path / "board.csv"), 0.0) == []
     assert regress_main(["--baseline", str(tmp_path / "board.csv"), "--candidate", str(tmp_path / "board.csv"),
                          "--tolerance", "0"]) == 0
@@ -543,7 +583,7 @@ def test_leaderboard_csv_round_trips_into_regress(tmp_path, runs, capsys):
 
 
 def test_regress_reads_leaderboards_with_and_without_interval_columns(tmp_path, runs, capsys):
-    write_leaderboard(runs, tmp_path / "new")
+    write_leaderboard(runs, tmp_path / "new", allow_mixed=True)
     pd.read_csv(tmp_path / "new.csv").drop(columns=list(INTERVAL_COLUMNS)).to_csv(tmp_path / "old.csv", index=False)
     for baseline, candidate in (("old", "new"), ("new", "old"), ("new", "new")):
         assert regress_main(["--baseline", str(tmp_path / f"{baseline}.csv"),
@@ -564,7 +604,7 @@ def test_regress_report_against_report_detects_drop(tmp_path):
 
 
 def test_regress_rejects_bad_input(tmp_path, runs, capsys):
-    write_leaderboard(runs, tmp_path / "board")
+    write_leaderboard(runs, tmp_path / "board", allow_mixed=True)
     with pytest.raises(SystemExit) as exc:
         regress_main(["--baseline", str(tmp_path / "board.csv"), "--candidate", str(tmp_path / "board.csv"),
                       "--tolerance", "-1"])
@@ -574,7 +614,7 @@ def test_regress_rejects_bad_input(tmp_path, runs, capsys):
 
 
 def test_regress_rejects_a_baseline_that_compares_nothing(tmp_path, runs, capsys):
-    write_leaderboard(runs, tmp_path / "board")
+    write_leaderboard(runs, tmp_path / "board", allow_mixed=True)
     board = tmp_path / "board.csv"
     header_only = tmp_path / "header_only.csv"
     header_only.write_text(board.read_text(encoding="utf-8").splitlines()[0] + "\n", encoding="utf-8")
@@ -589,7 +629,7 @@ def test_regress_rejects_a_baseline_that_compares_nothing(tmp_path, runs, capsys
 
 
 def test_regress_reports_a_malformed_cell(tmp_path, runs, capsys):
-    write_leaderboard(runs, tmp_path / "board")
+    write_leaderboard(runs, tmp_path / "board", allow_mixed=True)
     board = pd.read_csv(tmp_path / "board.csv", dtype=str, keep_default_na=False)
     row = board.index[board["agent"] == "human"][0]
     for column in ("extended_pdm_score_combined", "valid_scenes"):

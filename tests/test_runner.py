@@ -643,6 +643,60 @@ def test_agent_arguments_reach_the_constructor_and_the_record(split, cache_root,
     assert full.evaluated == 3
 
 
+PLANNER = """
+import json
+from pathlib import Path
+
+import numpy as np
+from simdrive.agents.base import Agent
+from simdrive.types import Trajectory
+
+from {package}.helper import SCALE
+
+
+class Planner(Agent):
+    inputs = frozenset({{"ego_history"}})
+
+    def __init__(self):
+        self.gain = json.loads((Path(__file__).parent / "weights.json").read_text())["gain"]  # a default path
+
+    def plan(self, observation):
+        speed = SCALE * self.gain * float(observation["ego_history"][-1, 3])
+        return Trajectory(np.c_[speed * 0.5 * np.arange(1, 9), np.zeros(8), np.zeros(8)])
+"""
+
+
+def test_resume_redoes_scenes_when_a_helper_module_or_a_default_checkpoint_changes(split, cache_root, tmp_path,
+                                                                                   monkeypatch):
+    """The agent's identity covers its whole package: a helper module it imports and the weights it reads from a
+    default path (no argument names them). Unchanged, `--resume` keeps every scene; changed, it redoes them."""
+    package = tmp_path / "own_agent_pkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "planner.py").write_text(PLANNER.format(package=package.name))
+    (package / "helper.py").write_text("SCALE = 1.0\n")
+    (package / "weights.json").write_text('{"gain": 1.0}')
+    monkeypatch.syspath_prepend(str(tmp_path))  # forked workers inherit it
+    agent, out = f"{package.name}.planner:Planner", tmp_path / "run"
+
+    def redone(**kwargs) -> int:  # how many scene results the run wrote anew
+        before = {p.name: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")}
+        _evaluate(agent, split, cache_root, out, **kwargs)
+        return sum(before.get(p.name) != p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json"))
+
+    out.mkdir()
+    (out / "scenes").mkdir()
+    assert redone() == 3
+    assert redone(resume=True) == 0
+    (package / "helper.py").write_text("SCALE = 1.0  # the same value, another file\n")
+    assert redone(resume=True) == 3
+    assert redone(resume=True) == 0
+    (package / "weights.json").write_text('{"gain": 1.0, "retrained": true}')
+    assert redone(resume=True) == 3
+    tree = json.loads((out / "metadata.json").read_text())["identity"]["agent_tree"]
+    assert tree["root"] == package.name and tree["files"] == 4
+
+
 def test_a_subset_of_a_split_file_runs_under_runs_and_shares_the_splits_cache(split, cache_root, tmp_path,
                                                                               monkeypatch):
     from simdrive.eval.cache import cache_dir

@@ -311,9 +311,46 @@ def _agent_package(cls) -> dict:
     return {"name": names[0], "version": version(names[0])} if names else {}
 
 
+def _is_library(path: Path) -> bool:
+    """Whether `path` belongs to the interpreter or an installed library (versioned by `_versions`, not hashed)."""
+    roots = {Path(p).resolve() for p in (sys.prefix, sys.base_prefix, sys.exec_prefix)}
+    return any(part in ("site-packages", "dist-packages") for part in path.parts) or any(
+        root in path.parents for root in roots if root != Path("/"))
+
+
+def agent_tree(cls) -> dict:
+    """Digest of every file the agent's plans may depend on beyond simdrive's own source (`simdrive_source`): all
+    files of the agent's own top-level package, its modules, data and weights kept there at default paths (for a
+    built-in agent the `simdrive.agents` folder, checkpoints included); for an agent module outside any package,
+    that module and every module it has loaded from its folder. A changed helper module or a checkpoint retrained
+    in place changes it, so `--resume` redoes the scenes. Files outside (a checkpoint elsewhere) enter through
+    the `--agent-arg` that names them (`agent_files`)."""
+    module = sys.modules[cls.__module__]
+    top = cls.__module__.split(".")[0]
+    package = sys.modules["simdrive.agents" if top == "simdrive" else top]
+    if getattr(package, "__path__", None):  # a package: all of its files
+        root = Path(next(iter(package.__path__))).resolve()
+        paths = [p for p in root.rglob("*") if p.is_file() and "__pycache__" not in p.parts]
+    else:  # a lone module: itself and the modules loaded from beside it
+        file = getattr(module, "__file__", None)
+        if not file:
+            return {"root": "", "files": 0, "digest": ""}
+        root = Path(file).resolve().parent
+        paths = {Path(f).resolve() for m in list(sys.modules.values())
+                 if isinstance(f := getattr(m, "__file__", None), str) and Path(f).resolve().parent == root}
+    if _is_library(root):  # an installed distribution: its name and version say it (`agent_package`)
+        return {"root": root.name, "files": 0, "digest": ""}
+    digest = hashlib.sha256()
+    paths = sorted(paths)
+    for path in paths:
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + hashlib.sha256(path.read_bytes()).digest())
+    return {"root": root.name, "files": len(paths), "digest": digest.hexdigest()[:16]}
+
+
 def run_identity(agent: str, settings: EvalSettings, cache_directory: Path, agent_args: dict | None = None) -> dict:
     """What a scene result depends on; `--resume` keeps a finished scene only if its identity is this one.
-    Agent arguments that name files (checkpoints) enter by their contents' digest."""
+    The agent enters by its class's source, its package's files (`agent_tree`: helper modules, default
+    checkpoints) and its arguments; arguments that name files (checkpoints) by their contents' digest."""
     from simdrive.agents import agent_class
 
     cls = agent_class(agent)
@@ -325,6 +362,7 @@ def run_identity(agent: str, settings: EvalSettings, cache_directory: Path, agen
     files = {key: _digest(Path(value)) for key, value in arguments.items()
              if isinstance(value, str) and Path(value).is_file()}
     identity = {"agent": agent, "agent_class": f"{cls.__module__}:{cls.__qualname__}", "agent_source": source,
+                "agent_tree": agent_tree(cls),
                 "agent_args": arguments, "agent_files": files, "agent_package": _agent_package(cls),
                 "settings": settings.as_dict(), "scene_cache": cache_directory.name,
                 "simdrive_source": source_version()}

@@ -109,7 +109,7 @@ def _table(headers: Sequence[str], rows: Sequence[Sequence[str]], text_columns: 
 
 
 def _leaderboard_section(runs: list[_Run]) -> str:
-    board = leaderboard([run.path for run in runs])
+    board = leaderboard([run.path for run in runs], allow_mixed=True)  # each split / protocol ranked on its own
     by_key = {(r.agent, r.meta.get("split"), r.meta.get("protocol")): r for r in runs}
     rows = []
     for _, entry in board.iterrows():

@@ -3,7 +3,8 @@
 One row per agent x split x protocol (x human filter): the combined EPDMS, the stage-one and
 stage-two scores, the 18 sub-metric means and the valid / total scene counts, read from each run's
 ``report.csv`` summary rows and ``metadata.json``, then the 95 % bootstrap interval of each of the three
-scores over the run's scenes. Rows are ranked by EPDMS within each split.
+scores over the run's scenes. Rows are ranked by EPDMS; runs of other splits, protocols, human-filter settings or
+scene sets are refused unless ``allow_mixed`` (``--allow-mixed``), which ranks each split x protocol x filter apart.
 
 ``paired_comparison(run_a, run_b)`` is the paired difference A - B of every score and sub-metric over the scenes
 both runs scored, with its paired bootstrap interval. ``simdrive leaderboard RUN... [--out PREFIX]`` and
@@ -94,11 +95,11 @@ def read_run(run: PathLike) -> Run:
     return Run(Path(run), key, scenes, summary, per_scene)
 
 
-def run_row(run: PathLike) -> dict[str, object]:
-    """One leaderboard row (without rank) from a run directory (or its ``report.csv``): key columns
-    from ``metadata.json`` beside the report, scores from the summary rows, counts from scene rows,
+def run_row(run: PathLike | Run) -> dict[str, object]:
+    """One leaderboard row (without rank) from a run directory (or its ``report.csv``, or a read ``Run``): key
+    columns from ``metadata.json`` beside the report, scores from the summary rows, counts from scene rows,
     the scores' intervals from the per-scene values."""
-    run = read_run(run)
+    run = run if isinstance(run, Run) else read_run(run)
     row: dict[str, object] = dict(run.key)
     for token in SCORE_COLUMNS:
         row[token] = float(run.summary[token]["score"])
@@ -114,7 +115,8 @@ def run_row(run: PathLike) -> dict[str, object]:
 
 def rank_rows(rows: Iterable[dict[str, object]], source: Sequence[object] | None = None) -> pd.DataFrame:
     """Rank rows by EPDMS (rounded to the CSV's 6 decimals; NaN last; ties share the best rank)
-    within each split; sorted by split, rank, agent, protocol, human filter. Duplicate keys raise."""
+    within each split, protocol and human filter; sorted by split, rank, agent, protocol, human filter.
+    Duplicate keys raise."""
     rows = list(rows)
     seen: dict[tuple, object] = {}
     for i, row in enumerate(rows):
@@ -130,19 +132,42 @@ def rank_rows(rows: Iterable[dict[str, object]], source: Sequence[object] | None
     if df.empty:
         return pd.DataFrame(columns=list(LEADERBOARD_COLUMNS))
     epdms = df[COMBINED_TOKEN].astype(float).round(DECIMALS)
-    df.insert(0, "rank", epdms.groupby(df["split"]).rank(method="min", ascending=False, na_option="bottom"))
+    groups = [df["split"], df["protocol"], df["human_filter"]]
+    df.insert(0, "rank", epdms.groupby(groups).rank(method="min", ascending=False, na_option="bottom"))
     df["rank"] = df["rank"].astype(int)
     df = df.sort_values(["split", "rank", "agent", "protocol", "human_filter"], kind="mergesort")
     return df[list(LEADERBOARD_COLUMNS)].reset_index(drop=True)
 
 
-def leaderboard(run_dirs: Iterable[PathLike]) -> pd.DataFrame:
+def comparable(runs: Sequence[Run]) -> None:
+    """Refuse runs whose scores do not compare: other splits, protocols or human-filter settings, or other scene
+    sets (a 4-scene subset beside a whole split) would be ranked in one table."""
+    first = runs[0]
+    for run in runs[1:]:
+        for key, what in (("split", "splits"), ("protocol", "protocols"), ("human_filter", "human-filter settings")):
+            if run.key[key] != first.key[key]:
+                raise ReportError(f"{first.path} and {run.path} are of different {what} ({first.key[key]} and "
+                                  f"{run.key[key]}): their scores do not compare (--allow-mixed ranks each group "
+                                  "on its own)")
+        ours, theirs = set(first.scenes["token"]), set(run.scenes["token"])
+        if ours != theirs:
+            raise ReportError(f"{first.path} and {run.path} scored different scenes ({len(ours)} and {len(theirs)}, "
+                              f"{len(ours & theirs)} in common): their scores do not compare (--allow-mixed ranks "
+                              "them anyway, with their scene counts)")
+
+
+def leaderboard(run_dirs: Iterable[PathLike], allow_mixed: bool = False) -> pd.DataFrame:
     """Merge runs (directories holding report.csv and metadata.json) into the ranked table, columns
     ``LEADERBOARD_COLUMNS``: rank, split, agent, protocol, human_filter, extended_pdm_score_combined,
     extended_pdm_score_stage_one, extended_pdm_score_stage_two, the nine ``*_stage_one`` and nine
-    ``*_stage_two`` means, valid_scenes, scenes."""
+    ``*_stage_two`` means, valid_scenes, scenes. Runs of other splits, protocols, human-filter settings or scene
+    sets are refused (``comparable``) unless ``allow_mixed``; then each (split, protocol, human filter) is ranked
+    on its own."""
     run_dirs = list(run_dirs)
-    return rank_rows((run_row(run) for run in run_dirs), source=[str(r) for r in run_dirs])
+    runs = [read_run(run) for run in run_dirs]
+    if runs and not allow_mixed:
+        comparable(runs)
+    return rank_rows((run_row(run) for run in runs), source=[str(r) for r in run_dirs])
 
 
 def to_csv(df: pd.DataFrame, path: PathLike) -> None:
@@ -175,9 +200,9 @@ def to_markdown(df: pd.DataFrame) -> str:
     return table + f"\nIn brackets: the {NOTE}.\n"
 
 
-def write_leaderboard(run_dirs: Iterable[PathLike], out_prefix: PathLike) -> pd.DataFrame:
+def write_leaderboard(run_dirs: Iterable[PathLike], out_prefix: PathLike, allow_mixed: bool = False) -> pd.DataFrame:
     """Write ``out_prefix.csv`` and ``out_prefix.md`` (parent folders created); return the table."""
-    df = leaderboard(run_dirs)
+    df = leaderboard(run_dirs, allow_mixed)
     _write(out_prefix, df, to_markdown(df))
     return df
 
@@ -299,13 +324,16 @@ def leaderboard_main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="simdrive leaderboard",
         description="Merge evaluation runs (directories with report.csv and metadata.json) into a leaderboard "
-        "ranked by EPDMS within each split, or (--compare) compare two runs scene by scene.",
+        "ranked by EPDMS (runs of one split, protocol and scene set), or (--compare) compare two runs scene by scene.",
     )
     parser.add_argument("runs", nargs="*", metavar="RUN", help="run directory (or its report.csv)")
     parser.add_argument("--compare", nargs=2, metavar=("RUN_A", "RUN_B"),
                         help="instead of a leaderboard: the difference A - B of every score over the scenes both "
                              "runs scored, with its paired bootstrap 95 %% interval")
     parser.add_argument("--out", metavar="PREFIX", help="also write PREFIX.csv and PREFIX.md")
+    parser.add_argument("--allow-mixed", action="store_true",
+                        help="rank runs of other splits, protocols, human-filter settings or scene sets in one "
+                             "table (each split, protocol and human filter ranked on its own); refused otherwise")
     args = parser.parse_args(list(argv) if argv is not None else None)
     if args.compare and args.runs:
         parser.error("--compare takes exactly its two runs; give no other RUN")
@@ -316,7 +344,7 @@ def leaderboard_main(argv: Sequence[str] | None = None) -> int:
             comparison = paired_comparison(*args.compare)
             df, markdown = comparison.table, comparison_markdown(comparison)
         else:
-            df = leaderboard(args.runs)
+            df = leaderboard(args.runs, args.allow_mixed)
             markdown = to_markdown(df)
         if args.out:
             _write(args.out, df, markdown)

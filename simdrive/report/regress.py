@@ -3,7 +3,8 @@
 ``simdrive regress --baseline FILE --candidate FILE [--tolerance T]``. FILE is a leaderboard CSV
 (``simdrive leaderboard --out``) or a run's ``report.csv`` (agent, split and protocol then come from
 the ``metadata.json`` beside it; a run directory works too). Every entry (agent, split, protocol,
-human filter) of the baseline must be in the candidate, and each of its scores and sub-metric means
+human filter) of the baseline must be in the candidate, every score column either side has must be on both
+(a column neither reader knows is an error), and each of its scores and sub-metric means
 (values in [0, 1], compared after rounding to the CSV's 6 decimals) must stay within the absolute
 tolerance; NaN equals NaN. The scene counts (``scenes``, ``valid_scenes``) must be equal. Exit 0 with
 a one-line OK, 1 with a diff table, 2 on unreadable input: a missing or malformed file, a non-numeric
@@ -26,6 +27,7 @@ from .leaderboard import (
     COUNT_COLUMNS,
     DECIMALS,
     KEY_COLUMNS,
+    LEADERBOARD_COLUMNS,
     VALUE_COLUMNS,
     rank_rows,
     read_leaderboard,
@@ -40,7 +42,8 @@ DEFAULT_TOLERANCE = 0.01
 class Difference:
     """One thing that moved: ``metric`` is a leaderboard column; ``reason`` is 'moved' (|delta| beyond
     the tolerance), 'nan' (NaN on one side only), 'count' (scene counts differ), 'missing column'
-    (the candidate lacks the column) or 'missing' (the candidate lacks the whole entry; metric '')."""
+    (the candidate lacks the column), 'missing in baseline' (the baseline lacks a score the candidate has)
+    or 'missing' (the candidate lacks the whole entry; metric '')."""
 
     agent: str
     split: str
@@ -72,6 +75,10 @@ def load_scores(path: PathLike) -> pd.DataFrame:
     if not path.exists():
         raise ReportError(f"{path}: no such file")
     df = read_leaderboard(path)
+    unknown = [c for c in df.columns if c not in LEADERBOARD_COLUMNS]
+    if unknown:  # a misspelt score column would be compared with nothing, silently
+        raise ReportError(f"{path}: unknown column {unknown[0]!r} (not one of a leaderboard's: "
+                          f"{', '.join(LEADERBOARD_COLUMNS[:6])}, ...; `simdrive leaderboard --out` writes one)")
     _check_numbers(path, KEY_COLUMNS, (*VALUE_COLUMNS, *COUNT_COLUMNS))
     return df
 
@@ -139,7 +146,8 @@ def compare(baseline_df: pd.DataFrame, candidate_df: pd.DataFrame, tolerance: fl
             first = df[duplicated].iloc[0]
             raise ReportError(f"{name} has several rows for {', '.join(f'{k}={first[k]}' for k in keys)}")
     index = {tuple(row[k] for k in keys): row for _, row in candidate_df.iterrows()}
-    value_columns = [c for c in VALUE_COLUMNS if c in baseline_df.columns]
+    # a score either side has: one the baseline lacks cannot pass unseen (its EPDMS could move freely)
+    value_columns = [c for c in VALUE_COLUMNS if c in baseline_df.columns or c in candidate_df.columns]
     count_columns = [c for c in COUNT_COLUMNS if c in baseline_df.columns]
     differences: list[Difference] = []
     for _, base in baseline_df.iterrows():
@@ -156,6 +164,11 @@ def compare(baseline_df: pd.DataFrame, candidate_df: pd.DataFrame, tolerance: fl
                                           delta=math.nan, reason="missing"))
             continue
         for column in value_columns + count_columns:
+            if column not in base.index:
+                differences.append(Difference(**ident, metric=column, baseline=math.nan,
+                                              candidate=_rounded(cand[column]), delta=math.nan,
+                                              reason="missing in baseline"))
+                continue
             b = _rounded(base[column])
             if column not in cand.index:
                 differences.append(Difference(**ident, metric=column, baseline=b, candidate=math.nan,
