@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import importlib
+import traceback
 from importlib.metadata import entry_points
+from pathlib import Path
 
 from simdrive.agents.base import Agent
 
@@ -42,6 +44,12 @@ def available() -> dict[str, str]:
     return found
 
 
+def _raised_at(error: BaseException) -> str:
+    """' (file.py:line)' of the innermost frame that raised, or ''."""
+    frames = traceback.extract_tb(error.__traceback__)
+    return f" ({Path(frames[-1].filename).name}:{frames[-1].lineno})" if frames else ""
+
+
 def _load_object(path: str):
     module_name, _, attribute = path.partition(":")
     if not attribute:
@@ -50,6 +58,10 @@ def _load_object(path: str):
         module = importlib.import_module(module_name)
     except ImportError as error:
         raise AgentNotFound(f"agent {path!r}: cannot import {module_name!r}: {error}") from None
+    except (Exception, SystemExit) as error:  # noqa: BLE001 - the module's own code failed: one line, not a traceback
+        where = _raised_at(error)
+        raise AgentNotFound(f"agent {path!r}: importing {module_name!r} raised {type(error).__name__}: {error}"
+                            f"{where}") from None
     try:
         return getattr(module, attribute)
     except AttributeError:

@@ -9,6 +9,7 @@ and partner); every malformed input raises :class:`SceneFileError` naming the fi
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import math
 import re
@@ -42,6 +43,19 @@ MAX_MAGNITUDE = 1e7  # any number in a scene file: 10,000 km, 115 days, far beyo
 MIN_DT, MAX_DT = 1e-3, 10.0  # [s] a sampling interval
 OBJECT_ARRAYS = ("x", "y", "heading", "vx", "vy")
 NAVSIM_HISTORY_STATES = 4  # NAVSIM's past: t = -1.5, -1.0, -0.5, 0 s at 2 Hz (HISTORY_DT)
+# Every key a block may hold: any other (a misspelt "humann") is refused, not silently ignored.
+KEYS = {
+    "": ("format", "name", "description", "dt", "ego", "history", "history_dt", "objects", "map", "reference",
+         "human", "partner", "human_filter", "expected", "navsim"),
+    "ego": (*EGO_REQUIRED, *EGO_OPTIONAL, *EGO_SCALARS),
+    "object": ("id", "type", "length", "width", *OBJECT_ARRAYS, "valid"),
+    "map": ("lanes", "intersections", "drivable_area", "route_centerline", "connectors"),
+    "lane": ("polygon", "centerline", "on_route"),
+    "connector": ("polygon", "on_route", "red"),
+    "reference": ("ego", "progress", "multiplicative"),
+    "human": ("ego", "objects"),
+    "partner": ("ego", "earlier"),
+}
 
 
 class SceneFileError(ValueError):
@@ -83,6 +97,16 @@ class _Reader:
 
     def fail(self, field: str, message: str):
         raise SceneFileError(self.path, field, message)
+
+    def known(self, obj, where: str, kind: str) -> None:
+        """Refuse a key that a ``kind`` block does not have (naming it and the nearest known one)."""
+        if not isinstance(obj, dict):
+            self.fail(where or "<root>", "expected an object")
+        for key in obj:
+            if key not in KEYS[kind]:
+                close = difflib.get_close_matches(str(key), KEYS[kind], n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(KEYS[kind])})"
+                self.fail(f"{where}.{key}" if where else str(key), f"unknown key{hint}")
 
     def get(self, obj: dict, key: str, where: str, required: bool = True):
         if not isinstance(obj, dict):
@@ -168,8 +192,7 @@ class _Reader:
     def ego(self, obj, where: str, length: int | None, vehicle: EgoStates | None = None) -> EgoStates:
         """An ego block. With ``vehicle`` (the scene's ego), omitted dimensions are the ego's and differing ones
         are refused: NAVSIM scores every proposal (reference, agent, human) with one vehicle."""
-        if not isinstance(obj, dict):
-            self.fail(where, "expected an object")
+        self.known(obj, where, "ego")
         arrays = {}
         for key in EGO_REQUIRED:
             arrays[key] = self.numbers(self.get(obj, key, where), f"{where}.{key}", length)
@@ -223,8 +246,7 @@ class _Reader:
         ids, types = [], []
         for i, obj in enumerate(value):
             w = f"{where}[{i}]"
-            if not isinstance(obj, dict):
-                self.fail(w, "expected an object")
+            self.known(obj, w, "object")
             ident = self.get(obj, "id", w)
             if not isinstance(ident, (str, int)) or isinstance(ident, bool):
                 self.fail(f"{w}.id", "expected a string or integer id")
@@ -256,12 +278,14 @@ class _Reader:
 
     def map(self, obj, n_steps: int) -> tuple[MapGeometry, np.ndarray]:
         where = "map"
+        self.known(obj, where, "map")
         lanes_in = self.get(obj, "lanes", where)
         if not isinstance(lanes_in, list) or not lanes_in:
             self.fail("map.lanes", "expected a non-empty list of lanes")
         lanes, centerlines, on_route = [], [], []
         for i, lane in enumerate(lanes_in):
             w = f"map.lanes[{i}]"
+            self.known(lane, w, "lane")
             lanes.append(self.points(self.get(lane, "polygon", w), f"{w}.polygon", 3))
             centerlines.append(self.points(self.get(lane, "centerline", w), f"{w}.centerline", 2))
             on_route.append(self.flag(self.get(lane, "on_route", w), f"{w}.on_route"))
@@ -277,6 +301,7 @@ class _Reader:
         connectors, connector_on_route, red = [], [], []
         for i, conn in enumerate(self.get(obj, "connectors", where, required=False) or []):
             w = f"map.connectors[{i}]"
+            self.known(conn, w, "connector")
             connectors.append(self.points(self.get(conn, "polygon", w), f"{w}.polygon", 3))
             connector_on_route.append(self.flag(self.get(conn, "on_route", w), f"{w}.on_route"))
             red.append(self.bools(self.get(conn, "red", w), f"{w}.red", n_steps))
@@ -317,6 +342,10 @@ def load_scene(path: str | Path) -> Scene:
         raise SceneFileError(path, "<file>", "not valid JSON (nested too deeply)") from None
     if not isinstance(data, dict):
         reader.fail("<root>", "expected a JSON object")
+    if data.get("kind") == "aggregation":
+        reader.fail("kind", "an aggregation file (x_hat / starts or stage scores), not a frame scene: "
+                            "tests/metrics/test_golden.py checks those")
+    reader.known(data, "", "")
     try:
         fmt = data.get("format", FORMAT)
         if fmt != FORMAT:
@@ -326,6 +355,8 @@ def load_scene(path: str | Path) -> Scene:
             reader.fail("dt", f"must be between {MIN_DT:g} and {MAX_DT:g} s")
         ego = reader.ego(reader.get(data, "ego", ""), "ego", None)
         n_steps = len(ego)
+        if n_steps < 2:  # a frame of one state has no motion to score: every metric would read 1
+            reader.fail("ego.x", f"{n_steps} state, a frame needs at least 2")
         objects = reader.objects(reader.get(data, "objects", ""), "objects", n_steps)
         geometry, red = reader.map(reader.get(data, "map", ""), n_steps)
         history = data.get("history")
@@ -343,8 +374,7 @@ def load_scene(path: str | Path) -> Scene:
         reference = None
         ref = data.get("reference")
         if ref is not None:
-            if not isinstance(ref, dict):
-                reader.fail("reference", "expected an object")
+            reader.known(ref, "reference", "reference")
             if "ego" in ref:  # scored against the frame's own objects, as NAVSIM scores the PDM-Closed proposal
                 reference = inputs.with_ego(reader.ego(ref["ego"], "reference.ego", n_steps, ego))
             else:
@@ -355,6 +385,7 @@ def load_scene(path: str | Path) -> Scene:
         human = None
         hum = data.get("human")
         if hum is not None:
+            reader.known(hum, "human", "human")
             human_ego = reader.ego(reader.get(hum, "ego", "human"), "human.ego", n_steps, ego)
             human_objects = (
                 objects if hum.get("objects") is None else reader.objects(hum["objects"], "human.objects", n_steps)
@@ -363,6 +394,7 @@ def load_scene(path: str | Path) -> Scene:
         partner, earlier = None, True
         par = data.get("partner")
         if par is not None:
+            reader.known(par, "partner", "partner")
             partner = reader.ego(reader.get(par, "ego", "partner"), "partner.ego", n_steps, ego)
             earlier = reader.flag(par.get("earlier", True), "partner.earlier")
         human_filter = reader.flag(data.get("human_filter", True), "human_filter")

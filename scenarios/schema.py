@@ -19,6 +19,7 @@ SignalState = Literal["green", "yellow", "red"]
 NAME = r"^[a-z][a-z0-9_]*$"  # a family's name: its file name, and the part of a token before the seed
 MAX_SEED = 999_999  # tokens write the seed with six digits
 MAX_COUNT = 100_000  # scenes per split entry
+MAX_SPLIT_SCENES = 1_000_000  # scenes per split: far beyond any evaluation, and what a list of them holds easily
 EXIT_LENGTH = 100.0  # [m] the exit road's auxiliary lane (`simdrive.world.roads.exit_road` builds it)
 
 # TOML gives lists; strict mode would take only tuples (the items stay strict)
@@ -299,6 +300,10 @@ class SplitSpec(_Strict):
     def _each_scene_once(self):
         if not self.scenes:  # here, not min_length: that one also fires, misleadingly, when an entry is bad
             raise FieldError("scenes", "a split needs at least one [[scenes]] entry", [])
+        total = sum(len(entry.seeds_in_order()) for entry in self.scenes)
+        if total > MAX_SPLIT_SCENES:  # checked first: the overlap test below would build sets of them all
+            raise FieldError("scenes", f"{total} scenes in {len(self.scenes)} entries, at most {MAX_SPLIT_SCENES} "
+                             "in a split", total)
         for index, entry in enumerate(self.scenes):
             for earlier, other in enumerate(self.scenes[:index]):
                 if other.family != entry.family:

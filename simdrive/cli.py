@@ -85,9 +85,16 @@ def _cmd_sim(args) -> int:
 
     if (args.scenario is None) == (args.split is None):
         raise ScenarioError("give exactly one of --scenario TOKEN or --split NAME")
+    from simdrive.eval.protocol import AgentFailure
+
     agent = load_agent(args.agent, **_agent_args(args))
     if args.scenario:
-        result = run_closed_loop(scene(args.scenario), agent, replan_steps=args.replan_steps, traffic=args.traffic)
+        try:
+            result = run_closed_loop(scene(args.scenario), agent, replan_steps=args.replan_steps, traffic=args.traffic,
+                                     plan_time_limit=args.plan_time_limit)
+        except AgentFailure as failure:
+            print(f"simdrive: scene {args.scenario}: agent {args.agent} failed: {failure}", file=sys.stderr)
+            return 1
         ego = result.ego
         print(f"scene {result.token}  agent {result.agent}  {len(result.plans)} plans, {len(ego) - 1} steps "
               f"({ego.time[-1]:.1f} s)")
@@ -115,24 +122,36 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
     import os
 
     quiet = os.environ.get("SIMDRIVE_NO_PROGRESS") == "1"
+    from simdrive.eval.protocol import AgentFailure
+
+    failed = 0
     for ref in tqdm(scenes, desc=f"{args.agent} on {label}", unit="scene", disable=quiet):
-        result = run_closed_loop(ref, agent, replan_steps=args.replan_steps, traffic=args.traffic)
-        rows.append({"token": ref.token, "family": ref.family, "seed": ref.seed, "agent": args.agent,
-                     "progress_m": f"{result.progress:.3f}", "collision": int(result.collision_step is not None),
+        row = {"token": ref.token, "family": ref.family, "seed": ref.seed, "agent": args.agent}
+        try:
+            result = run_closed_loop(ref, agent, replan_steps=args.replan_steps, traffic=args.traffic,
+                                     plan_time_limit=args.plan_time_limit)
+        except AgentFailure as failure:  # the scene is marked and the run goes on, as in `simdrive eval`
+            failed += 1
+            rows.append({**row, "progress_m": "", "collision": "", "offroad": "", "mean_speed": "",
+                         "error": str(failure)})
+            continue
+        rows.append({**row, "progress_m": f"{result.progress:.3f}", "collision": int(result.collision_step is not None),
                      "offroad": int(result.offroad_step is not None),
-                     "mean_speed": f"{result.ego.speed.mean():.3f}"})
+                     "mean_speed": f"{result.ego.speed.mean():.3f}", "error": ""})
     out = Path(args.out) / f"sim_{safe_name(label)}_{safe_name(args.agent)}.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    count = len(rows)
-    collisions = sum(r["collision"] for r in rows)
-    offroad = sum(r["offroad"] for r in rows)
-    progress = sum(float(r["progress_m"]) for r in rows) / count
-    print(f"{args.agent} on {label}: {count} scenes, collisions {collisions} ({collisions / count:.0%}), "
-          f"off-road {offroad} ({offroad / count:.0%}), mean progress {progress:.1f} m  -> {out}")
+    driven = [r for r in rows if not r["error"]]
+    count = len(driven)
+    collisions = sum(r["collision"] for r in driven)
+    offroad = sum(r["offroad"] for r in driven)
+    progress = sum(float(r["progress_m"]) for r in driven) / max(count, 1)
+    print(f"{args.agent} on {label}: {count} scenes, collisions {collisions} ({collisions / max(count, 1):.0%}), "
+          f"off-road {offroad} ({offroad / max(count, 1):.0%}), mean progress {progress:.1f} m"
+          + (f", {failed} failed (agent errors in the CSV's error column)" if failed else "") + f"  -> {out}")
     return 0
 
 
@@ -357,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--agent-arg", action="append", metavar="KEY=VALUE", help="agent constructor argument (repeat)")
     sim.add_argument("--replan-steps", type=int, default=5, help="10 Hz steps between plans (default 5)")
     sim.add_argument("--traffic", default=None, help="traffic engine: fast (default) or stock (highway-env's own)")
+    sim.add_argument("--plan-time-limit", type=float, default=10.0, metavar="S",
+                     help="seconds for the agent's reset and each plan (default 10, as eval); beyond, the scene fails")
     sim.set_defaults(func=_cmd_sim)
 
     def run_options(command, with_agent: bool):
@@ -519,6 +540,14 @@ def main(argv: list[str] | None = None) -> int:
     except EvalInterrupted as interrupted:
         print(f"simdrive: {interrupted}", file=sys.stderr)
         return 128 + interrupted.signal_number
+    except OSError as error:
+        import errno
+
+        if error.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"simdrive: error: {error.strerror} writing {error.filename}: what was finished before is kept "
+              "(free space, then run it again with --resume)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -52,18 +52,31 @@ class ClosedLoopResult:
 
 
 def run_closed_loop(scene: SceneRef, agent: Agent, replan_steps: int = STEPS_PER_PLAN_POSE, traffic: str | None = None,
-                    human_log: HumanLog | None = None, stop_on_collision: bool = False) -> ClosedLoopResult:
+                    human_log: HumanLog | None = None, stop_on_collision: bool = False,
+                    plan_time_limit: float | None = None) -> ClosedLoopResult:
+    """Drive `scene` with `agent` to its end. With `plan_time_limit`, its reset and each plan run within that many
+    seconds and each plan is checked, as `simdrive eval` runs them: a failure raises the runner's AgentFailure."""
     world = World.from_scene(scene, **({"traffic": traffic} if traffic else {}))
     if agent.privileged and human_log is None:
         human_log = record_human(world)
-    agent.reset(SceneInfo(scene.token, scene.family, scene.seed))
+    info = SceneInfo(scene.token, scene.family, scene.seed)
+    if plan_time_limit is None:
+        plan_of = agent.plan
+        agent.reset(info)
+    else:
+        from simdrive.eval.protocol import call_agent, reset_agent  # the eval floor sits above this module
+
+        def plan_of(observation):
+            return call_agent(agent, observation, plan_time_limit)
+
+        reset_agent(agent, info, plan_time_limit)
     start = float(world.route.project(world.ego.state[:2]))
     plans, collision_step, offroad_step = [], None, None
     first_step = world.step_count
     while not world.done:
         future = human_log.future(world.step_count, world.ego.state[:3], motion_headings=True) if human_log else None
         snapshot = world.snapshot(future)
-        plan = agent.plan(agent_observation(snapshot, agent))
+        plan = plan_of(agent_observation(snapshot, agent))
         plans.append(plan)
         world.set_plan(plan)
         for _ in range(replan_steps):

@@ -49,6 +49,30 @@ def test_sim_one_scene_reports_what_happened(capsys):
     assert "unknown agent 'nobody'" in capsys.readouterr().err
 
 
+def test_sim_has_the_plan_time_limit_of_eval(capsys, tmp_path, monkeypatch):
+    """An agent that hangs in `plan` used to hang `simdrive sim` too: past --plan-time-limit the scene fails (one
+    line, exit 1), and in a split the other scenes are still driven."""
+    assert main(["sim", "--scenario", "highway_sparse-001001", "--agent", "tests.test_runner:SlowAgent",
+                 "--plan-time-limit", "0.5"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("simdrive: scene highway_sparse-001001: agent tests.test_runner:SlowAgent failed: timeout")
+    assert len(err.splitlines()) == 1
+    import csv
+
+    from tests.test_runner import SPLIT
+
+    split = tmp_path / "tiny.toml"
+    split.write_text(SPLIT)
+    monkeypatch.setenv("SIMDRIVE_NO_PROGRESS", "1")
+    assert main(["sim", "--split", str(split), "--agent", "tests.test_runner:ExitingAgent", "--out",
+                 str(tmp_path)]) == 0
+    with next(tmp_path.glob("sim_*.csv")).open() as stream:
+        rows = {row["token"]: row for row in csv.DictReader(stream)}
+    assert rows["highway_sparse-001000"]["error"] == "agent raised SystemExit: 4"
+    assert [row["error"] for token, row in rows.items() if token != "highway_sparse-001000"] == ["", ""]
+    assert "1 failed" in capsys.readouterr().out
+
+
 def test_stock_traffic_is_selectable_and_drives_the_same(capsys):
     """`--traffic stock` runs highway-env's own traffic; the fast engine is bit-identical, so the report is too."""
     assert main(["sim", "--scenario", "merge-001001", "--agent", "constant_velocity", "--traffic", "stock"]) == 0

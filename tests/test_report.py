@@ -517,6 +517,20 @@ def test_regress_refuses_an_unknown_column(tmp_path, runs, capsys):
     assert "cand.csv: unknown column 'ego_progres_stage_one'" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize(("content", "message"), [
+    (b"", "empty file"), (b"\x89PNG\r\n\x1a\n\xff\xfe\x00binary", "not a text file")])
+def test_regress_names_an_empty_or_binary_file(tmp_path, runs, capsys, content, message):
+    write_leaderboard(runs, tmp_path / "base", allow_mixed=True)
+    bad = tmp_path / "bad.csv"
+    bad.write_bytes(content)
+    for argv in (["--baseline", str(bad), "--candidate", str(tmp_path / "base.csv")],
+                 ["--baseline", str(tmp_path / "base.csv"), "--candidate", str(bad)]):
+        assert regress_main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        expected = f"{bad}: {message} (a leaderboard CSV or a run's report.csv was expected)"
+        assert err == f"simdrive regress: error: {expected}"
+
+
 def test_regress_passes_within_tolerance(tmp_path, runs, capsys):
     base = leaderboard(runs, allow_mixed=True)
     cand = base.copy()

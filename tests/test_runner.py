@@ -183,6 +183,13 @@ class InterruptingAgent(OnHighway):
         raise KeyboardInterrupt
 
 
+class GeneratorExitAgent(OnHighway):
+    name = "generator_exit"
+
+    def misbehave(self):
+        raise GeneratorExit("closed")
+
+
 class ResetRaisingAgent(Agent):
     name = "reset_raising"
 
@@ -237,7 +244,8 @@ def test_a_hang_no_in_process_limit_stops_costs_only_its_scene(agent, split, cac
 
 @pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.parametrize("agent, reason", [("ExitingAgent", "agent raised SystemExit: 4"),
-                                           ("InterruptingAgent", "agent raised KeyboardInterrupt: ")])
+                                           ("InterruptingAgent", "agent raised KeyboardInterrupt: "),
+                                           ("GeneratorExitAgent", "agent raised GeneratorExit: closed")])
 def test_sys_exit_and_keyboard_interrupt_in_an_agent_are_its_failures(agent, reason, workers, split, cache_root,
                                                                        tmp_path):
     summary = _evaluate(f"tests.test_runner:{agent}", split, cache_root, tmp_path / "run", workers=workers)
@@ -562,7 +570,13 @@ def test_setup_errors_stop_the_run_before_any_work(split, tmp_path, capsys, monk
     monkeypatch.setenv("SIMDRIVE_NO_PROGRESS", "1")
     cache = tmp_path / "cache"
     base = ["eval", "--split", split, "--cache-dir", str(cache), "--out", str(tmp_path / "run")]
+    (tmp_path / "raising_at_import.py").write_text("raise RuntimeError('no GPU here')\n")
+    (tmp_path / "exiting_at_import.py").write_text("import sys\nsys.exit(5)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
     for arguments, message in [
+        (["--agent", "raising_at_import:Agent"],
+         "importing 'raising_at_import' raised RuntimeError: no GPU here (raising_at_import.py:1)"),
+        (["--agent", "exiting_at_import:Agent"], "importing 'exiting_at_import' raised SystemExit: 5"),
         (["--agent", "no_such_agent"], "unknown agent 'no_such_agent'; known: constant_velocity, diffvla"),
         (["--agent", "tests.test_runner:BrokenConstructorAgent"],
          "could not be constructed: RuntimeError: weights missing"),
@@ -579,6 +593,46 @@ def test_setup_errors_stop_the_run_before_any_work(split, tmp_path, capsys, monk
     assert f"--cache-dir {blocker / 'c'} is not writable: Not a directory" in capsys.readouterr().err
     assert main(base[:-1] + [str(blocker), "--agent", "constant_velocity"]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_temporary_file(split, cache_root, tmp_path, capsys, monkeypatch):
+    import errno
+
+    from simdrive.cli import main
+    from simdrive.eval import cache, runner
+
+    class FullDisk:
+        def __init__(self, *args):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    target = tmp_path / "full" / "scene.pkl"
+    monkeypatch.setattr(cache.os, "fdopen", FullDisk)
+    with pytest.raises(OSError) as raised:
+        cache.write_atomically(target, b"data")
+    assert raised.value.errno == errno.ENOSPC and raised.value.filename == str(target)
+    assert list(target.parent.iterdir()) == []  # no .tmp left behind
+    monkeypatch.undo()
+
+    def full(path, payload):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(runner, "_write_json", full)
+    monkeypatch.setenv("SIMDRIVE_NO_PROGRESS", "1")
+    out = tmp_path / "run"
+    assert main(["eval", "--agent", "constant_velocity", "--split", split, "--max-start-points", "5",
+                 "--cache-dir", cache_root, "--out", str(out)]) == 1
+    error = capsys.readouterr().err.strip().splitlines()
+    assert error[-1].startswith(f"simdrive: error: No space left on device writing {out / 'scenes'}")
+    assert "--resume" in error[-1] and not any("Traceback" in line for line in error)
 
 
 def test_a_second_evaluation_into_the_same_folder_is_refused(split, cache_root, tmp_path):

@@ -259,6 +259,14 @@ def test_bad_splits_give_one_clear_line(tmp_path, body, field, value, says):
     assert "more" not in message  # one mistake, one error (no knock-on "at least one entry")
 
 
+def test_a_split_of_millions_of_scenes_is_one_clear_error(tmp_path):
+    """200 entries of 100,000 seeds (2e7 scenes) used to end in a MemoryError traceback."""
+    body = "".join(_entry(first_seed=str(100_000 * (i % 9)), count="100000") for i in range(200))
+    path = _write(tmp_path, SPLIT_HEAD + body, "huge.toml")
+    with pytest.raises(ScenarioError, match=r"field 'scenes': 20000000 scenes in 200 entries, at most 1000000"):
+        split_scenes(str(path))
+
+
 def test_split_may_list_a_family_twice_with_disjoint_seeds(tmp_path):
     path = _write(tmp_path, SPLIT_HEAD + _entry(count="5") + _entry('"merge"') + _entry(first_seed="1005"), "x.toml")
     assert [s.seed for s in split_scenes(str(path)) if s.family == "highway_sparse"] == list(range(1000, 1010))

@@ -150,14 +150,27 @@ def scene_path(directory: Path, scene: SceneRef) -> Path:
     return Path(directory) / f"{scene.family}-{family_digest(scene.family)}" / f"{scene.token}.pkl"
 
 
+def write_atomically(path: Path, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file beside it: a killed writer leaves no half file, and a failed
+    one (a full disk) no temporary file either; the OSError then names `path`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data)
+        os.replace(temporary, path)
+    except OSError as error:
+        Path(temporary).unlink(missing_ok=True)
+        raise OSError(error.errno, error.strerror or str(error), str(path)) from None
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
 def save(cache: SceneCache, directory: Path) -> None:
     """Atomically (a killed writer leaves no half file)."""
     path = scene_path(directory, SceneRef(cache.token, cache.family, cache.seed))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(handle, "wb") as stream:
-        pickle.dump({"format": CACHE_FORMAT, "cache": cache}, stream, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(temporary, path)
+    write_atomically(path, pickle.dumps({"format": CACHE_FORMAT, "cache": cache}, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 def load(directory: Path, scene: SceneRef) -> SceneCache | None:

@@ -76,11 +76,13 @@ def _checked(plan) -> Trajectory:
 
 
 def _agent_errors() -> tuple[type[BaseException], ...]:
-    """What counts as the agent's own failure. `sys.exit()` never means "stop the benchmark"; KeyboardInterrupt
-    only comes from the agent inside a supervised worker (its own process group, out of the terminal's reach)."""
+    """What counts as the agent's own failure. `sys.exit()` never means "stop the benchmark", nor does a
+    GeneratorExit the agent raises; KeyboardInterrupt only comes from the agent inside a supervised worker (its
+    own process group, out of the terminal's reach)."""
     from simdrive.eval.workers import in_worker
 
-    return (Exception, SystemExit, KeyboardInterrupt) if in_worker() else (Exception, SystemExit)
+    own = (Exception, SystemExit, GeneratorExit)
+    return (*own, KeyboardInterrupt) if in_worker() else own
 
 
 @contextmanager

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from simdrive import metrics
 from simdrive.eval import workers as supervised
-from simdrive.eval.cache import cache_dir, get_or_build, scene_path
+from simdrive.eval.cache import cache_dir, get_or_build, scene_path, write_atomically
 from simdrive.eval.settings import EvalSettings, code_version, source_version
 from simdrive.scenarios import SceneRef, split_scenes
 
@@ -106,11 +106,7 @@ def select_scenes(scenes: list[SceneRef], split: str, tokens=None, families=None
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(handle, "w") as stream:
-        json.dump(payload, stream, indent=1, sort_keys=True, allow_nan=True)
-    os.replace(temporary, path)
+    write_atomically(path, json.dumps(payload, indent=1, sort_keys=True, allow_nan=True).encode())
 
 
 def _result_payload(result: metrics.SceneResult) -> dict:

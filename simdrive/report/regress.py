@@ -66,8 +66,20 @@ class Difference:
 
 
 def load_scores(path: PathLike) -> pd.DataFrame:
-    """A leaderboard-shaped DataFrame from a leaderboard CSV, a run's report.csv or a run directory."""
+    """A leaderboard-shaped DataFrame from a leaderboard CSV, a run's report.csv or a run directory; an empty,
+    binary or unparsable file is an error that names it."""
     path = Path(path)
+    if path.is_file() and path.stat().st_size == 0:
+        raise ReportError(f"{path}: empty file (a leaderboard CSV or a run's report.csv was expected)")
+    try:
+        return _load_scores(path)
+    except UnicodeDecodeError:
+        raise ReportError(f"{path}: not a text file (a leaderboard CSV or a run's report.csv was expected)") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise ReportError(f"{path}: not a readable CSV ({str(exc).strip().splitlines()[0]})") from None
+
+
+def _load_scores(path: Path) -> pd.DataFrame:
     if path.is_dir() or (path.exists() and _is_report(path)):
         df = rank_rows([run_row(path)], source=[str(path)])
         _check_numbers(path / "report.csv" if path.is_dir() else path, ("token",), NUMERIC_COLUMNS, SUMMARY_TOKENS)

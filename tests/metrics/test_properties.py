@@ -149,7 +149,12 @@ def _values(scores):
 @SETTINGS
 @given(scenes(), st.floats(-math.pi, math.pi), st.floats(-500, 500), st.floats(-500, 500))
 def test_rigid_motion_changes_no_score(scene, theta, tx, ty):
+    """Away from exact edges: a corner exactly on the seam of two lanes is in neither (NAVSIM's strict test per
+    polygon), a hair off it after rounding in a moved frame is in one, so such draws are left out."""
     inputs, partner, reference = _build(scene)
+    corners = shapely.points(inputs.ego.corners().reshape(-1, 2))
+    edges = shapely.boundary(inputs.map.geometry["drivable_polygons"])
+    assume(shapely.distance(edges[:, None], corners[None, :]).min() > 1e-6)
     moved, moved_partner, _ = _build(scene, theta, tx, ty)
     a = score_frame(inputs, reference=reference, partner=partner)
     b = score_frame(moved, reference=reference, partner=moved_partner)

@@ -278,3 +278,30 @@ def test_history_whose_spacing_contradicts_its_speeds_refused(capsys, tmp_path):
     data["history_dt"] = 0.5
     line = _error(capsys, tmp_path, data)
     assert "field 'history': states 0 and 1 are 1 m apart" in line and "give 5 m" in line
+
+
+@pytest.mark.parametrize(("change", "field", "hint"), [
+    (lambda d: d.update(humann=d.pop("human")), "humann", "did you mean 'human'?"),
+    (lambda d: d["ego"].update(vlon=d["ego"]["v_lon"]), "ego.vlon", "did you mean 'v_lon'?"),
+    (lambda d: d["objects"][0].update(velocity_x=1.0), "objects[0].velocity_x", "unknown key"),
+    (lambda d: d["map"]["lanes"][0].update(onroute=True), "map.lanes[0].onroute", "did you mean 'on_route'?"),
+])
+def test_unknown_keys_refused_with_their_path(capsys, tmp_path, change, field, hint):
+    """A misspelt key used to be ignored: a misspelt `humann` scored the frame without the human filter."""
+    data = json.loads((GOLDEN / "hf_nc.json").read_text())
+    change(data)
+    line = _error(capsys, tmp_path, data)
+    assert f"field '{field}': unknown key" in line and hint in line
+
+
+def test_a_one_state_frame_refused(capsys, tmp_path):
+    data = json.loads((GOLDEN / "nc_front.json").read_text())
+    data["ego"] = {key: value[:1] if isinstance(value, list) else value for key, value in data["ego"].items()}
+    for obj in data["objects"]:
+        obj.update({key: value[:1] for key, value in obj.items() if isinstance(value, list)})
+    assert "field 'ego.x': 1 state, a frame needs at least 2" in _error(capsys, tmp_path, data)
+
+
+def test_an_aggregation_file_is_named_as_such(capsys, tmp_path):
+    data = json.loads((GOLDEN / "agg_combined.json").read_text())
+    assert "an aggregation file" in _error(capsys, tmp_path, data)
