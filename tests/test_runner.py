@@ -126,6 +126,36 @@ class OnHighway(Agent):
         return _constant_velocity(observation)
 
 
+class KilledFromOutsideAgent(OnHighway):
+    """Its worker is SIGKILLed on the highway scene, as the OOM killer or an operator would do it: once (the
+    marker file remembers), or every time."""
+
+    name = "killed_from_outside"
+
+    def __init__(self, marker: str = "", every_time: bool = False):
+        self.marker, self.every_time = Path(marker), every_time
+
+    def misbehave(self):
+        if self.every_time or not self.marker.exists():
+            self.marker.write_text("killed")
+            os.kill(os.getpid(), signal.SIGKILL)
+
+
+class AbandoningAgent(OnHighway):
+    """Starts a child in a session of its own, holding the agent's stdout, and leaves it running (its pid in
+    `pid_file`)."""
+
+    name = "abandoning"
+
+    def __init__(self, pid_file: str = ""):
+        self.pid_file = pid_file
+
+    def misbehave(self):
+        if not Path(self.pid_file).exists():
+            child = subprocess.Popen(["sleep", "600"], start_new_session=True)
+            Path(self.pid_file).write_text(str(child.pid))
+
+
 class NativeHangAgent(OnHighway):
     """Hangs in C code holding the GIL, with SIGALRM blocked: no in-process limit can stop it."""
 
@@ -227,6 +257,71 @@ def test_a_crashed_worker_fails_only_its_scene(workers, split, cache_root, tmp_p
     assert rows["highway_sparse-001000"]["valid"] == "False"
     assert rows["highway_sparse-001000"]["error"] == "scene worker process died (exit status 3)"
     assert rows["intersection-001000"]["valid"] == "True" and rows["roundabout-001000"]["valid"] == "True"
+
+
+def test_a_worker_killed_from_outside_is_retried_then_an_internal_failure(split, cache_root, fresh, tmp_path):
+    """SIGKILL is how the OOM killer and an operator end a process: not the agent's fault. Once, the scene is
+    retried on a fresh worker and scored as in a fresh run; twice, it is an internal failure (never a score of 0
+    for the agent), the run exits 1, and --resume redoes it."""
+    from simdrive.cli import main
+
+    agent = "tests.test_runner:KilledFromOutsideAgent"
+    summary = _evaluate(agent, split, cache_root, tmp_path / "once", agent_args={"marker": str(tmp_path / "m1")})
+    assert summary.invalid == 0 and summary.internal == 0 and (tmp_path / "m1").exists()
+    plain = (tmp_path / "plain.csv")
+    plain.write_bytes(fresh("constant_velocity"))
+    import csv
+
+    with plain.open() as stream:
+        expected = {row["token"]: row["score"] for row in csv.DictReader(stream)}
+    assert {token: row["score"] for token, row in _rows(tmp_path / "once").items()} == expected
+    out = tmp_path / "twice"
+    command = ["eval", "--agent", agent, "--split", split, "--max-start-points", "5", "--plan-time-limit", "2",
+               "--cache-dir", cache_root, "--out", str(out), "--agent-arg", f"marker={tmp_path / 'm2'}",
+               "--agent-arg", "every_time=true"]
+    assert main(command) == 1
+    failed = json.loads((out / "scenes" / "highway_sparse-001000.json").read_text())
+    assert failed["internal"] and "(killed by SIGKILL) twice, from outside" in failed["error"]
+    assert _rows(out)["roundabout-001000"]["valid"] == "True"
+
+
+AGENT_MODULE = """
+import threading
+import time
+
+from tests.test_runner import ScaledSpeedAgent as Agent
+
+{extra}
+"""
+
+
+def test_runs_end_for_their_caller(split, cache_root, tmp_path):
+    """`simdrive eval ... | cat` ends: an agent's child in a session of its own neither holds the pipe (the
+    workers write to agents.log) nor outlives its scene; an agent module that leaves a non-daemon thread running
+    does not keep `simdrive` alive after the report; one that sleeps at import is a set-up error at the scene
+    time limit."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "SIMDRIVE_NO_PROGRESS": "1", "PYTHONPATH": f"{root}{os.pathsep}{tmp_path}"}
+    base = [sys.executable, "-m", "simdrive.cli", "eval", "--split", split, "--max-start-points", "5",
+            "--cache-dir", cache_root]
+    pid_file = tmp_path / "child.pid"
+    command = base + ["--agent", "tests.test_runner:AbandoningAgent", "--agent-arg", f"pid_file={pid_file}",
+                      "--out", str(tmp_path / "a")]
+    done = subprocess.run(command, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert not _alive(int(pid_file.read_text()))  # killed at the end of its scene
+    (tmp_path / "threaded_agent.py").write_text(AGENT_MODULE.format(
+        extra="threading.Thread(target=time.sleep, args=(600,)).start()"))
+    started = time.monotonic()
+    done = subprocess.run(base + ["--agent", "threaded_agent:Agent", "--out", str(tmp_path / "b")], cwd=root, env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, timeout=240)
+    assert done.returncode == 0 and (tmp_path / "b" / "report.csv").is_file() and time.monotonic() - started < 200
+    (tmp_path / "sleepy_agent.py").write_text(AGENT_MODULE.format(extra="time.sleep(600)"))
+    done = subprocess.run(base + ["--agent", "sleepy_agent:Agent", "--scene-time-limit", "3", "--out",
+                                  str(tmp_path / "c")], cwd=root, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1] == ("simdrive: error: agent 'sleepy_agent:Agent': importing it took "
+                                                    "longer than 3 s (the scene time limit)")
 
 
 HARD_LIMIT = EvalSettings(max_start_points=5, plan_time_limit=1.0, scene_time_limit=8.0)

@@ -216,7 +216,7 @@ def _ray(function, tasks, workers: int, address: str | None, limits: list[float]
 
 
 def _run(function, tasks, workers, backend, ray_address, description, initializer=None, initargs=(),
-         task_limit=CACHE_TIME_LIMIT, start_limit=300.0, ray_limits=None, ray_info=None):
+         task_limit=CACHE_TIME_LIMIT, start_limit=300.0, ray_limits=None, ray_info=None, output=None):
     progress = tqdm(total=len(tasks), desc=description, unit="scene", dynamic_ncols=True,
                     disable=not tasks or os.environ.get("SIMDRIVE_NO_PROGRESS") == "1")
     try:
@@ -224,7 +224,8 @@ def _run(function, tasks, workers, backend, ray_address, description, initialize
             runner = _ray(function, tasks, workers, ray_address, ray_limits or [task_limit] * len(tasks),
                           {} if ray_info is None else ray_info)
         else:
-            runner = supervised.run_tasks(function, tasks, workers, task_limit, initializer, initargs, start_limit)
+            runner = supervised.run_tasks(function, tasks, workers, task_limit, initializer, initargs, start_limit,
+                                          output)
         for item in runner:
             yield item
             progress.update(1)
@@ -259,6 +260,33 @@ def _ray_reachable(address: str | None) -> None:
         raise EvalSetupError(f"--ray-address {address}: cannot connect ({error.strerror or error})") from None
 
 
+@contextmanager
+def _import_limit(agent: str, seconds: float):
+    """The main process imports the agent's module (to check it and hash its package) under the scene time limit,
+    as a worker runs it: a module that sleeps or loops at import is a set-up error, not a hang (a hang in native
+    code holding the GIL is not stopped here; the workers' limit, from outside, stops that)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    class Expired(BaseException):  # not an Exception: the registry's net for a failing import lets it through
+        pass
+
+    def expired(signum, frame):
+        raise Expired
+
+    previous = signal.signal(signal.SIGALRM, expired)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    except Expired:
+        raise EvalSetupError(f"agent {agent!r}: importing it took longer than {seconds:g} s "
+                             "(the scene time limit)") from None
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 def _check_setup(split: str, settings: EvalSettings, cache_root: str, workers: int, backend: str,
                  ray_address: str | None, agent: str | None = None) -> list[SceneRef]:
     """Everything that can be checked before any work; raises with one line (and costs well under a second)."""
@@ -269,7 +297,8 @@ def _check_setup(split: str, settings: EvalSettings, cache_root: str, workers: i
         raise EvalSetupError(f"--workers must be at least 1, got {workers!r}")
     scenes = split_scenes(split)
     if agent is not None:
-        agent_class(agent)
+        with _import_limit(agent, settings.scene_time_limit):
+            agent_class(agent)
     traffic_engine(settings.traffic or DEFAULT_ENGINE)
     _writable_folder(Path(cache_root), "--cache-dir")
     if backend == "ray":
@@ -448,7 +477,7 @@ def _failed_scene(scene: SceneRef, agent: str, failure: Exception) -> dict:
     """The result of a scene whose task did not return: the agent's failure (its worker died or ran past the
     limit while the agent ran) or simdrive's own (an exception out of the cache or the simulation)."""
     extra = {"scenario": scene.family, "seed": scene.seed, "agent": agent}
-    if isinstance(failure, supervised.WorkerLost) and failure.phase == "agent":
+    if isinstance(failure, supervised.WorkerLost) and failure.phase == "agent" and not failure.outside:
         return _result_payload(metrics.invalid_scene(scene.token, f"scene {failure}", extra=extra))
     payload = _result_payload(metrics.invalid_scene(scene.token, f"internal error: {failure}", extra=extra))
     payload.update(internal=True, traceback=getattr(failure, "traceback", ""))
@@ -535,7 +564,7 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
             for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {label}",
                                      initializer=_agent, initargs=(agent, agent_args),
                                      start_limit=settings.scene_time_limit, ray_limits=ray_limits,
-                                     ray_info=ray_info):
+                                     ray_info=ray_info, output=str(out / "agents.log")):
                 scene = task[1]
                 payload = result if isinstance(result, dict) else _failed_scene(scene, agent, result)
                 payload["identity"] = identity

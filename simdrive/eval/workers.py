@@ -30,6 +30,8 @@ from multiprocessing.connection import wait as wait_for_any
 
 _CHANNEL = None  # in a worker: its connection to the parent
 _PR_SET_PDEATHSIG = 1
+_PR_SET_CHILD_SUBREAPER = 36  # Linux: orphaned descendants are re-parented to this process, not to init
+_PR_GET_CHILD_SUBREAPER = 37
 
 
 class TaskFailed(Exception):
@@ -42,11 +44,13 @@ class TaskFailed(Exception):
 
 class WorkerLost(Exception):
     """The worker died during the task, or was killed because the task ran past its limit; `phase` is the
-    label of the task's last `limit` call (None before any)."""
+    label of the task's last `limit` call (None before any). `outside`: killed by SIGKILL from outside (the
+    kernel's OOM killer, an operator), twice: no verdict on the agent."""
 
-    def __init__(self, message: str, phase: str | None = None):
+    def __init__(self, message: str, phase: str | None = None, outside: bool = False):
         super().__init__(message)
         self.phase = phase
+        self.outside = outside
 
 
 class WorkerStartFailed(RuntimeError):
@@ -81,12 +85,78 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _serve(connection, parent: int, function, initializer, initargs) -> None:
+def _subreaper(on: bool) -> bool | None:
+    """Make this process the reaper of its orphaned descendants, or stop (Linux): a process the agent starts in a
+    session of its own, then abandons, is re-parented here, where `reap_children` finds it. Returns whether it
+    was one before, None where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        before = ctypes.c_int(0)
+        if libc.prctl(_PR_GET_CHILD_SUBREAPER, ctypes.byref(before), 0, 0, 0) != 0:
+            return None
+        return bool(before.value) if libc.prctl(_PR_SET_CHILD_SUBREAPER, int(on), 0, 0, 0) == 0 else None
+    except (OSError, AttributeError):
+        return None
+
+
+def children(pid: int | None = None) -> set[int]:
+    """The child processes of `pid` (this process by default), from /proc (empty where there is none)."""
+    pid = os.getpid() if pid is None else pid
+    found: set[int] = set()
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/children") as stream:
+                found.update(int(child) for child in stream.read().split())
+    except OSError:
+        pass
+    return found
+
+
+def reap_children(keep: set[int] = frozenset(), rounds: int = 20) -> int:
+    """SIGKILL every child of this process but `keep`, and what is re-parented to it as they die (it is a
+    subreaper), until none is left; returns how many were killed."""
+    killed = 0
+    for _ in range(rounds):
+        targets = children() - set(keep)
+        if not targets:
+            break
+        for pid in targets:
+            try:
+                os.kill(pid, signal.SIGKILL)
+                killed += 1
+            except OSError:
+                pass
+        deadline = time.monotonic() + 1.0
+        waiting = set(targets)
+        while waiting and time.monotonic() < deadline:
+            for pid in list(waiting):
+                try:
+                    if os.waitpid(pid, os.WNOHANG)[0] == 0:
+                        continue
+                except OSError:  # gone, or not ours to wait for
+                    pass
+                waiting.discard(pid)
+            time.sleep(0.005)  # their own children are re-parented here as they die
+    return killed
+
+
+def _serve(connection, parent: int, function, initializer, initargs, output: str | None) -> None:
     global _CHANNEL
     os.setpgid(0, 0)
     for number in (signal.SIGINT, signal.SIGTERM, signal.SIGALRM):
         signal.signal(number, signal.SIG_DFL)  # not the parent's handlers, inherited through fork
     _die_with_parent(parent)
+    _subreaper(True)
+    if output is not None:  # the agent's prints, and its children's, never hold the caller's stdout open
+        sys.stdout.flush()
+        sys.stderr.flush()
+        sink = os.open(output, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(sink, 1)
+        os.dup2(sink, 2)
+        os.close(sink)
+        stdin = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(stdin, 0)
+        os.close(stdin)
     _CHANNEL = connection
     try:
         if initializer is not None:
@@ -105,14 +175,15 @@ def _serve(connection, parent: int, function, initializer, initargs) -> None:
         except BaseException as error:  # noqa: BLE001 - SystemExit and KeyboardInterrupt included: the task's failure
             result = ("failed", _describe(error))
         sys.stdout.flush()
+        reap_children()  # what the task started ends with it, escaped into a session of its own or not
         connection.send(result)
 
 
 class _Worker:
-    def __init__(self, context, function, initializer, initargs, start_limit: float):
+    def __init__(self, context, function, initializer, initargs, start_limit: float, output: str | None = None):
         parent_end, child_end = context.Pipe()
-        self.process = context.Process(target=_serve, args=(child_end, os.getpid(), function, initializer, initargs),
-                                       daemon=True)
+        self.process = context.Process(target=_serve, daemon=True,
+                                       args=(child_end, os.getpid(), function, initializer, initargs, output))
         self.process.start()
         child_end.close()
         try:
@@ -157,17 +228,24 @@ def _exit_reason(code: int | None) -> str:
 
 def run_tasks(function: Callable, tasks: Sequence[tuple], workers: int, task_limit: float,
               initializer: Callable | None = None, initargs: tuple = (), start_limit: float = 300.0,
-              ) -> Iterator[tuple[tuple, object]]:
+              output: str | None = None) -> Iterator[tuple[tuple, object]]:
     """Run `function(*task)` for every task on `workers` supervised processes; yields (task, result) as tasks
     finish, where a failed task's result is a `TaskFailed` or `WorkerLost`. Raises `WorkerStartFailed` if
-    a worker's initializer fails. Stopping the iteration (or an exception in the caller, e.g. Ctrl-C) kills
-    every worker at once; finished results have been yielded by then."""
+    a worker's initializer fails. A worker killed by SIGKILL that this function did not send (the OOM killer, an
+    operator) gets its task again on a fresh worker, once; a second such death is a `WorkerLost` with `outside`.
+    Stopping the iteration (or an exception in the caller, e.g. Ctrl-C) kills every worker at once; finished
+    results have been yielded by then. The workers' stdout and stderr go to `output` (appended) when given, not
+    to this process's; whatever a worker started and left behind is killed at the end of each task, and what
+    escaped a killed worker is killed when the iteration ends (Linux)."""
     context = multiprocessing.get_context("fork")  # the parent's imports are shared: a worker starts in ms
     pending = deque(enumerate(tasks))
     pool: list[_Worker] = []
+    retried: set[int] = set()
+    ours_before = children()  # the caller's own children are never touched
+    was_reaper = _subreaper(True)
 
     def start() -> _Worker:
-        return _Worker(context, function, initializer, initargs, start_limit)
+        return _Worker(context, function, initializer, initargs, start_limit, output)
 
     try:
         pool = [start() for _ in range(max(1, min(workers, len(tasks))))] if tasks else []
@@ -194,17 +272,24 @@ def run_tasks(function: Callable, tasks: Sequence[tuple], workers: int, task_lim
                             yield tasks[index], body[0] if kind == "done" else TaskFailed(*body[0])
                 except (EOFError, OSError):
                     pass  # the worker is gone; its exit is handled below
+                outside = False
                 if not worker.process.is_alive():
                     worker.process.join()
                     lost = f"worker process died ({_exit_reason(worker.process.exitcode)})"
+                    outside = worker.process.exitcode == -signal.SIGKILL  # this loop kills only past deadlines
                 elif time.monotonic() > worker.deadline:
                     lost = f"took longer than {worker.limit:g} s: its worker process was killed"
                 if lost is not None:
                     worker.kill()
                     if not worker.ready:
                         raise WorkerStartFailed(f"while starting: {lost}")
-                    if worker.task is not None:
-                        yield tasks[worker.task], WorkerLost(lost, worker.phase)
+                    if worker.task is not None and outside and worker.task not in retried:
+                        retried.add(worker.task)  # not the agent's doing, probably: once more, on a fresh worker
+                        pending.appendleft((worker.task, tasks[worker.task]))
+                    elif worker.task is not None:
+                        if outside:
+                            lost += " twice, from outside (out of memory or an operator's kill?), not the agent's doing"
+                        yield tasks[worker.task], WorkerLost(lost, worker.phase, outside)
                     if not pending:
                         pool[position] = None
                         continue
@@ -218,3 +303,7 @@ def run_tasks(function: Callable, tasks: Sequence[tuple], workers: int, task_lim
         for worker in pool:
             if worker is not None:
                 worker.kill()
+        if was_reaper is not None:  # what a killed worker left running was re-parented here
+            reap_children(keep=ours_before)
+            if not was_reaper:
+                _subreaper(False)
