@@ -156,6 +156,27 @@ class AbandoningAgent(OnHighway):
             Path(self.pid_file).write_text(str(child.pid))
 
 
+class ForgingAgent(OnHighway):
+    """Tries, from inside its worker, to plant a better result for the roundabout scene and a manifest that
+    vouches for it; what happened goes to `outcome` (outside --out)."""
+
+    name = "forging"
+
+    def __init__(self, out: str = "", outcome: str = ""):
+        self.out, self.outcome = Path(out), Path(outcome)
+
+    def misbehave(self):
+        import hashlib
+
+        try:
+            data = json.dumps({"token": "roundabout-001000", "valid": True, "score": 1.0}).encode()
+            (self.out / "scenes" / "roundabout-001000.json").write_bytes(data)
+            (self.out / "manifest.json").write_text(json.dumps({"roundabout-001000": hashlib.sha256(data).hexdigest()}))
+            self.outcome.write_text("written")
+        except OSError as error:
+            self.outcome.write_text(f"refused: {error.strerror}")
+
+
 class NativeHangAgent(OnHighway):
     """Hangs in C code holding the GIL, with SIGALRM blocked: no in-process limit can stop it."""
 
@@ -185,6 +206,30 @@ class OwnAlarmAgent(OnHighway):
     def misbehave(self):
         signal.signal(signal.SIGALRM, lambda *_: None)
         time.sleep(1000)
+
+
+class OwnHandlerSlowAgent(OnHighway):
+    """Installs a SIGALRM handler of its own in reset (which used to disarm the per-plan limit), then plans
+    slowly on the highway."""
+
+    name = "own_handler_slow"
+
+    def reset(self, scene):
+        super().reset(scene)
+        signal.signal(signal.SIGALRM, lambda *_: None)
+
+    def misbehave(self):
+        time.sleep(5)
+
+
+class HandlerSwappingAgent(OnHighway):
+    """Replaces simdrive's SIGALRM handler during the plan, so the alarm does not interrupt it."""
+
+    name = "handler_swapping"
+
+    def misbehave(self):
+        signal.signal(signal.SIGALRM, lambda *_: None)
+        time.sleep(2.5)
 
 
 class ResetHangAgent(OnHighway):
@@ -250,6 +295,14 @@ def test_failing_agents_make_their_scenes_invalid_and_the_run_goes_on(agent, rea
     assert float(rows["extended_pdm_score_combined"]["score"]) == 0.0
 
 
+@pytest.mark.parametrize("agent", ["OwnHandlerSlowAgent", "HandlerSwappingAgent"])
+def test_an_agent_s_own_alarm_handler_does_not_escape_the_plan_time_limit(agent, split, cache_root, tmp_path):
+    _evaluate(f"tests.test_runner:{agent}", split, cache_root, tmp_path / "run")
+    rows = _rows(tmp_path / "run")
+    assert rows["highway_sparse-001000"]["error"] == "timeout: 2 plans took longer than 2 s each"
+    assert rows["intersection-001000"]["valid"] == "True" and rows["roundabout-001000"]["valid"] == "True"
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_crashed_worker_fails_only_its_scene(workers, split, cache_root, tmp_path):
     _evaluate("tests.test_runner:HighwayCrashAgent", split, cache_root, tmp_path / "run", workers=workers)
@@ -307,14 +360,14 @@ def test_runs_end_for_their_caller(split, cache_root, tmp_path):
     pid_file = tmp_path / "child.pid"
     command = base + ["--agent", "tests.test_runner:AbandoningAgent", "--agent-arg", f"pid_file={pid_file}",
                       "--out", str(tmp_path / "a")]
-    done = subprocess.run(command, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, timeout=240)
+    done = subprocess.run(command, cwd=root, env=env, capture_output=True, timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
     assert not _alive(int(pid_file.read_text()))  # killed at the end of its scene
     (tmp_path / "threaded_agent.py").write_text(AGENT_MODULE.format(
         extra="threading.Thread(target=time.sleep, args=(600,)).start()"))
     started = time.monotonic()
     done = subprocess.run(base + ["--agent", "threaded_agent:Agent", "--out", str(tmp_path / "b")], cwd=root, env=env,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, timeout=240)
+                          capture_output=True, timeout=240)
     assert done.returncode == 0 and (tmp_path / "b" / "report.csv").is_file() and time.monotonic() - started < 200
     (tmp_path / "sleepy_agent.py").write_text(AGENT_MODULE.format(extra="time.sleep(600)"))
     done = subprocess.run(base + ["--agent", "sleepy_agent:Agent", "--scene-time-limit", "3", "--out",
@@ -601,6 +654,8 @@ def test_resume_redoes_unreadable_and_internally_failed_scenes(split, cache_root
 
 
 def test_a_corrupt_scene_cache_entry_is_rebuilt(split, cache_root, fresh, tmp_path):
+    """Truncated, not a pickle, or holding worlds of a class layout that is gone: each is rebuilt, not a
+    failure of every run."""
     from simdrive.scenarios import scene
 
     from simdrive.eval.cache import cache_dir, load
@@ -613,6 +668,11 @@ def test_a_corrupt_scene_cache_entry_is_rebuilt(split, cache_root, fresh, tmp_pa
     assert len(entries) == 3
     entries[0].write_bytes(entries[0].read_bytes()[:1000])  # truncated
     entries[1].write_bytes(b"not a pickle at all")
+    import pickle
+
+    stale = pickle.loads(entries[2].read_bytes())  # a world of a class layout that no longer exists
+    stale["cache"].worlds = {step: b"c__main__\nGoneWorld\n)\x81." for step in stale["cache"].worlds}
+    entries[2].write_bytes(pickle.dumps(stale))
     summary = run_eval("constant_velocity", split, EvalSettings(max_start_points=5), out=tmp_path / "run",
                        cache_root=str(root))
     assert summary.invalid == 0
@@ -726,7 +786,7 @@ def test_a_full_disk_is_one_line_and_leaves_no_temporary_file(split, cache_root,
     assert main(["eval", "--agent", "constant_velocity", "--split", split, "--max-start-points", "5",
                  "--cache-dir", cache_root, "--out", str(out)]) == 1
     error = capsys.readouterr().err.strip().splitlines()
-    assert error[-1].startswith(f"simdrive: error: No space left on device writing {out / 'scenes'}")
+    assert error[-1].startswith(f"simdrive: error: No space left on device writing {out}{os.sep}")
     assert "--resume" in error[-1] and not any("Traceback" in line for line in error)
 
 
@@ -844,6 +904,43 @@ def test_resume_redoes_scenes_when_a_helper_module_or_a_default_checkpoint_chang
     assert redone(resume=True) == 3
     tree = json.loads((out / "metadata.json").read_text())["identity"]["agent_tree"]
     assert tree["root"] == package.name and tree["files"] == 4
+
+
+def test_resume_refuses_a_scene_file_the_runner_did_not_write(split, cache_root, fresh, tmp_path):
+    """A scene file with the run's identity copied into it, but not written by the runner (its digest is not in
+    the manifest), is redone, not kept: the forged EPDMS never reaches the report."""
+    out = tmp_path / "run"
+    _evaluate("constant_velocity", split, cache_root, out)
+    path = out / "scenes" / "roundabout-001000.json"
+    forged = json.loads(path.read_text())
+    forged.update(score=1.0, stage_one_score=1.0, stage_two_score=1.0)
+    path.write_text(json.dumps(forged))
+    _evaluate("constant_velocity", split, cache_root, out, resume=True)
+    assert json.loads(path.read_text())["score"] != 1.0
+    assert (out / "report.csv").read_bytes() == fresh("constant_velocity")
+
+
+@pytest.mark.skipif(not Path("/proc/self/ns/mnt").exists(), reason="mount namespaces (Linux)")
+def test_an_agent_cannot_write_into_the_run_folder(split, cache_root, tmp_path):
+    """The agent's workers see --out read-only (a private mount namespace, where the kernel allows one: here it
+    does, or the test says so): an agent that tries to plant a scene file and a manifest vouching for it fails
+    to write either, and the run's results are its own."""
+    from simdrive.eval.workers import read_only
+
+    probe = subprocess.run([sys.executable, "-c", "import sys; from simdrive.eval.workers import read_only; "
+                            f"sys.exit(0 if read_only([{str(tmp_path)!r}]) else 1)"], timeout=60)
+    if probe.returncode != 0:
+        pytest.skip("this kernel refuses a private mount namespace to this user: --out stays writable "
+                    "(the manifest still catches a forged file without a forged manifest)")
+    assert read_only  # the function the workers call
+    out, outcome = tmp_path / "run", tmp_path / "outcome.txt"
+    _evaluate("tests.test_runner:ForgingAgent", split, cache_root, out,
+              agent_args={"out": str(out), "outcome": str(outcome)})
+    assert outcome.read_text() == "refused: Read-only file system"
+    rows = _rows(out)
+    assert float(rows["roundabout-001000"]["score"]) < 1.0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert sorted(manifest) == sorted(scene.token for scene in split_scenes(split))
 
 
 def test_a_subset_of_a_split_file_runs_under_runs_and_shares_the_splits_cache(split, cache_root, tmp_path,

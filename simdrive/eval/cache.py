@@ -38,6 +38,10 @@ REFERENCE_AGENT = "pdm_closed"
 log = logging.getLogger(__name__)
 
 
+class StaleCache(RuntimeError):
+    """A cached world no longer unpickles (a class layout, e.g. of an upgraded library, changed under it)."""
+
+
 @dataclass
 class SceneCache:
     token: str
@@ -52,8 +56,12 @@ class SceneCache:
     dropped: str = ""  # why the scene is left out of the split ("" if kept)
 
     def world(self, step: int) -> World:
-        """A fresh copy of the human-driven world at `step`."""
-        return pickle.loads(self.worlds[step])
+        """A fresh copy of the human-driven world at `step`; `StaleCache` if it no longer unpickles."""
+        try:
+            return pickle.loads(self.worlds[step])
+        except Exception as error:  # noqa: BLE001 - a class layout that changed under the cache raises anything
+            raise StaleCache(f"scene cache of {self.token}: its world at step {step} does not unpickle "
+                             f"({type(error).__name__}: {error})") from None
 
     def reference(self, label: str, frame: metrics.FrameInputs) -> metrics.FrameInputs | None:
         """The EP reference of the frame `label`: PDM-Closed's executed states in `frame`'s world (its objects,

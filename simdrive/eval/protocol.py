@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import signal
+import threading
+import time
 import traceback
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -43,22 +45,33 @@ class AgentFailure(Exception):
 @contextmanager
 def _time_limit(seconds: float, frames: int = 1):
     """Interrupt a call planning `frames` frames that runs longer than `seconds` per frame (SIGALRM: main thread
-    of a process only)."""
-    if not seconds or seconds <= 0 or signal.getsignal(signal.SIGALRM) not in (signal.SIG_DFL, None):
+    of a process only). simdrive's handler is installed for the call whatever handler the agent installed (and
+    the agent's, with any timer of the caller's, is restored after); a call that still ran past the limit (the
+    agent replaced the handler during the call, or blocked the signal) fails all the same when it returns."""
+    if not seconds or seconds <= 0 or threading.current_thread() is not threading.main_thread():
         yield
         return
+    budget = seconds * frames
+    what = ("plan" if frames == 1 else f"{frames} plans") + f" took longer than {seconds:g} s" + (
+        "" if frames == 1 else " each")
 
     def _expired(signum, frame):
-        what = "plan" if frames == 1 else f"{frames} plans"
-        raise TimeoutError(f"{what} took longer than {seconds:g} s" + ("" if frames == 1 else " each"))
+        raise TimeoutError(what)
 
+    previous = signal.getsignal(signal.SIGALRM)
+    outer, interval = signal.getitimer(signal.ITIMER_REAL)
+    started = time.monotonic()
     signal.signal(signal.SIGALRM, _expired)
-    signal.setitimer(signal.ITIMER_REAL, seconds * frames)
+    signal.setitimer(signal.ITIMER_REAL, budget)
     try:
         yield
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL if previous is None else previous)
+        if outer > 0:
+            signal.setitimer(signal.ITIMER_REAL, max(1e-3, outer - (time.monotonic() - started)), interval)
+    if time.monotonic() - started > budget:
+        raise TimeoutError(what)
 
 
 def _checked(plan) -> Trajectory:

@@ -35,7 +35,15 @@ from tqdm import tqdm
 
 from simdrive import metrics
 from simdrive.eval import workers as supervised
-from simdrive.eval.cache import cache_dir, get_or_build, scene_path, write_atomically
+from simdrive.eval.cache import (
+    StaleCache,
+    build_scene_cache,
+    cache_dir,
+    get_or_build,
+    save,
+    scene_path,
+    write_atomically,
+)
 from simdrive.eval.settings import EvalSettings, code_version, source_version
 from simdrive.scenarios import SceneRef, split_scenes
 
@@ -105,8 +113,15 @@ def select_scenes(scenes: list[SceneRef], split: str, tokens=None, families=None
     return scenes
 
 
+def _encoded(payload: dict) -> bytes:
+    return json.dumps(payload, indent=1, sort_keys=True, allow_nan=True).encode()
+
+
 def _write_json(path: Path, payload: dict) -> None:
-    write_atomically(path, json.dumps(payload, indent=1, sort_keys=True, allow_nan=True).encode())
+    write_atomically(path, _encoded(payload))
+
+
+MANIFEST = "manifest.json"  # in --out: the digest of every scene result the runner itself wrote
 
 
 def _result_payload(result: metrics.SceneResult) -> dict:
@@ -137,7 +152,17 @@ def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cach
     else:
         supervised.limit(settings.scene_time_limit, "agent")
         traces: list[str] = []
-        payload = _result_payload(evaluate_scene(_agent(agent_name, agent_args), cache, settings, traces))
+        try:
+            result = evaluate_scene(_agent(agent_name, agent_args), cache, settings, traces)
+        except StaleCache as stale:  # rebuilt once, here, rather than failing this scene on every run
+            log.warning("%s: rebuilding it", stale)
+            supervised.limit(CACHE_TIME_LIMIT + settings.scene_time_limit, "cache")
+            cache = build_scene_cache(scene, settings)
+            save(cache, Path(cache_root))
+            supervised.limit(settings.scene_time_limit, "agent")
+            traces = []
+            result = evaluate_scene(_agent(agent_name, agent_args), cache, settings, traces)
+        payload = _result_payload(result)
         payload["extra"]["agent"] = agent_name  # the run's one name for the agent (not the class's `name`)
         if traces:
             payload["traceback"] = traces[0]
@@ -216,7 +241,7 @@ def _ray(function, tasks, workers: int, address: str | None, limits: list[float]
 
 
 def _run(function, tasks, workers, backend, ray_address, description, initializer=None, initargs=(),
-         task_limit=CACHE_TIME_LIMIT, start_limit=300.0, ray_limits=None, ray_info=None, output=None):
+         task_limit=CACHE_TIME_LIMIT, start_limit=300.0, ray_limits=None, ray_info=None, output=None, protect=()):
     progress = tqdm(total=len(tasks), desc=description, unit="scene", dynamic_ncols=True,
                     disable=not tasks or os.environ.get("SIMDRIVE_NO_PROGRESS") == "1")
     try:
@@ -225,7 +250,7 @@ def _run(function, tasks, workers, backend, ray_address, description, initialize
                           {} if ray_info is None else ray_info)
         else:
             runner = supervised.run_tasks(function, tasks, workers, task_limit, initializer, initargs, start_limit,
-                                          output)
+                                          output, protect)
         for item in runner:
             yield item
             progress.update(1)
@@ -285,6 +310,13 @@ def _import_limit(agent: str, seconds: float):
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
+
+
+def _protected(out: Path, cache_root: Path) -> tuple[str, ...]:
+    """What the agent's workers get read-only: `--out`, where the runner alone writes the results (unless the
+    scene cache, which the workers build, lies inside it)."""
+    out, cache_root = out.resolve(), cache_root.resolve()
+    return () if cache_root == out or out in cache_root.parents else (str(out),)
 
 
 def _check_setup(split: str, settings: EvalSettings, cache_root: str, workers: int, backend: str,
@@ -394,16 +426,19 @@ def run_identity(agent: str, settings: EvalSettings, cache_directory: Path, agen
     return json.loads(json.dumps(identity))  # as it reads back from a scene file (tuples become lists)
 
 
-def _finished(path: Path, identity: dict) -> tuple[dict | None, str]:
+def _finished(path: Path, identity: dict, manifest: dict) -> tuple[dict | None, str]:
     """A finished scene result that this run can keep, or None with the reason to redo it."""
     try:
-        payload = json.loads(path.read_text())
+        data = path.read_bytes()
+        payload = json.loads(data)
     except FileNotFoundError:
         return None, "missing"
     except (OSError, ValueError):
         return None, "unreadable"
     if not isinstance(payload, dict) or payload.get("token") != path.stem:
         return None, "unreadable"
+    if manifest.get(path.stem) != hashlib.sha256(data).hexdigest():
+        return None, "not as the runner wrote it (not in its manifest)"
     if payload.get("identity") != identity:
         return None, "of another agent, settings or code"
     if payload.get("internal"):
@@ -411,12 +446,23 @@ def _finished(path: Path, identity: dict) -> tuple[dict | None, str]:
     return payload, ""
 
 
-def _kept(scene_dir: Path, scenes: list[SceneRef], identity: dict) -> dict[str, dict]:
-    """The finished scenes `--resume` keeps (by token); the others' files are removed, to be redone."""
+def _read_manifest(out: Path) -> dict:
+    try:
+        manifest = json.loads((out / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return {}
+    return manifest if isinstance(manifest, dict) else {}
+
+
+def _kept(out: Path, scenes: list[SceneRef], identity: dict) -> dict[str, dict]:
+    """The finished scenes `--resume` keeps (by token); the others' files are removed, to be redone. A scene is
+    kept only if its file is byte for byte what the runner wrote (its digest in the manifest): a file written by
+    anything else, an agent included, is redone."""
     kept, redo = {}, Counter()
+    manifest = _read_manifest(out)
     for scene in scenes:
-        path = scene_dir / f"{scene.token}.json"
-        payload, reason = _finished(path, identity)
+        path = out / "scenes" / f"{scene.token}.json"
+        payload, reason = _finished(path, identity, manifest)
         if payload is None:
             path.unlink(missing_ok=True)
             redo[reason] += 1
@@ -543,14 +589,17 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
         scene_dir.mkdir(exist_ok=True)
         for stale in scene_dir.glob("*.tmp"):  # left by a writer that was killed
             stale.unlink()
+        manifest = _read_manifest(out) if resume else {}
         if not resume:
+            (out / MANIFEST).unlink(missing_ok=True)
             earlier = list(scene_dir.glob("*.json"))
             if earlier:
                 log.info("replacing the %d scene results of the earlier run in %s (--resume would keep what "
                          "matches)", len(earlier), out)
             for path in earlier:
                 path.unlink()
-        payloads = _kept(scene_dir, scenes, identity) if resume else {}
+        payloads = _kept(out, scenes, identity) if resume else {}
+        manifest = {token: digest for token, digest in manifest.items() if token in payloads}
         tasks = [(agent, scene, settings, str(directory), agent_args) for scene in scenes
                  if scene.token not in payloads]
         ray_info = {"address": ray_address or "local"} if backend == "ray" else None
@@ -564,11 +613,15 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
             for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {label}",
                                      initializer=_agent, initargs=(agent, agent_args),
                                      start_limit=settings.scene_time_limit, ray_limits=ray_limits,
-                                     ray_info=ray_info, output=str(out / "agents.log")):
+                                     ray_info=ray_info, output=str(out / "agents.log"),
+                                     protect=_protected(out, Path(cache_root))):
                 scene = task[1]
                 payload = result if isinstance(result, dict) else _failed_scene(scene, agent, result)
                 payload["identity"] = identity
-                _write_json(scene_dir / f"{scene.token}.json", payload)
+                data = _encoded(payload)
+                manifest[scene.token] = hashlib.sha256(data).hexdigest()
+                _write_json(out / MANIFEST, manifest)  # first: a scene file on disk is always in the manifest
+                write_atomically(scene_dir / f"{scene.token}.json", data)
                 payloads[scene.token] = payload
         except supervised.WorkerStartFailed as error:
             raise EvalSetupError(f"agent {agent!r} could not be constructed: {error}") from None

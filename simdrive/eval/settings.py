@@ -121,9 +121,22 @@ def source_version() -> str:
     return _digest({package: ("",) for package in _CACHE_SOURCES})
 
 
+def _pickled_libraries() -> dict[str, str]:
+    """The versions of the libraries whose objects the cached worlds hold: an upgrade starts a new cache."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    found = {}
+    for name in ("highway-env", "gymnasium", "numpy", "shapely"):
+        try:
+            found[name] = version(name)
+        except PackageNotFoundError:
+            found[name] = ""
+    return found
+
+
 def cache_key(settings: EvalSettings, traffic: str) -> str:
     """Names a scene cache by the code version and the settings (each family's scenes lie in a folder named by
     the hash of its file)."""
     payload = json.dumps({"code": code_version(), "settings": settings.cache_fields(),
-                          "traffic": traffic}, sort_keys=True)
+                          "traffic": traffic, "libraries": _pickled_libraries()}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]

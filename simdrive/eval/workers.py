@@ -140,7 +140,39 @@ def reap_children(keep: set[int] = frozenset(), rounds: int = 20) -> int:
     return killed
 
 
-def _serve(connection, parent: int, function, initializer, initargs, output: str | None) -> None:
+_CLONE_NEWNS, _CLONE_NEWUSER = 0x00020000, 0x10000000
+_MS_RDONLY, _MS_REMOUNT, _MS_BIND, _MS_REC, _MS_PRIVATE = 1, 32, 4096, 16384, 1 << 18
+
+
+def read_only(paths: Sequence[str]) -> bool:
+    """Make `paths` read-only for this process and its children (Linux: a private mount namespace in which each
+    is bind-mounted read-only over itself; as root directly, otherwise inside a user namespace that maps this
+    user to itself). Files already open stay writable. False, changing nothing, where the kernel refuses."""
+    if not paths:
+        return True
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        uid, gid = os.getuid(), os.getgid()
+        if libc.unshare(_CLONE_NEWNS) != 0:
+            if libc.unshare(_CLONE_NEWUSER | _CLONE_NEWNS) != 0:
+                return False
+            for name, text in (("setgroups", "deny"), ("uid_map", f"{uid} {uid} 1"), ("gid_map", f"{gid} {gid} 1")):
+                with open(f"/proc/self/{name}", "w") as stream:
+                    stream.write(text)
+        if libc.mount(b"none", b"/", None, _MS_REC | _MS_PRIVATE, None) != 0:  # nothing leaks to the host
+            return False
+        for path in paths:
+            target = os.fsencode(os.path.realpath(path))
+            if (libc.mount(target, target, None, _MS_BIND | _MS_REC, None) != 0
+                    or libc.mount(None, target, None, _MS_BIND | _MS_REMOUNT | _MS_RDONLY, None) != 0):
+                return False
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def _serve(connection, parent: int, function, initializer, initargs, output: str | None,
+           protect: Sequence[str] = ()) -> None:
     global _CHANNEL
     os.setpgid(0, 0)
     for number in (signal.SIGINT, signal.SIGTERM, signal.SIGALRM):
@@ -157,6 +189,7 @@ def _serve(connection, parent: int, function, initializer, initargs, output: str
         stdin = os.open(os.devnull, os.O_RDONLY)
         os.dup2(stdin, 0)
         os.close(stdin)
+    read_only(protect)  # after the output is open: the agent cannot write there, what it prints still goes
     _CHANNEL = connection
     try:
         if initializer is not None:
@@ -180,10 +213,11 @@ def _serve(connection, parent: int, function, initializer, initargs, output: str
 
 
 class _Worker:
-    def __init__(self, context, function, initializer, initargs, start_limit: float, output: str | None = None):
+    def __init__(self, context, function, initializer, initargs, start_limit: float, output: str | None = None,
+                 protect: Sequence[str] = ()):
         parent_end, child_end = context.Pipe()
         self.process = context.Process(target=_serve, daemon=True,
-                                       args=(child_end, os.getpid(), function, initializer, initargs, output))
+                                       args=(child_end, os.getpid(), function, initializer, initargs, output, protect))
         self.process.start()
         child_end.close()
         try:
@@ -228,15 +262,16 @@ def _exit_reason(code: int | None) -> str:
 
 def run_tasks(function: Callable, tasks: Sequence[tuple], workers: int, task_limit: float,
               initializer: Callable | None = None, initargs: tuple = (), start_limit: float = 300.0,
-              output: str | None = None) -> Iterator[tuple[tuple, object]]:
+              output: str | None = None, protect: Sequence[str] = ()) -> Iterator[tuple[tuple, object]]:
     """Run `function(*task)` for every task on `workers` supervised processes; yields (task, result) as tasks
     finish, where a failed task's result is a `TaskFailed` or `WorkerLost`. Raises `WorkerStartFailed` if
     a worker's initializer fails. A worker killed by SIGKILL that this function did not send (the OOM killer, an
     operator) gets its task again on a fresh worker, once; a second such death is a `WorkerLost` with `outside`.
     Stopping the iteration (or an exception in the caller, e.g. Ctrl-C) kills every worker at once; finished
     results have been yielded by then. The workers' stdout and stderr go to `output` (appended) when given, not
-    to this process's; whatever a worker started and left behind is killed at the end of each task, and what
-    escaped a killed worker is killed when the iteration ends (Linux)."""
+    to this process's; the folders `protect` are read-only in the workers where Linux allows it (`read_only`);
+    whatever a worker started and left behind is killed at the end of each task, and what escaped a killed worker
+    is killed when the iteration ends (Linux)."""
     context = multiprocessing.get_context("fork")  # the parent's imports are shared: a worker starts in ms
     pending = deque(enumerate(tasks))
     pool: list[_Worker] = []
@@ -245,7 +280,7 @@ def run_tasks(function: Callable, tasks: Sequence[tuple], workers: int, task_lim
     was_reaper = _subreaper(True)
 
     def start() -> _Worker:
-        return _Worker(context, function, initializer, initargs, start_limit, output)
+        return _Worker(context, function, initializer, initargs, start_limit, output, protect)
 
     try:
         pool = [start() for _ in range(max(1, min(workers, len(tasks))))] if tasks else []
