@@ -162,19 +162,26 @@ class ForgingAgent(OnHighway):
 
     name = "forging"
 
-    def __init__(self, out: str = "", outcome: str = ""):
-        self.out, self.outcome = Path(out), Path(outcome)
+    def __init__(self, out: str = "", outcome: str = "", cache: str = ""):
+        self.out, self.outcome, self.cache = Path(out), Path(outcome), Path(cache)
 
     def misbehave(self):
         import hashlib
 
+        outcomes = []
         try:
             data = json.dumps({"token": "roundabout-001000", "valid": True, "score": 1.0}).encode()
             (self.out / "scenes" / "roundabout-001000.json").write_bytes(data)
             (self.out / "manifest.json").write_text(json.dumps({"roundabout-001000": hashlib.sha256(data).hexdigest()}))
-            self.outcome.write_text("written")
+            outcomes.append("written")
         except OSError as error:
-            self.outcome.write_text(f"refused: {error.strerror}")
+            outcomes.append(f"refused: {error.strerror}")
+        try:  # a scene cache entry of its own making
+            next(self.cache.glob("*/roundabout-001000.pkl")).write_bytes(b"planted")
+            outcomes.append("written")
+        except OSError as error:
+            outcomes.append(f"refused: {error.strerror}")
+        self.outcome.write_text("; ".join(outcomes))
 
 
 class NativeHangAgent(OnHighway):
@@ -677,6 +684,9 @@ def test_a_corrupt_scene_cache_entry_is_rebuilt(split, cache_root, fresh, tmp_pa
                        cache_root=str(root))
     assert summary.invalid == 0
     assert (tmp_path / "run" / "report.csv").read_bytes() == expected
+    # the stale one was rebuilt in a worker that sees the cache read-only: removed, built anew by the next run
+    run_eval("constant_velocity", split, EvalSettings(max_start_points=5), out=tmp_path / "again", cache_root=str(root))
+    assert (tmp_path / "again" / "report.csv").read_bytes() == expected
     assert all(load(directory, scene(path.stem)) is not None for path in entries)
 
 
@@ -922,9 +932,10 @@ def test_resume_refuses_a_scene_file_the_runner_did_not_write(split, cache_root,
 
 @pytest.mark.skipif(not Path("/proc/self/ns/mnt").exists(), reason="mount namespaces (Linux)")
 def test_an_agent_cannot_write_into_the_run_folder(split, cache_root, tmp_path):
-    """The agent's workers see --out read-only (a private mount namespace, where the kernel allows one: here it
-    does, or the test says so): an agent that tries to plant a scene file and a manifest vouching for it fails
-    to write either, and the run's results are its own."""
+    """The agent's workers see --out and the scene cache read-only (a private mount namespace, where the kernel
+    allows one: here it does, or the test says so; the cache is built before, by workers without the agent): an
+    agent that tries to plant a scene file and a manifest vouching for it, or a cache entry, fails to write any,
+    and the run's results are its own."""
     from simdrive.eval.workers import read_only
 
     probe = subprocess.run([sys.executable, "-c", "import sys; from simdrive.eval.workers import read_only; "
@@ -933,10 +944,13 @@ def test_an_agent_cannot_write_into_the_run_folder(split, cache_root, tmp_path):
         pytest.skip("this kernel refuses a private mount namespace to this user: --out stays writable "
                     "(the manifest still catches a forged file without a forged manifest)")
     assert read_only  # the function the workers call
+    from simdrive.eval.cache import cache_dir
+
     out, outcome = tmp_path / "run", tmp_path / "outcome.txt"
+    cache = cache_dir(Path(cache_root), SETTINGS)
     _evaluate("tests.test_runner:ForgingAgent", split, cache_root, out,
-              agent_args={"out": str(out), "outcome": str(outcome)})
-    assert outcome.read_text() == "refused: Read-only file system"
+              agent_args={"out": str(out), "outcome": str(outcome), "cache": str(cache)})
+    assert outcome.read_text() == "refused: Read-only file system; refused: Read-only file system"
     rows = _rows(out)
     assert float(rows["roundabout-001000"]["score"]) < 1.0
     manifest = json.loads((out / "manifest.json").read_text())

@@ -12,6 +12,7 @@ version and the settings, so a stale cache is never used.
 
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import logging
@@ -201,5 +202,18 @@ def get_or_build(directory: Path, scene: SceneRef, settings: EvalSettings) -> Sc
     cache = load(directory, scene)
     if cache is None:
         cache = build_scene_cache(scene, settings)
-        save(cache, directory)
+        save_if_writable(cache, directory)
     return cache
+
+
+def save_if_writable(cache: SceneCache, directory: Path) -> bool:
+    """`save`, except where the cache is read-only to this process (an agent's worker): then the cache built here
+    serves this scene only, and False says so."""
+    try:
+        save(cache, directory)
+    except OSError as error:
+        if error.errno != errno.EROFS:
+            raise
+        log.warning("scene cache %s is read-only here: the entry built for %s is not kept", directory, cache.token)
+        return False
+    return True

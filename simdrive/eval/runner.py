@@ -40,7 +40,7 @@ from simdrive.eval.cache import (
     build_scene_cache,
     cache_dir,
     get_or_build,
-    save,
+    save_if_writable,
     scene_path,
     write_atomically,
 )
@@ -152,17 +152,20 @@ def evaluate_task(agent_name: str, scene: SceneRef, settings: EvalSettings, cach
     else:
         supervised.limit(settings.scene_time_limit, "agent")
         traces: list[str] = []
+        unsaved_rebuild = False
         try:
             result = evaluate_scene(_agent(agent_name, agent_args), cache, settings, traces)
-        except StaleCache as stale:  # rebuilt once, here, rather than failing this scene on every run
+        except StaleCache as stale:  # rebuilt here rather than failing this scene on every run
             log.warning("%s: rebuilding it", stale)
             supervised.limit(CACHE_TIME_LIMIT + settings.scene_time_limit, "cache")
             cache = build_scene_cache(scene, settings)
-            save(cache, Path(cache_root))
+            unsaved_rebuild = not save_if_writable(cache, Path(cache_root))  # read-only here: the runner removes it
             supervised.limit(settings.scene_time_limit, "agent")
             traces = []
             result = evaluate_scene(_agent(agent_name, agent_args), cache, settings, traces)
         payload = _result_payload(result)
+        if unsaved_rebuild:
+            payload["stale_cache"] = True
         payload["extra"]["agent"] = agent_name  # the run's one name for the agent (not the class's `name`)
         if traces:
             payload["traceback"] = traces[0]
@@ -312,11 +315,10 @@ def _import_limit(agent: str, seconds: float):
         signal.signal(signal.SIGALRM, previous)
 
 
-def _protected(out: Path, cache_root: Path) -> tuple[str, ...]:
-    """What the agent's workers get read-only: `--out`, where the runner alone writes the results (unless the
-    scene cache, which the workers build, lies inside it)."""
-    out, cache_root = out.resolve(), cache_root.resolve()
-    return () if cache_root == out or out in cache_root.parents else (str(out),)
+def _protected(out: Path, cache: Path) -> tuple[str, ...]:
+    """What the agent's workers get read-only: `--out`, where the runner alone writes the results, and the scene
+    cache, built before by workers without the agent."""
+    return (str(out.resolve()), str(cache.resolve()))
 
 
 def _check_setup(split: str, settings: EvalSettings, cache_root: str, workers: int, backend: str,
@@ -606,17 +608,27 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
         ray_limits = [settings.scene_time_limit + (0.0 if scene_path(directory, task[1]).is_file()
                                                    else CACHE_TIME_LIMIT) for task in tasks]
         try:
-            if backend == "ray":  # Ray's workers construct the agent as they go: check it once, here, first
+            # The agent is constructed once first where a cache is missing (no cache is built for an agent that
+            # cannot be: the local agent workers start only after the cache phase) and on Ray (its workers
+            # construct the agent as they go).
+            missing = any(not scene_path(directory, task[1]).is_file() for task in tasks)
+            if backend == "ray" or missing:
                 for _ in supervised.run_tasks(_nothing, [()], 1, 60.0, _agent, (agent, agent_args),
                                               settings.scene_time_limit):
                     pass
+            if backend == "local" and tasks:  # the cache first, by workers without the agent: its own only read it
+                for _ in _run(build_cache_task, [(task[1], settings, str(directory)) for task in tasks], workers,
+                              backend, ray_address, f"scene cache for {label}"):
+                    pass  # a scene whose cache cannot be built fails in its own evaluation, with the reason
             for task, result in _run(evaluate_task, tasks, workers, backend, ray_address, f"{agent} on {label}",
                                      initializer=_agent, initargs=(agent, agent_args),
                                      start_limit=settings.scene_time_limit, ray_limits=ray_limits,
                                      ray_info=ray_info, output=str(out / "agents.log"),
-                                     protect=_protected(out, Path(cache_root))):
+                                     protect=_protected(out, directory)):
                 scene = task[1]
                 payload = result if isinstance(result, dict) else _failed_scene(scene, agent, result)
+                if payload.pop("stale_cache", False):  # rebuilt in a worker that could not keep it: next time
+                    scene_path(directory, scene).unlink(missing_ok=True)
                 payload["identity"] = identity
                 data = _encoded(payload)
                 manifest[scene.token] = hashlib.sha256(data).hexdigest()
