@@ -397,7 +397,7 @@ def agent_tree(cls) -> dict:
         root = Path(file).resolve().parent
         paths = {Path(f).resolve() for m in list(sys.modules.values())
                  if isinstance(f := getattr(m, "__file__", None), str) and Path(f).resolve().parent == root}
-    if _is_library(root):  # an installed distribution: its name and version say it (`agent_package`)
+    if top != "simdrive" and _is_library(root):  # an installed distribution: its version says it (`agent_package`)
         return {"root": root.name, "files": 0, "digest": ""}
     digest = hashlib.sha256()
     paths = sorted(paths)
