@@ -507,13 +507,19 @@ def build_parser() -> argparse.ArgumentParser:
 FORWARDED = ("leaderboard", "regress", "report", "render", "bench", "score")  # their own parsers take the arguments
 
 
+# The one-line errors (exit 2) by module: only a loaded module can have raised its error, so `--help` and quick
+# commands need not import the runner, torch or highway-env to catch them.
+SETUP_ERRORS = {"simdrive.scenarios": "ScenarioError", "simdrive.agents.registry": "AgentNotFound",
+                "simdrive.world.traffic": "UnknownEngine", "simdrive.agents.diffvla.checkpoint": "CheckpointError",
+                "simdrive.eval.runner": "EvalSetupError"}
+
+
+def _loaded(errors: dict[str, str]) -> tuple[type[BaseException], ...]:
+    return tuple(getattr(sys.modules[module], name) for module, name in errors.items() if module in sys.modules)
+
+
 def main(argv: list[str] | None = None) -> int:
     import logging
-
-    from simdrive.agents import AgentNotFound
-    from simdrive.agents.diffvla.checkpoint import CheckpointError
-    from simdrive.eval.runner import EvalInterrupted, EvalSetupError
-    from simdrive.world.traffic import UnknownEngine
 
     if not logging.getLogger("simdrive").handlers:  # what is not a result goes to stderr, one line each
         handler = logging.StreamHandler()
@@ -534,20 +540,20 @@ def main(argv: list[str] | None = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except (ScenarioError, AgentNotFound, UnknownEngine, CheckpointError, EvalSetupError) as error:
-        print(f"simdrive: error: {error}", file=sys.stderr)
-        return 2
-    except EvalInterrupted as interrupted:
-        print(f"simdrive: {interrupted}", file=sys.stderr)
-        return 128 + interrupted.signal_number
-    except OSError as error:
+    except Exception as error:  # noqa: BLE001 - sorted below; anything else is raised again
         import errno
 
-        if error.errno not in (errno.ENOSPC, errno.EDQUOT):
-            raise
-        print(f"simdrive: error: {error.strerror} writing {error.filename}: what was finished before is kept "
-              "(free space, then run it again with --resume)", file=sys.stderr)
-        return 1
+        if isinstance(error, _loaded(SETUP_ERRORS)):
+            print(f"simdrive: error: {error}", file=sys.stderr)
+            return 2
+        if isinstance(error, _loaded({"simdrive.eval.runner": "EvalInterrupted"})):
+            print(f"simdrive: {error}", file=sys.stderr)
+            return 128 + error.signal_number
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
+            print(f"simdrive: error: {error.strerror} writing {error.filename}: what was finished before is kept "
+                  "(free space, then run it again with --resume)", file=sys.stderr)
+            return 1
+        raise
 
 
 def entry() -> None:
