@@ -73,7 +73,6 @@ EC_ACCELERATION = 0.7
 EC_JERK = 0.5
 EC_YAW_RATE = 0.1
 EC_YAW_ACCEL = 0.1
-EC_FRAME_GAP = 5  # steps between the two plans (0.5 s) at 10 Hz; other step lengths: ec_frame_gap
 EC_FRAME_INTERVAL_S = 0.5  # NAVSIM's observation interval between the two frames
 HISTORY_QUERY_US = int(0.1 * 1e6)  # NAVSIM interpolates the past every 0.1 s, whatever the step length
 
@@ -154,7 +153,7 @@ def sample_spacing(n: int, dt: float) -> float:
 
 def _rows(values) -> np.ndarray:
     """(B, n): the layout NAVSIM filters in (proposals x time); scipy's edge fit rounds differently for other
-    batch sizes, so each signal is filtered as its own (B, n) array, never stacked with another signal."""
+    batch sizes, so where scipy itself runs (``_filter_each``), each signal goes in as its own (B, n) array."""
     return np.atleast_2d(np.asarray(values, dtype=np.float64))
 
 
@@ -228,13 +227,12 @@ def interpolated_past(past: EgoStates, past_dt: float) -> EgoStates | None:
     ])
 
 
-def history_states(ctx: FrameContext, ego: EgoStates | None = None) -> EgoStates | None:
-    """The past (see ``interpolated_past``) followed by the simulated states (the frame's, or ``ego``); None without
-    a past. NAVSIM then time-stamps all of them ``dt`` apart (the 0.1 s past included: a quirk at other step
-    lengths, replicated)."""
+def history_states(ctx: FrameContext) -> EgoStates | None:
+    """The past (see ``interpolated_past``) followed by the simulated states; None without a past. NAVSIM then
+    time-stamps all of them ``dt`` apart (the 0.1 s past included: a quirk at other step lengths, replicated)."""
     history = ctx.inputs.history
     past = None if history is None else interpolated_past(history, ctx.inputs.history_dt)
-    return None if past is None else EgoStates.concatenate([past, ctx.ego if ego is None else ego])
+    return None if past is None else EgoStates.concatenate([past, ctx.ego])
 
 
 @register("history_comfort")
@@ -246,7 +244,10 @@ def history_comfort(ctx: FrameContext) -> float:
         return 1.0
     # NAVSIM filters the proposals together, [reference, agent], and the filters' rounding depends on the batch:
     # the reference's states as proposal 0, or the agent's own where only the reference's numbers are known
-    batch = [history_states(ctx, ctx.reference_ego) if ctx.reference_ego is not None else states, states]
+    first = states
+    if ctx.reference_ego is not None:  # the same past before the reference's states
+        first = EgoStates.concatenate([states.slice(slice(0, len(states) - len(ctx.ego))), ctx.reference_ego])
+    batch = [first, states]
     return 1.0 if all(bool(ok[1]) for ok in comfort_bounds_batch(batch, ctx.inputs.dt).values()) else 0.0
 
 

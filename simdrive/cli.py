@@ -86,7 +86,10 @@ def _cmd_sim(args) -> int:
     if (args.scenario is None) == (args.split is None):
         raise ScenarioError("give exactly one of --scenario TOKEN or --split NAME")
     from simdrive.eval.protocol import AgentFailure
+    from simdrive.eval.settings import EvalSettings
 
+    if args.plan_time_limit is None:
+        args.plan_time_limit = EvalSettings().plan_time_limit
     agent = load_agent(args.agent, **_agent_args(args))
     if args.scenario:
         try:
@@ -376,8 +379,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--agent-arg", action="append", metavar="KEY=VALUE", help="agent constructor argument (repeat)")
     sim.add_argument("--replan-steps", type=int, default=5, help="10 Hz steps between plans (default 5)")
     sim.add_argument("--traffic", default=None, help="traffic engine: fast (default) or stock (highway-env's own)")
-    sim.add_argument("--plan-time-limit", type=float, default=10.0, metavar="S",
-                     help="seconds for the agent's reset and each plan (default 10, as eval); beyond, the scene fails")
+    sim.add_argument("--plan-time-limit", type=float, default=None, metavar="S",
+                     help="seconds for the agent's reset and each plan (default: eval's, 10); beyond, the scene fails")
     sim.set_defaults(func=_cmd_sim)
 
     def run_options(command, with_agent: bool):

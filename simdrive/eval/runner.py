@@ -456,12 +456,11 @@ def _read_manifest(out: Path) -> dict:
     return manifest if isinstance(manifest, dict) else {}
 
 
-def _kept(out: Path, scenes: list[SceneRef], identity: dict) -> dict[str, dict]:
+def _kept(out: Path, scenes: list[SceneRef], identity: dict, manifest: dict) -> dict[str, dict]:
     """The finished scenes `--resume` keeps (by token); the others' files are removed, to be redone. A scene is
-    kept only if its file is byte for byte what the runner wrote (its digest in the manifest): a file written by
+    kept only if its file is byte for byte what the runner wrote (its digest in `manifest`): a file written by
     anything else, an agent included, is redone."""
     kept, redo = {}, Counter()
-    manifest = _read_manifest(out)
     for scene in scenes:
         path = out / "scenes" / f"{scene.token}.json"
         payload, reason = _finished(path, identity, manifest)
@@ -600,19 +599,18 @@ def run_eval(agent: str, split: str, settings: EvalSettings, out: str | Path | N
                          "matches)", len(earlier), out)
             for path in earlier:
                 path.unlink()
-        payloads = _kept(out, scenes, identity) if resume else {}
+        payloads = _kept(out, scenes, identity, manifest) if resume else {}
         manifest = {token: digest for token, digest in manifest.items() if token in payloads}
         tasks = [(agent, scene, settings, str(directory), agent_args) for scene in scenes
                  if scene.token not in payloads]
         ray_info = {"address": ray_address or "local"} if backend == "ray" else None
-        ray_limits = [settings.scene_time_limit + (0.0 if scene_path(directory, task[1]).is_file()
-                                                   else CACHE_TIME_LIMIT) for task in tasks]
+        cached = [scene_path(directory, task[1]).is_file() for task in tasks]
+        ray_limits = [settings.scene_time_limit + (0.0 if hit else CACHE_TIME_LIMIT) for hit in cached]
         try:
             # The agent is constructed once first where a cache is missing (no cache is built for an agent that
             # cannot be: the local agent workers start only after the cache phase) and on Ray (its workers
             # construct the agent as they go).
-            missing = any(not scene_path(directory, task[1]).is_file() for task in tasks)
-            if backend == "ray" or missing:
+            if backend == "ray" or not all(cached):
                 for _ in supervised.run_tasks(_nothing, [()], 1, 60.0, _agent, (agent, agent_args),
                                               settings.scene_time_limit):
                     pass

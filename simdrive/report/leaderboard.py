@@ -139,16 +139,23 @@ def rank_rows(rows: Iterable[dict[str, object]], source: Sequence[object] | None
     return df[list(LEADERBOARD_COLUMNS)].reset_index(drop=True)
 
 
+SETTING_KEYS = (("split", "splits"), ("protocol", "protocols"), ("human_filter", "human filters"))
+
+
+def _other_setting(a: Run, b: Run) -> tuple[str, object, object] | None:
+    """(what differs, a's value, b's value) of the first of split, protocol and human filter that differs."""
+    return next(((what, a.key[key], b.key[key]) for key, what in SETTING_KEYS if a.key[key] != b.key[key]), None)
+
+
 def comparable(runs: Sequence[Run]) -> None:
     """Refuse runs whose scores do not compare: other splits, protocols or human-filter settings, or other scene
     sets (a 4-scene subset beside a whole split) would be ranked in one table."""
     first = runs[0]
     for run in runs[1:]:
-        for key, what in (("split", "splits"), ("protocol", "protocols"), ("human_filter", "human-filter settings")):
-            if run.key[key] != first.key[key]:
-                raise ReportError(f"{first.path} and {run.path} are of different {what} ({first.key[key]} and "
-                                  f"{run.key[key]}): their scores do not compare (--allow-mixed ranks each group "
-                                  "on its own)")
+        other = _other_setting(first, run)
+        if other is not None:
+            raise ReportError(f"{first.path} and {run.path} are of different {other[0]} ({other[1]} and "
+                              f"{other[2]}): their scores do not compare (--allow-mixed ranks each group on its own)")
         ours, theirs = set(first.scenes["token"]), set(run.scenes["token"])
         if ours != theirs:
             raise ReportError(f"{first.path} and {run.path} scored different scenes ({len(ours)} and {len(theirs)}, "
@@ -255,10 +262,10 @@ def paired_comparison(run_a: PathLike, run_b: PathLike) -> Comparison:
     their difference with its paired bootstrap 95 % interval (``intervals.paired_difference``) and the
     verdict. Runs of different splits, protocols or human filters, or without a scene in common, raise."""
     a, b = read_run(run_a), read_run(run_b)
-    for key, what in (("split", "splits"), ("protocol", "protocols"), ("human_filter", "human filters")):
-        if a.key[key] != b.key[key]:
-            raise ReportError(f"{run_a} and {run_b} are on different {what} ({a.key[key]} and {b.key[key]}): "
-                              "a paired comparison needs the same scenes scored the same way")
+    other = _other_setting(a, b)
+    if other is not None:
+        raise ReportError(f"{run_a} and {run_b} are on different {other[0]} ({other[1]} and {other[2]}): "
+                          "a paired comparison needs the same scenes scored the same way")
     in_b = set(b.per_scene.index)
     paired = [token for token in a.per_scene.index if token in in_b]
     if not paired:

@@ -130,6 +130,19 @@ def _history_times(rng) -> tuple[float, np.ndarray]:
 # ----------------------------------------------------------------- classic scenes (continuous coordinates)
 
 
+def _lanes(rng: np.random.Generator, n_lanes: int, lane_w: float, spans) -> list:
+    """`n_lanes` lanes along +x (each on the route with 85 %, the first always) and an oncoming one on their left,
+    each cut into the x `spans`."""
+    half, lanes = lane_w / 2, []
+    for k in range(n_lanes + 1):
+        yc, oncoming = k * lane_w, k == n_lanes
+        on_route = bool(not oncoming and (k == 0 or rng.random() < 0.85))
+        for x0, x1 in spans:
+            line = [[x0, yc], [x1, yc]] if not oncoming else [[x1, yc], [x0, yc]]
+            lanes.append({"polygon": _rect(x0, x1, yc - half, yc + half), "centerline": line, "on_route": on_route})
+    return lanes
+
+
 def _path(rng: np.random.Generator, lane_w: float, n_lanes: int, x0: float, y0: float) -> dict:
     """Parameters of a planned path (see _sample)."""
     kind = rng.choice(["keep", "keep", "change", "offset", "wobble", "stop", "creep", "reverse"])
@@ -261,13 +274,7 @@ def _classic_scene(rng: np.random.Generator, dt: float, tags: list) -> dict:
     jx1 = jx0 + float(rng.uniform(12.0, 25.0))
     cut = junction and rng.random() < 0.5  # lanes end at the junction (else the junction lies over them)
     spans = [(xa, jx0), (jx1, xb)] if cut else [(xa, xb)]
-    lanes = []
-    for k in range(n_lanes + 1):
-        yc, oncoming = k * lane_w, k == n_lanes
-        on_route = bool(not oncoming and (k == 0 or rng.random() < 0.85))
-        for x0, x1 in spans:
-            line = [[x0, yc], [x1, yc]] if not oncoming else [[x1, yc], [x0, yc]]
-            lanes.append({"polygon": _rect(x0, x1, yc - half, yc + half), "centerline": line, "on_route": on_route})
+    lanes = _lanes(rng, n_lanes, lane_w, spans)
     top = n_lanes * lane_w + half
     route = [[float(x), 0.0] for x in np.linspace(xa, xb, 24)]
     if rng.random() < 0.2:  # the route moves one lane left
@@ -575,13 +582,7 @@ def _snapped_scene(rng: np.random.Generator, dt: float, tags: list) -> dict:
     if rng.random() < 0.3 and not cut:  # lanes given in two pieces sharing an edge the ego's corner reaches
         spans = [(xa, x_split), (x_split, xb)]
         tags.append("lanes:split-x")
-    lanes = []
-    for j in range(n_lanes + 1):
-        yc, oncoming = j * lane_w, j == n_lanes
-        on_route = bool(not oncoming and (j == 0 or rng.random() < 0.85))
-        for x0, x1 in spans:
-            line = [[x0, yc], [x1, yc]] if not oncoming else [[x1, yc], [x0, yc]]
-            lanes.append({"polygon": _rect(x0, x1, yc - half, yc + half), "centerline": line, "on_route": on_route})
+    lanes = _lanes(rng, n_lanes, lane_w, spans)
     m = {"lanes": lanes, "route_centerline": [[float(x), 0.0] for x in np.arange(xa, xb + 1.0, 10.0)]}
     if junction:
         tags.append("junction" + (":cut" if cut else ""))
