@@ -27,8 +27,10 @@ eval: setup
 bench: setup
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_metrics.py
+	$(PY) benchmarks/bench_scoring.py
 	$(VENV)/bin/simdrive bench traffic --vehicles 10 25 50 100 200
 	$(PY) benchmarks/bench_eval.py
+	$(PY) benchmarks/bench_frames.py
 	$(PY) benchmarks/bench_ray.py
 	$(PY) benchmarks/bench_diffvla.py
 	$(PY) benchmarks/bench_sensors.py

@@ -35,7 +35,7 @@ def _profile_shares(agent: str, split: str, cache_root: str, settings: EvalSetti
     """Share of evaluation time in the simulation, the agent, and the scoring (warm cache). The scenes run in
     this process: `run_eval` would run them in worker processes, out of the profiler's sight."""
     scenes = split_scenes(split)
-    directory = str(cache_dir(Path(cache_root), split, scenes, settings))
+    directory = str(cache_dir(Path(cache_root), settings))
     profiler = cProfile.Profile()
     profiler.enable()
     for scene in scenes:
@@ -48,8 +48,8 @@ def _profile_shares(agent: str, split: str, cache_root: str, settings: EvalSetti
         return max((v[3] for (path, _, name), v in stats.stats.items() if fragment in path and name == function),
                    default=0.0)
 
-    simulation = cumulative("simdrive/world/world.py", "rollout")
-    planning = cumulative("simdrive/eval/protocol.py", "call_agent")
+    simulation = cumulative("simdrive/eval/execute.py", "run_frames")
+    planning = cumulative("simdrive/eval/execute.py", "call_agent_batch")
     scoring = cumulative("metrics/score.py", "score_frame")
     return {"total_s": total, "simulation": simulation / total, "agent": planning / total, "scoring": scoring / total}
 

@@ -47,7 +47,8 @@ from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.ndimage import convolve1d
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from .context import FrameContext, register
 from .inputs import EgoStates, wrap_angle
@@ -89,20 +90,23 @@ def _unwrap(heading: np.ndarray) -> np.ndarray:
 
 
 # The cached operator's result differs from scipy's own by at most ~70 eps * (|M| @ |y|) (measured over random
-# windows, orders, steps and scales); SLACK keeps a wide margin over that.
+# windows, orders, steps and scales); SLACK keeps a wide margin over that (and over the rounding of the scaling by
+# 1e8, below 8 eps * (|M| @ |y|) relative to the scaled values).
 SLACK = 1024 * np.finfo(np.float64).eps
 SCALE = 10.0**DECIMALS  # np.round(x, 8) is rint(x * 1e8) / 1e8
+MARGIN = (SLACK + 8 * np.finfo(np.float64).eps) * SCALE
 
 
 @lru_cache(maxsize=256)
 def _savgol_operator(n: int, window: int, order: int, deriv: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(M, |M|), (n, n): M @ y is savgol_filter(y, ...) up to rounding in the last bits (mode 'interp' is linear)."""
-    kwargs = {"deriv": deriv, "delta": dt} if deriv else {}
-    operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, axis=0, **kwargs)
-    magnitude = np.abs(operator)
-    operator.setflags(write=False)
-    magnitude.setflags(write=False)
-    return operator, magnitude
+    """(S, E), (n, n): y @ S is savgol_filter(y, ...) * 1e8 up to rounding in the last bits (mode 'interp' is
+    linear), |y| @ E bounds the distance of that from scipy's own result * 1e8."""
+    operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, axis=0, **_savgol_kwargs(deriv, dt))
+    scaled = np.ascontiguousarray(operator.T) * SCALE
+    error = np.abs(np.ascontiguousarray(operator.T)) * MARGIN
+    scaled.setflags(write=False)
+    error.setflags(write=False)
+    return scaled, error
 
 
 def _filter(values: np.ndarray, window: int, order: int, deriv: int = 0, dt: float = 1.0) -> np.ndarray:
@@ -117,30 +121,66 @@ def _filter_each(signals: Sequence[np.ndarray], window: int, order: int, deriv: 
 
     A cached linear operator gives all the values at once, fast; it rounds differently from scipy in the last bits,
     which matters only where a value lies at a rounding half-point of the 8 decimals (2.3999999950000004 must round
-    as scipy's own result does: that can decide a bound). So a signal whose operator result comes within its error
-    bound of a half-point is filtered by scipy itself, alone, in the same (batch, time) layout as NAVSIM filters it
-    (scipy's edge fit rounds differently for other batch sizes)."""
+    as scipy's own result does: that can decide a bound). Such values are taken from scipy's own arithmetic: away
+    from the ends (``_exact_interior``) for all signals at once, at the ends by filtering the signal with scipy
+    itself, alone, in the same (batch, time) layout as NAVSIM filters it (scipy's edge fit rounds differently for
+    other batch sizes)."""
     n = signals[0].shape[-1]
     window = min(window, n)
     if order >= window:
         raise ValueError(f"comfort needs more than {order} states, got {n}")
-    operator, magnitude = _savgol_operator(n, window, order, deriv, float(dt))
-    stacked = np.concatenate(signals, axis=0)
-    scaled = (stacked @ operator.T) * SCALE
-    margin = (SLACK * SCALE) * (np.abs(stacked) @ magnitude.T) + 4.0 * np.spacing(np.abs(scaled))
-    risky = np.abs(scaled - np.floor(scaled) - 0.5) <= margin
-    rounded = np.rint(scaled) / SCALE
+    operator, error = _savgol_operator(n, window, order, deriv, float(dt))
+    stacked = signals[0] if len(signals) == 1 else np.concatenate(signals, axis=0)
+    scaled = stacked @ operator
+    rounded = np.rint(scaled)
+    # within the error bound of a half-point between two integers, scipy's own value may round the other way
+    risky = np.abs(scaled - rounded) >= 0.5 - np.abs(stacked) @ error
+    rounded /= SCALE
+    risky_edge = _settle_interior(risky, rounded, stacked, window, order, deriv, dt) if risky.any() else None
     out, row = [], 0
     for values in signals:
         rows = slice(row, row + len(values))
         row += len(values)
-        if risky[rows].any():
-            kwargs = {"deriv": deriv, "delta": dt} if deriv else {}
-            out.append(np.round(savgol_filter(values, window_length=window, polyorder=order, axis=-1, **kwargs),
-                                DECIMALS))
+        if risky_edge is not None and risky_edge[rows].any():
+            out.append(np.round(savgol_filter(values, window_length=window, polyorder=order, axis=-1,
+                                              **_savgol_kwargs(deriv, dt)), DECIMALS))
         else:
             out.append(rounded[rows])
     return out
+
+
+def _settle_interior(risky: np.ndarray, rounded: np.ndarray, stacked: np.ndarray, window: int, order: int, deriv: int,
+                     dt: float) -> np.ndarray:
+    """Replace, in ``rounded``, the rows whose risky values all lie away from the ends by scipy's exact ones
+    (``_exact_interior``); return (rows,) which rows have a risky value at an end (left to scipy itself)."""
+    n = risky.shape[-1]
+    half = window // 2  # scipy fits polynomials to the first and last `half` values ('interp'), convolves the rest
+    risky_edge = risky[:, :half].any(axis=-1) | risky[:, n - half:].any(axis=-1)
+    rows = np.flatnonzero(risky.any(axis=-1) & ~risky_edge)
+    if len(rows):
+        rounded[rows, half:n - half] = _exact_interior(stacked[rows], window, order, deriv, dt)[:, half:n - half]
+    return risky_edge
+
+
+def _savgol_kwargs(deriv: int, dt: float) -> dict:
+    """The keywords the filters pass to scipy (``delta`` only with a derivative, as nuPlan calls it)."""
+    return {"deriv": deriv, "delta": dt} if deriv else {}
+
+
+@lru_cache(maxsize=256)
+def _savgol_coefficients(window: int, order: int, deriv: int, dt: float) -> np.ndarray:
+    coefficients = savgol_coeffs(window, order, **_savgol_kwargs(deriv, dt))
+    coefficients.setflags(write=False)
+    return coefficients
+
+
+def _exact_interior(values: np.ndarray, window: int, order: int, deriv: int, dt: float) -> np.ndarray:
+    """(B, n) rounded to 8 decimals, exact from ``window // 2`` to ``n - window // 2`` only: there scipy's
+    ``savgol_filter`` (mode 'interp') is ``scipy.ndimage.convolve1d`` of its coefficients, which computes each row
+    by itself, so rows of any signals can go in together and come out bit for bit as scipy filters them. The ends
+    are scipy's polynomial fit, which depends on the batch: not computed here."""
+    convolved = convolve1d(values, _savgol_coefficients(window, order, deriv, float(dt)), axis=-1, mode="constant")
+    return np.round(convolved, DECIMALS)
 
 
 def sample_spacing(n: int, dt: float) -> float:
@@ -306,11 +346,23 @@ def extended_comfort_failures(rms: dict[str, float]) -> dict[str, float]:
     return {k: rms[k] for k in EC_FEATURES if not rms[k] <= EC_BOUNDS[k]}
 
 
+EC_RMS_KEY = "_extended_comfort_rms"  # where a context keeps its EC numbers
+
+
+def frame_extended_comfort_rms(ctx: FrameContext) -> dict[str, float]:
+    """``extended_comfort_rms`` of the frame and its partner (which must be set), the later one first; cached on the
+    context (the forensics read the same numbers; ``score_pair`` hands them to the pair's other frame, whose EC is
+    the same computation)."""
+    cached = ctx.__dict__.get(EC_RMS_KEY)
+    if cached is None:
+        later, earlier = (ctx.ego, ctx.partner) if ctx.partner_is_earlier else (ctx.partner, ctx.ego)
+        cached = ctx.__dict__[EC_RMS_KEY] = extended_comfort_rms(later, earlier, ctx.inputs.dt)
+    return cached
+
+
 @register("two_frame_extended_comfort")
 def two_frame_extended_comfort(ctx: FrameContext) -> float:
     """EC in {0, 1}, or NaN without a partner frame."""
     if ctx.partner is None:
         return float("nan")
-    if ctx.partner_is_earlier:
-        return two_frame_extended_comfort_value(ctx.ego, ctx.partner, ctx.inputs.dt)
-    return two_frame_extended_comfort_value(ctx.partner, ctx.ego, ctx.inputs.dt)
+    return 0.0 if extended_comfort_failures(frame_extended_comfort_rms(ctx)) else 1.0

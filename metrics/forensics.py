@@ -42,7 +42,7 @@ from .comfort import (
     MIN_LON_ACCEL,
     comfort_within_bounds,
     extended_comfort_failures,
-    extended_comfort_rms,
+    frame_extended_comfort_rms,
 )
 from .context import FrameContext, _in_any
 from .lanes import LK_DEVIATION_M, centerline_deviation, deviation_runs, lk_window_steps
@@ -197,8 +197,7 @@ def _history_comfort(ctx: FrameContext, value: float) -> Finding:
 
 
 def _two_frame_extended_comfort(ctx: FrameContext, value: float) -> Finding:
-    later, earlier = (ctx.ego, ctx.partner) if ctx.partner_is_earlier else (ctx.partner, ctx.ego)
-    return extended_comfort_finding(extended_comfort_rms(later, earlier, ctx.inputs.dt), value)
+    return extended_comfort_finding(frame_extended_comfort_rms(ctx), value)
 
 
 def extended_comfort_finding(rms: dict[str, float], value: float, step: int | None = None,

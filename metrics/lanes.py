@@ -37,22 +37,32 @@ def centerline_deviation(ctx: FrameContext) -> np.ndarray:
 def _centerline_deviation(ctx: FrameContext) -> np.ndarray:
     centers = ctx.ego_center
     low, high = centers.min(axis=0) - EXACT_WITHIN_M, centers.max(axis=0) + EXACT_WITHIN_M
-    near = _segments_near(ctx.inputs.map.geometry["route"], low, high)
+    near = _segments_near(ctx.inputs.map.geometry, low, high)
     if near is None:
         return np.full(len(centers), np.inf)
     return shapely.distance(near, shapely.points(centers))
 
 
-def _segments_near(route: shapely.LineString, low: np.ndarray, high: np.ndarray) -> shapely.MultiLineString | None:
+def _route_segments(geometry: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(a, b, low, high), each (S, 2): the route's segments a -> b and their bounding boxes, computed once per map
+    (kept in its geometry cache: the frames of a scene measure against the same route)."""
+    segments = geometry.get("_route_segments")
+    if segments is None:
+        xy = shapely.get_coordinates(geometry["route"])
+        a, b = xy[:-1], xy[1:]
+        segments = geometry["_route_segments"] = (a, b, np.minimum(a, b), np.maximum(a, b))
+    return segments
+
+
+def _segments_near(geometry: dict, low: np.ndarray, high: np.ndarray) -> shapely.MultiLineString | None:
     """The route's whole segments whose bounding boxes meet the box [low, high], or None. Whole segments, not a
     clip: the distance to a cut segment would round differently from NAVSIM's distance to the full line."""
-    xy = shapely.get_coordinates(route)
-    a, b = xy[:-1], xy[1:]
-    meets = np.all((np.minimum(a, b) <= high) & (np.maximum(a, b) >= low), axis=-1)
+    a, b, segment_low, segment_high = _route_segments(geometry)
+    meets = np.all((segment_low <= high) & (segment_high >= low), axis=-1)
     if not meets.any():
         return None
     if meets.all():
-        return route
+        return geometry["route"]
     return shapely.multilinestrings(shapely.linestrings(np.stack([a[meets], b[meets]], axis=1)))
 
 

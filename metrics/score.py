@@ -139,9 +139,16 @@ def score_frame(
     the other frame of the pair (planned 0.5 s apart), for EC; ``partner_is_earlier`` says whether it was
     planned 0.5 s before this one (`prev` is the earlier one of stage one's pair, `orig` the later).
     """
+    return _score(_context(inputs, reference, partner, partner_is_earlier), human, human_filter_on)
+
+
+def _context(inputs: FrameInputs, reference, partner: EgoStates | None, partner_is_earlier: bool) -> FrameContext:
     ref = _reference(reference)
     ref_ego = reference.ego if isinstance(reference, FrameInputs) else None
-    ctx = FrameContext(inputs, ref, partner, partner_is_earlier, reference_ego=ref_ego)
+    return FrameContext(inputs, ref, partner, partner_is_earlier, reference_ego=ref_ego)
+
+
+def _score(ctx: FrameContext, human: FrameInputs | SubMetrics | None, human_filter_on: bool) -> FrameScores:
     raw = evaluate(ctx)
     human_values: SubMetrics | None = None
     if human is not None and human_filter_on:
@@ -175,11 +182,13 @@ def score_pair(
 ) -> tuple[FrameScores, FrameScores]:
     """Score two frames planned 0.5 s apart as a pair, each the other's EC partner (both get the same
     two-frame extended comfort), as NAVSIM's SceneAggregator pairs them: stage one's `orig` (later, t = 0)
-    with `prev` (earlier, t = -0.5 s), and each stage-two `now_i` (t = 4 s) with its `prev_i` (3.5 s)."""
-    a = score_frame(
-        later, reference_later, human_later, earlier.ego, partner_is_earlier=True, human_filter_on=human_filter_on
-    )
-    b = score_frame(
-        earlier, reference_earlier, human_earlier, later.ego, partner_is_earlier=False, human_filter_on=human_filter_on
-    )
+    with `prev` (earlier, t = -0.5 s), and each stage-two `now_i` (t = 4 s) with its `prev_i` (3.5 s).
+    The same as ``score_frame`` of each (the later first), with the later partner's EC computation reused for the
+    earlier frame (the same states, the same step)."""
+    later_ctx = _context(later, reference_later, earlier.ego, True)
+    a = _score(later_ctx, human_later, human_filter_on)
+    earlier_ctx = _context(earlier, reference_earlier, later.ego, False)
+    if earlier.dt == later.dt and comfort.EC_RMS_KEY in later_ctx.__dict__:
+        earlier_ctx.__dict__[comfort.EC_RMS_KEY] = later_ctx.__dict__[comfort.EC_RMS_KEY]
+    b = _score(earlier_ctx, human_earlier, human_filter_on)
     return a, b

@@ -85,7 +85,7 @@ def _cmd_sim(args) -> int:
 
     if (args.scenario is None) == (args.split is None):
         raise ScenarioError("give exactly one of --scenario TOKEN or --split NAME")
-    from simdrive.eval.protocol import AgentFailure
+    from simdrive.eval.execute import AgentFailure
     from simdrive.eval.settings import EvalSettings
 
     if args.plan_time_limit is None:
@@ -129,7 +129,7 @@ def _sim_split(args, agent, scenes, run_closed_loop) -> int:
     import os
 
     quiet = os.environ.get("SIMDRIVE_NO_PROGRESS") == "1"
-    from simdrive.eval.protocol import AgentFailure
+    from simdrive.eval.execute import AgentFailure
 
     failed = 0
     for ref in tqdm(scenes, desc=f"{name} on {label}", unit="scene", disable=quiet):
@@ -198,7 +198,7 @@ def _settings(args):
 
     options = {"traffic": args.traffic}
     for name in ("protocol", "endpoint", "comfort_feed", "max_start_points", "plan_time_limit", "scene_time_limit",
-                 "drive_seconds", "replan_interval"):
+                 "drive_seconds", "replan_interval", "frames"):
         if getattr(args, name, None) is not None:
             options[name] = getattr(args, name)
     if getattr(args, "no_human_filter", False):
@@ -425,6 +425,9 @@ def build_parser() -> argparse.ArgumentParser:
             command.add_argument("--comfort-feed", choices=("navsim", "physical"), default="navsim",
                                  help="simulated states as HC/EC see them: NAVSIM's (lateral acceleration 0) or "
                                       "physical (v x yaw rate)")
+            command.add_argument("--frames", choices=("batched", "sequential"), default=None,
+                                 help="execute a scene's frames as one batched world (default) or one at a time: "
+                                      "the same results, bit for bit")
 
     evaluate = commands.add_parser("eval", help="EPDMS evaluation of an agent on a split (report.csv and more)")
     run_options(evaluate, with_agent=True)

@@ -86,7 +86,7 @@ def run_closed_loop(scene: SceneRef, agent: Agent, replan_steps: int = STEPS_PER
         plan_of = agent.plan
         agent.reset(info)
     else:
-        from simdrive.eval.protocol import call_agent, reset_agent  # the eval floor sits above this module
+        from simdrive.eval.execute import call_agent, reset_agent  # the eval floor sits above this module
 
         def plan_of(observation):
             return call_agent(agent, observation, plan_time_limit)

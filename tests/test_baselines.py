@@ -1,6 +1,8 @@
 """CI's score regression: re-evaluate navtest-mini with the baseline agents and compare with the committed
 leaderboard (`make baselines` regenerates it after an intended change of scores)."""
 
+import dataclasses
+import json
 import os
 
 from simdrive.eval.runner import build_cache, run_eval
@@ -10,6 +12,7 @@ from simdrive.report.regress import regress_main
 
 BASELINE = os.path.join(os.path.dirname(__file__), "baselines", "navtest-mini.csv")
 AGENTS = ("constant_velocity", "human", "pdm_closed", "ego_mlp", "diffvla")  # as `make baselines`
+SEQUENTIAL = ("constant_velocity", "human", "pdm_closed")  # re-run one frame at a time: the same bytes
 TOLERANCE = "1e-4"  # identical code gives identical scores; this only absorbs float noise across machines
 
 
@@ -26,3 +29,21 @@ def test_navtest_mini_scores_match_the_committed_baselines(tmp_path, capsys):
     code = regress_main(["--baseline", BASELINE, "--candidate", str(tmp_path / "leaderboard.csv"),
                          "--tolerance", TOLERANCE])
     assert code == 0, capsys.readouterr().out
+    # The batched frames (the default) against one world at a time: byte-identical reports, the same scene files
+    # (but for their timings).
+    sequential = dataclasses.replace(settings, frames="sequential")
+    for agent in SEQUENTIAL:
+        summary = run_eval(agent, "navtest-mini", sequential, out=tmp_path / f"{agent}-sequential", workers=2,
+                           cache_root=str(tmp_path / "cache"))
+        batched_run, sequential_run = tmp_path / agent, summary.out
+        assert (sequential_run / "report.csv").read_bytes() == (batched_run / "report.csv").read_bytes(), agent
+        scenes = sorted(path.name for path in (batched_run / "scenes").iterdir())
+        assert scenes == sorted(path.name for path in (sequential_run / "scenes").iterdir())
+        for name in scenes:
+            assert _untimed(sequential_run / "scenes" / name) == _untimed(batched_run / "scenes" / name), name
+
+
+def _untimed(path) -> dict:
+    payload = json.loads(path.read_text())
+    del payload["timing"]
+    return payload

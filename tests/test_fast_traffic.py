@@ -28,10 +28,12 @@ from simdrive.world.fast_traffic import (
     FastIDMVehicle,
     FastRegulatedRoad,
     FastRoad,
+    handle_collisions,
     lane_coordinates,
     lane_distances_with_heading,
     straight_lane_distances,
     sweep_pairs,
+    update_lanes,
 )
 from simdrive.world.roads import build_layout
 from simdrive.world.traffic import DEFAULT_ENGINE, ENGINES
@@ -135,7 +137,7 @@ def test_batched_closest_lane_is_stock():
             for p in _points_near(lane, rng, 8):
                 vehicles.append(IDMVehicle(road, p, heading=float(rng.uniform(-4, 4)), speed=5.0))
         vehicles[0].heading = lane.heading_at(0.0)  # an exact heading match
-        road._update_lanes(vehicles)
+        update_lanes([road], [vehicles])
         for v in vehicles:
             assert v.lane_index == network.get_closest_lane_index(v.position, v.heading), family
             assert v.lane is network.get_lane(v.lane_index)
@@ -298,7 +300,7 @@ def test_collision_broad_phase_matches_all_pairs(seed, count, spread):
             vehicle.handle_collisions(other, 0.1)
         for other in stock.objects:
             vehicle.handle_collisions(other, 0.1)
-    road._handle_collisions(0.1)
+    handle_collisions([road], 0.1)
     assert _collision_state(road) == _collision_state(stock)
 
 

@@ -303,7 +303,7 @@ def test_family_labels_do_not_collide():
 
 def test_a_recorded_frame_is_the_scored_frame():
     """`record_frame` re-drives exactly what the protocol executes: the same plan from the same world."""
-    from simdrive.eval.protocol import FRAME_STEPS, call_agent
+    from simdrive.eval.execute import FRAME_STEPS, call_agent
     from simdrive.rollout import agent_observation
 
     scene = split_scenes("navtest-mini")[0]

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from simdrive import metrics
-from simdrive.eval.protocol import PREV_STEP, run_frame
+from simdrive.eval.execute import PREV_STEP, run_frame
 from simdrive.rollout import agent_observation
 from simdrive.world import World
 

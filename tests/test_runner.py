@@ -587,14 +587,15 @@ def test_stage_two_pairs_now_and_prev_starts_and_scores_their_comfort(split, cac
     import math
 
     from simdrive.eval.cache import build_scene_cache
-    from simdrive.eval.protocol import evaluate_scene, plan_frames
+    from simdrive.eval.execute import plan_frames
+    from simdrive.eval.protocol import evaluate_scene
 
     cache = build_scene_cache(split_scenes(split)[0], SETTINGS)
     assert len(cache.starts_now) == len(cache.starts_prev) >= SETTINGS.min_start_points
     assert [s.offset for s in cache.starts_now] == [s.offset for s in cache.starts_prev]
     result = evaluate_scene(BatchCountingAgent(), cache, SETTINGS)
     assert not math.isnan(result.stage_two["two_frame_extended_comfort"])
-    frame = plan_frames(BatchCountingAgent(), [cache.world(0)], cache, SETTINGS)[0]
+    frame = plan_frames(BatchCountingAgent(), [cache.world(0)], cache.human_log, SETTINGS.plan_time_limit)[0]
     reference = cache.reference("orig", frame.inputs)
     assert reference.objects is frame.inputs.objects and reference.map is frame.inputs.map
     assert np.array_equal(reference.ego.x, cache.references["orig"].x)

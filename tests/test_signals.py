@@ -11,7 +11,7 @@ from simdrive.scenarios.schema import Range
 
 from simdrive import metrics
 from simdrive.eval.adapter import frame_inputs
-from simdrive.eval.protocol import run_frame
+from simdrive.eval.execute import run_frame
 from simdrive.eval.startpoints import red_connectors
 from simdrive.observe import MAP_FEATURES, build_observation, observation_space
 from simdrive.types import Rollout, Trajectory

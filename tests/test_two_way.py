@@ -8,7 +8,7 @@ import shapely
 
 from simdrive import metrics
 from simdrive.eval.adapter import frame_inputs
-from simdrive.eval.protocol import run_frame
+from simdrive.eval.execute import run_frame
 from simdrive.types import EgoStates, ObjectStates, Rollout, Trajectory
 from simdrive.world import World
 from simdrive.world.human import record_human

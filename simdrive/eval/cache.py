@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from simdrive import metrics
+from simdrive.eval.execute import FRAME_STEPS, PREV_STEP, call_agent, run_frame, run_frames
 from simdrive.eval.settings import EvalSettings, cache_key
 from simdrive.eval.startpoints import StartPoint, paired_start_points, start_points
 from simdrive.scenarios import SceneRef, load_family
@@ -32,8 +33,6 @@ from simdrive.world import World
 from simdrive.world.human import HumanLog, record_human
 from simdrive.world.traffic import DEFAULT_ENGINE
 
-FRAME_STEPS = 40
-PREV_STEP = -5
 CACHE_FORMAT = 2
 REFERENCE_AGENT = "pdm_closed"
 log = logging.getLogger(__name__)
@@ -85,17 +84,19 @@ def reference_agent():
 
 def reference(world: World) -> metrics.EgoStates:
     """PDM-Closed's plan from this world, executed: the ego states of the EP reference of a frame starting here."""
-    from simdrive.eval.protocol import call_agent, run_frame
+    return references([world])[0]
+
+
+def references(worlds: list[World]) -> list[metrics.EgoStates]:
+    """`reference` of each world, the plans executed as one batch (the worlds are left as they are)."""
     from simdrive.rollout import agent_observation
 
     agent = reference_agent()
-    plan = call_agent(agent, agent_observation(world.snapshot(), agent), time_limit=0)
-    return run_frame(world, plan).inputs.ego
+    plans = [call_agent(agent, agent_observation(world.snapshot(), agent), time_limit=0) for world in worlds]
+    return [frame.inputs.ego for frame in run_frames([world.copy() for world in worlds], plans)]
 
 
 def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:
-    from simdrive.eval.protocol import run_frame
-
     traffic = settings.traffic or DEFAULT_ENGINE
     world = World.from_scene(scene, traffic=traffic, until_step=PREV_STEP, radius=settings.traffic_radius)
     past_end = FRAME_STEPS  # the log runs from t = -0.5 s to 4 s past the scene's end, or past the long drive's
@@ -113,7 +114,7 @@ def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:
     for label, step in (("orig", 0), ("prev", PREV_STEP)):
         cache.references[label] = reference(cache.world(step))
     cache.human_scores = tuple(  # type: ignore[assignment]
-        metrics.human_sub_metrics(run_frame(cache.world(step), log.future(step), log.future(step)).inputs)
+        metrics.human_sub_metrics(run_frame(cache.world(step), log.future(step)).inputs)
         for step in (0, PREV_STEP))
 
     rng = np.random.default_rng([scene.seed, 4])  # start-point choice: its own stream of the scene's seed
@@ -129,12 +130,15 @@ def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:
         return cache
     if not settings.stage_two_references:  # the start points still decide `dropped`: every protocol, one scene set
         return cache
+    labels, placed = [], []
     for label, step in (("now", FRAME_STEPS), ("prev", FRAME_STEPS + PREV_STEP)):
         base = cache.world(step)
         for index, start in enumerate(getattr(cache, f"starts_{label}")):
-            placed = base.copy()
-            placed.place_ego(start.pose, start.speed, start.acceleration)
-            cache.references[f"{label}_{index}"] = reference(placed)
+            world = base.copy()
+            world.place_ego(start.pose, start.speed, start.acceleration)
+            labels.append(f"{label}_{index}")
+            placed.append(world)
+    cache.references.update(zip(labels, references(placed), strict=True))
     return cache
 
 

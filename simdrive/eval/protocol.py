@@ -10,157 +10,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
-import threading
-import time
-import traceback
-from contextlib import contextmanager
-from dataclasses import dataclass
 
 import numpy as np
 
-from simdrive import frames, metrics
+from simdrive import metrics
 from simdrive.agents.base import Agent, SceneInfo
-from simdrive.eval.adapter import frame_inputs
 from simdrive.eval.cache import SceneCache, reference
 from simdrive.eval.drive import displacement_errors, evaluate_drive
+from simdrive.eval.execute import FRAME_STEPS, PREV_STEP, AgentFailure, Frame, call_agent, plan_frames, reset_agent
 from simdrive.eval.settings import EvalSettings
-from simdrive.rollout import agent_observation
-from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE, Trajectory
 from simdrive.world import World
 
-FRAME_STEPS = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps = 4 s
-PREV_STEP = -STEPS_PER_PLAN_POSE  # NAVSIM's `prev` frame plans 0.5 s before `orig`
 
-
-class AgentFailure(Exception):
-    """The agent raised, returned a bad plan, or ran out of time: the scene is invalid. `trace` is the
-    traceback of what the agent raised ("" for a bad plan)."""
-
-    def __init__(self, message: str, trace: str = ""):
-        super().__init__(message)
-        self.trace = trace
-
-
-@contextmanager
-def _time_limit(seconds: float, frames: int = 1):
-    """Interrupt a call planning `frames` frames that runs longer than `seconds` per frame (SIGALRM: main thread
-    of a process only). simdrive's handler is installed for the call whatever handler the agent installed (and
-    the agent's, with any timer of the caller's, is restored after); a call that still ran past the limit (the
-    agent replaced the handler during the call, or blocked the signal) fails all the same when it returns."""
-    if not seconds or seconds <= 0 or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    budget = seconds * frames
-    what = ("plan" if frames == 1 else f"{frames} plans") + f" took longer than {seconds:g} s" + (
-        "" if frames == 1 else " each")
-
-    def _expired(signum, frame):
-        raise TimeoutError(what)
-
-    previous = signal.getsignal(signal.SIGALRM)
-    outer, interval = signal.getitimer(signal.ITIMER_REAL)
-    started = time.monotonic()
-    signal.signal(signal.SIGALRM, _expired)
-    signal.setitimer(signal.ITIMER_REAL, budget)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, signal.SIG_DFL if previous is None else previous)
-        if outer > 0:
-            signal.setitimer(signal.ITIMER_REAL, max(1e-3, outer - (time.monotonic() - started)), interval)
-    if time.monotonic() - started > budget:
-        raise TimeoutError(what)
-
-
-def _checked(plan) -> Trajectory:
-    """A Trajectory (or array) of shape (8, 3), finite; otherwise an AgentFailure."""
-    poses = plan.poses if isinstance(plan, Trajectory) else plan
-    try:
-        poses = np.asarray(poses, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise AgentFailure(f"plan is not numeric: {type(plan).__name__}") from None
-    if poses.shape != (PLAN_POSES, 3):
-        raise AgentFailure(f"plan has shape {poses.shape}, expected ({PLAN_POSES}, 3)")
-    if not np.all(np.isfinite(poses)):
-        raise AgentFailure("plan contains NaN or inf")
-    return Trajectory(poses)
-
-
-def _agent_errors() -> tuple[type[BaseException], ...]:
-    """What counts as the agent's own failure. `sys.exit()` never means "stop the benchmark", nor does a
-    GeneratorExit the agent raises; KeyboardInterrupt only comes from the agent inside a supervised worker (its
-    own process group, out of the terminal's reach)."""
-    from simdrive.eval.workers import in_worker
-
-    own = (Exception, SystemExit, GeneratorExit)
-    return (*own, KeyboardInterrupt) if in_worker() else own
-
-
-@contextmanager
-def _agent_call(what: str, time_limit: float, frames: int = 1):
-    """Runs the agent's code: its exceptions and timeouts become an AgentFailure naming `what` it was doing."""
-    try:
-        with _time_limit(time_limit, frames):
-            yield
-    except TimeoutError as error:
-        raise AgentFailure(f"timeout: {error}", "".join(traceback.format_exception(error))) from None
-    except AgentFailure:
-        raise
-    except _agent_errors() as error:
-        raise AgentFailure(f"agent {what}raised {type(error).__name__}: {error}",
-                           "".join(traceback.format_exception(error))) from None
-
-
-def call_agent_batch(agent: Agent, observations: list[dict], time_limit: float) -> list[Trajectory]:
-    """Plans for several independent frames in one `plan_batch` call (batched inference), each checked; the
-    time limit is per frame."""
-    with _agent_call("", time_limit, len(observations)):
-        plans = list(agent.plan_batch(observations))
-    if len(plans) != len(observations):
-        raise AgentFailure(f"plan_batch returned {len(plans)} plans for {len(observations)} frames")
-    return [_checked(plan) for plan in plans]
-
-
-def call_agent(agent: Agent, observation: dict, time_limit: float) -> Trajectory:
-    """One plan, checked: a Trajectory (or array) of shape (8, 3), finite, within the time limit."""
-    with _agent_call("", time_limit):
-        plan = agent.plan(observation)
-    return _checked(plan)
-
-
-def reset_agent(agent: Agent, scene: SceneInfo, time_limit: float) -> None:
-    with _agent_call("reset ", time_limit):
-        agent.reset(scene)
-
-
-@dataclass(frozen=True)
-class Frame:
-    """An executed and measured frame: the metric inputs and the world at its end."""
-
-    inputs: metrics.FrameInputs
-    world_after: World
-    plan: Trajectory
-
-
-def run_frame(world: World, plan: Trajectory, human_future: Trajectory | None = None,
-              comfort_feed: str = "navsim") -> Frame:
-    """Execute `plan` from a copy of `world` for 4 s; the planned final pose goes with the frame (x_hat)."""
-    snapshot = world.snapshot(human_future)
-    copy = world.copy()
-    rollout = copy.rollout(plan, FRAME_STEPS)
-    final = frames.poses_to_world(plan.poses[-1], snapshot.ego_pose)
-    return Frame(frame_inputs(rollout, snapshot.ego, snapshot.map, snapshot.route, final, comfort_feed), copy, plan)
-
-
-def plan_frames(agent: Agent, worlds: list[World], cache: SceneCache, settings: EvalSettings) -> list[Frame]:
-    """Plan the frames starting from `worlds` in one batch, then execute each."""
-    futures = [cache.human_log.future(w.step_count, w.ego.state[:3]) if agent.privileged else None for w in worlds]
-    observations = [agent_observation(w.snapshot(f), agent) for w, f in zip(worlds, futures, strict=True)]
-    plans = call_agent_batch(agent, observations, settings.plan_time_limit)
-    return [run_frame(w, plan, f, settings.comfort_feed) for w, plan, f in zip(worlds, plans, futures, strict=True)]
-
+def _plan_frames(agent: Agent, worlds: list[World], cache: SceneCache, settings: EvalSettings) -> list[Frame]:
+    return plan_frames(agent, worlds, cache.human_log, settings.plan_time_limit, settings.comfort_feed,
+                       batched=settings.frames == "batched")
 
 def _anchor(frame: Frame, settings: EvalSettings) -> np.ndarray:
     return metrics.weight_anchor(frame.inputs, settings.endpoint)
@@ -204,7 +68,7 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings, trac
             return evaluate_drive(agent, cache, settings,
                                   lambda observation: call_agent(agent, observation, settings.plan_time_limit), extra,
                                   states)
-        orig, prev = plan_frames(agent, [cache.world(0), cache.world(PREV_STEP)], cache, settings)
+        orig, prev = _plan_frames(agent, [cache.world(0), cache.world(PREV_STEP)], cache, settings)
         extra.update(displacement_errors(orig.plan, cache, 0))
         human = cache.human_scores if settings.human_filter else (None, None)
         s_orig, s_prev = metrics.score_pair(
@@ -216,7 +80,8 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings, trac
             return _with_forensics(metrics.epdms_scene(cache.token, s_orig, s_prev, extra=extra), stage_one, states)
         if settings.protocol == "closed-loop":
             # stage two from where the agent got: 4 s after `orig`, 3.5 s after `prev` (a pair, like now_i, prev_i)
-            now, before = plan_frames(agent, [orig.world_after, prev.world_after], cache, settings)
+            now, before = _plan_frames(agent, [orig.world_after.copy(), prev.world_after.copy()], cache,
+                                       settings)
             s_now, s_before = metrics.score_pair(
                 now.inputs, before.inputs, reference_later=now.inputs.with_ego(reference(orig.world_after)),
                 reference_earlier=before.inputs.with_ego(reference(prev.world_after)), human_filter_on=False)
@@ -226,12 +91,11 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings, trac
         # Stage two: every start point of both times in one batch; now_i and prev_i are scored as a pair (EC).
         worlds = []
         for label, starts in (("now", cache.starts_now), ("prev", cache.starts_prev)):
-            base = cache.world(FRAME_STEPS if label == "now" else FRAME_STEPS + PREV_STEP)
             for start in starts:
-                world = base.copy()
+                world = cache.world(FRAME_STEPS if label == "now" else FRAME_STEPS + PREV_STEP)
                 world.place_ego(start.pose, start.speed, start.acceleration)
                 worlds.append(world)
-        frames_two = plan_frames(agent, worlds, cache, settings) if worlds else []
+        frames_two = _plan_frames(agent, worlds, cache, settings) if worlds else []
         n = len(cache.starts_now)
         pairs = [metrics.score_pair(
             now.inputs, before.inputs, reference_later=cache.reference(f"now_{i}", now.inputs),

@@ -443,7 +443,7 @@ def run_identity(agent: str, settings: EvalSettings, cache_directory: Path, agen
     identity = {"agent": agent, "agent_class": f"{cls.__module__}:{cls.__qualname__}", "agent_source": source,
                 "agent_tree": agent_tree(cls),
                 "agent_args": arguments, "agent_files": files, "agent_package": _agent_package(cls),
-                "settings": settings.as_dict(), "scene_cache": cache_directory.name,
+                "settings": settings.result_fields(), "scene_cache": cache_directory.name,
                 "simdrive_source": source_version(), "keep_states": keep_states}
     return json.loads(json.dumps(identity))  # as it reads back from a scene file (tuples become lists)
 

@@ -16,6 +16,7 @@ from simdrive.metrics.adapter import COMFORT_FEEDS
 # closed-loop: stage two starts where the agent got; closed-loop-long: the agent drives the whole scene, scored
 # in 4 s windows (simdrive.eval.drive)
 PROTOCOLS = ("two-stage", "stage-one", "closed-loop", "closed-loop-long")
+FRAME_MODES = ("batched", "sequential")
 ENDPOINTS = ("planned", "simulated")
 
 
@@ -38,6 +39,7 @@ class EvalSettings:
     plan_time_limit: float = 10.0  # [s] per plan call; beyond it the scene is invalid
     drive_seconds: float = 16.0  # [s] closed-loop-long: the drive from t = 0 (it ends earlier at the route's end)
     replan_interval: float = 0.5  # [s] closed-loop-long: between two plans (tracking stays at 10 Hz)
+    frames: str = "batched"  # how a scene's frames execute: "batched", as one world, or "sequential" (same results)
     scene_time_limit: float = 300.0  # [s] the agent's whole scene (reset and every plan), enforced by killing
     # its worker process: the backstop for hangs no in-process limit can stop (native code, a caught timeout)
 
@@ -46,6 +48,8 @@ class EvalSettings:
             raise ValueError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
         if self.endpoint not in ENDPOINTS:
             raise ValueError(f"endpoint must be one of {ENDPOINTS}, got {self.endpoint!r}")
+        if self.frames not in FRAME_MODES:
+            raise ValueError(f"frames must be one of {FRAME_MODES}, got {self.frames!r}")
         if self.comfort_feed not in COMFORT_FEEDS:
             raise ValueError(f"comfort_feed must be one of {COMFORT_FEEDS}, got {self.comfort_feed!r}")
         if not 1 <= self.min_start_points <= self.max_start_points:
@@ -83,12 +87,19 @@ class EvalSettings:
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def result_fields(self) -> dict:
+        """The settings a scene's result depends on: all but how its frames execute (`frames`: the same results
+        either way), so that a run resumes, and its files compare, across the two."""
+        fields = self.as_dict()
+        del fields["frames"]
+        return fields
+
 
 # The sources a scene cache depends on (the simulation, the metrics, the agents, the scenarios); the CLI,
 # the env, reports, rendering and the runner's bookkeeping are not among them.
 _CACHE_SOURCES = {
     "simdrive": ("types.py", "frames.py", "tracker.py", "rollout.py", "observe.py", "world", "eval/adapter.py",
-                 "eval/cache.py", "eval/startpoints.py", "eval/protocol.py", "eval/settings.py"),
+                 "eval/execute.py", "eval/cache.py", "eval/startpoints.py", "eval/settings.py"),
     # the references are PDM-Closed's plans; learned agents (diffvla/) do not enter the cache
     "simdrive.metrics": ("",), "simdrive.agents": ("base.py", "registry.py", "pdm_closed.py"),
     # a family's file names the folder of its cached scenes (`cache.scene_path`); split files never change a scene

@@ -107,6 +107,13 @@ class EgoVehicle(IDMVehicle):
             self.impact = None
         self.on_state_update()
 
+    def on_state_update(self) -> None:
+        pending = getattr(self.road, "_pending", None)
+        if pending is not None:  # the fast road finds everyone's closest lane at once after the moves
+            pending.append(self)
+        else:
+            super().on_state_update()
+
     # -- records ---------------------------------------------------------------------------------
     def record(self) -> np.ndarray:
         """[x, y, heading, vx, vy, ax, ay, yaw_rate, steering] of the current state (ego's own frame)."""

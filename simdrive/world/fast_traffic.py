@@ -14,8 +14,9 @@ changes where the numbers come from:
   coordinates serve `lane_distance_to`, steering, `after_end` and `is_reachable_from`.
 - `FastRoad.step` moves the `FastIDMVehicle`s in one vectorised bicycle-model step (elementwise the same
   operations as `Vehicle.step`), defers their closest-lane search to one vectorised pass over all lanes
-  (same per-lane distance, same first-minimum `argmin`), then runs a sweep-and-prune broad phase and a
-  conservative separating-axis rejection (pairs apart by more than 1e-6 m beyond their relative motion,
+  (same per-lane distance, same first-minimum `argmin`; straight and circular lanes stacked; the ego joins
+  it), then runs a broad phase (all pairs of a road's items up to `ALL_PAIRS_ITEMS`, sweep and prune beyond)
+  and a conservative separating-axis rejection (pairs apart by more than 1e-6 m beyond their relative motion,
   for which stock's test provably does nothing) before calling highway-env's own `handle_collisions` on the
   remaining pairs, in stock's pair order.
 - `FastRegulatedRoad.enforce_road_rules` predicts each vehicle's constant-speed trajectory once (no deep
@@ -28,11 +29,15 @@ changes where the numbers come from:
   per-target index; otherwise it is `IDMVehicle` line for line.
 - `FastRoad.act` lets the `FastIDMVehicle`s decide their lanes (`follow_road`, `change_lane_policy`, MOBIL)
   one by one in list order, other vehicles (the ego) acting in their places, and then computes everyone's
-  steering and IDM acceleration in one vectorised pass (`_batch_controls`): nothing a vehicle reads while it
+  steering and IDM acceleration in one vectorised pass (`batch_controls`): nothing a vehicle reads while it
   decides depends on another vehicle's action. Scalar `np.dot`, `np.arcsin`, `np.tan`, `np.arctan` and
   `np.power` are not replaced by plain-float or `math` versions: on this numpy (AVX-512 SVML loops, BLAS
   dot with FMA) those differ in the last bit; numpy's loops on contiguous arrays give the same bits as on
   0-d arrays (tested).
+
+The array passes (`batch_controls`, `_step_kinematics`, `update_lanes`, `handle_collisions`, `prime_motion`,
+`prime_views`) take the vehicles of many roads at once, which `simdrive.world.batch` uses to step many worlds as one;
+a road alone is a batch of one.
 
 Vectorised numpy gives each element the value the scalar call gives (same ufunc loops, same BLAS dot);
 tests/test_fast_traffic.py checks this for every lane of every family, and end to end.
@@ -59,6 +64,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, RoadObject
 
 BROAD_PHASE_SLACK = 1e-6  # [m] added to every broad-phase bound: pruning is conservative, never exact
+ALL_PAIRS_ITEMS = 64  # roads with more vehicles and objects than this find close pairs by sweep and prune
 _DIRECTION = RoadObject.direction  # the stock properties, which `_FrameIndex.motion_arrays` computes in bulk
 _VELOCITIES = (RoadObject.velocity, Vehicle.velocity)
 
@@ -142,6 +148,21 @@ def straight_lane_distances(points, headings, starts, directions, laterals, lane
     return np.abs(r) + np.maximum(s - lengths[:, None], 0) + np.maximum(0 - s, 0) + 1.0 * angle
 
 
+def circular_lane_distances(points, headings, centers, radii, start_phases, directions, lengths) -> np.ndarray:
+    """`lane.distance_with_heading(p, h)` for many circular lanes (rows) and points (columns): the operations of
+    `lane_coordinates` and `_heading_at` for a circular lane, elementwise."""
+    delta = points[None, :, :] - centers[:, None, :]
+    phi = np.arctan2(delta[:, :, 1], delta[:, :, 0])
+    start, direction, radius = start_phases[:, None], directions[:, None], radii[:, None]
+    phi = start + (((phi - start) + np.pi) % (2 * np.pi) - np.pi)
+    distance = np.sqrt(np.vecdot(delta, delta))
+    s = direction * (phi - start) * radius
+    r = direction * (radius - distance)
+    lane_heading = (direction * s / radius + start) + np.pi / 2 * direction
+    angle = np.abs(((headings[None, :] - lane_heading) + np.pi) % (2 * np.pi) - np.pi)
+    return np.abs(r) + np.maximum(s - lengths[:, None], 0) + np.maximum(0 - s, 0) + 1.0 * angle
+
+
 def on_lane_mask(lane: AbstractLane, s: np.ndarray, r: np.ndarray, margin: float = 1) -> np.ndarray:
     """`lane.on_lane(position, s, r, margin)` for many points."""
     if type(lane) in (StraightLane, SineLane, CircularLane):
@@ -166,6 +187,50 @@ class _LaneView:
         self.r = r.tolist()
         self.sorted_s = s_on[order].tolist()
         self.sorted_k = ks[order].tolist()
+
+    @classmethod
+    def of_many(cls, lane: AbstractLane, frames: list[_FrameIndex]) -> list[_LaneView]:
+        """The view of `lane` (or of a lane equal to it in every parameter) in each frame, in one pass over all the
+        frames' items: elementwise the same coordinates, and within each frame the same order."""
+        sizes = [len(frame.points) for frame in frames]
+        points = np.concatenate([frame.points for frame in frames])
+        s, r = lane_coordinates(lane, points)
+        on = on_lane_mask(lane, s, r) & np.concatenate([frame.eligible for frame in frames])
+        owner = np.repeat(np.arange(len(frames)), sizes)
+        starts = np.cumsum([0] + sizes[:-1])
+        ks = np.flatnonzero(on)
+        local = ks - starts[owner[ks]]
+        s_on = s[ks]
+        order = np.lexsort((local, s_on, owner[ks]))
+        counts = np.bincount(owner[ks], minlength=len(frames)).tolist()
+        s_all, r_all = s.tolist(), r.tolist()
+        sorted_s, sorted_k = s_on[order].tolist(), local[order].tolist()
+        views, at, on_at = [], 0, 0
+        for size, count in zip(sizes, counts, strict=True):
+            view = cls.__new__(cls)
+            view.s, view.r = s_all[at:at + size], r_all[at:at + size]
+            view.sorted_s, view.sorted_k = sorted_s[on_at:on_at + count], sorted_k[on_at:on_at + count]
+            views.append(view)
+            at += size
+            on_at += count
+        return views
+
+
+def prime_views(frames: list[_FrameIndex]) -> None:
+    """The views every frame will ask for first (each `FastIDMVehicle`'s current and target lane), for lanes that
+    are equal across frames computed in one pass (`_LaneView.of_many`); others are computed when asked, as ever."""
+    wanted: dict = {}
+    for frame in frames:
+        road = frame.road
+        table, get_lane = road.lane_table(), road.network.get_lane
+        vehicles = [v for v in road.vehicles if type(v) is FastIDMVehicle]
+        for index in {v.lane_index for v in vehicles} | {v.target_lane_index for v in vehicles}:
+            row = table.rows.get(index)
+            if row is not None:
+                wanted.setdefault((table.key, row), []).append((frame, get_lane(index)))
+    for pairs in wanted.values():
+        for (frame, lane), view in zip(pairs, _LaneView.of_many(pairs[0][1], [f for f, _ in pairs]), strict=True):
+            frame.views[id(lane)] = view
 
 
 class _FrameIndex:
@@ -266,19 +331,9 @@ class _FrameIndex:
 
     def motion_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(directions, velocities) of all items, rows as `item.direction` and `item.velocity` give them."""
-        arrays = self._motion_arrays
-        if arrays is None:
-            items = self.items
-            headings = np.array([item.heading for item in items], dtype=float).reshape(-1)
-            speeds = np.array([item.speed for item in items], dtype=float).reshape(-1)
-            directions = np.stack([np.cos(headings), np.sin(headings)], axis=1)
-            velocities = speeds[:, None] * directions
-            for k, item in enumerate(items):  # any class with its own direction or velocity keeps it
-                kind = type(item)
-                if kind.direction is not _DIRECTION or kind.velocity not in _VELOCITIES:
-                    directions[k], velocities[k] = item.direction, item.velocity
-            arrays = self._motion_arrays = (directions, velocities)
-        return arrays
+        if self._motion_arrays is None:
+            self._motion_arrays = _motion_of(self.items)
+        return self._motion_arrays
 
     def neighbours(self, vehicle, lane: AbstractLane):
         """Stock `neighbour_vehicles` on one lane: front has the smallest s >= s_ego (the last in list order
@@ -312,6 +367,19 @@ class _FrameIndex:
                     break
             j = start - 1
         return front, rear
+
+
+def _motion_of(items: list) -> tuple[np.ndarray, np.ndarray]:
+    """(directions, velocities) of items, rows as `item.direction` and `item.velocity` give them."""
+    headings = np.array([item.heading for item in items], dtype=float).reshape(-1)
+    speeds = np.array([item.speed for item in items], dtype=float).reshape(-1)
+    directions = np.stack([np.cos(headings), np.sin(headings)], axis=1)
+    velocities = speeds[:, None] * directions
+    for k, item in enumerate(items):  # any class with its own direction or velocity keeps it
+        kind = type(item)
+        if kind.direction is not _DIRECTION or kind.velocity not in _VELOCITIES:
+            directions[k], velocities[k] = item.direction, item.velocity
+    return directions, velocities
 
 
 def _frame(road) -> _FrameIndex | None:
@@ -383,9 +451,14 @@ class FastRoadMixin:
     def act(self) -> None:
         """Everyone's `act`, in list order; `FastIDMVehicle`s decide their lanes in that order (`follow_road`,
         `change_lane_policy`: the only parts anyone else reads, through `target_lane_index`) and get their
-        steering and acceleration afterwards, all at once (`_batch_controls`): nothing a vehicle reads while
+        steering and acceleration afterwards, all at once (`batch_controls`): nothing a vehicle reads while
         deciding (positions, speeds, headings, target lanes) depends on another vehicle's action."""
-        self._frame = frame = _FrameIndex(self)
+        batch_controls([self.decide()])
+
+    def decide(self, frame: _FrameIndex | None = None) -> tuple[_FrameIndex, list[int]]:
+        """The first half of `act`: everyone else acts, the `FastIDMVehicle`s decide their lanes; returns the frame
+        and the slots of those whose controls `batch_controls` computes (for many roads at once in a batch)."""
+        self._frame = frame = frame or _FrameIndex(self)
         batched = not self.neighbour_vehicles_connected_lanes
         batch = []
         try:
@@ -401,10 +474,9 @@ class FastRoadMixin:
                 else:
                     vehicle.act()
                 frame.retarget(k, old, getattr(vehicle, "target_lane_index", None))
-            if batch:
-                _batch_controls(frame, batch)
         finally:
             self._frame = None
+        return frame, batch
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         if self.neighbour_vehicles_connected_lanes:
@@ -417,95 +489,191 @@ class FastRoadMixin:
 
     # -- step ------------------------------------------------------------------------------------
     def step(self, dt: float) -> None:
+        self.before_moves(dt)
+        batch = self.move(dt)
+        if batch:
+            _step_kinematics(batch, dt)
+        self.settle([self], [batch], dt)
+
+    def before_moves(self, dt: float) -> None:
+        """What the road does before anyone moves (the regulated road enforces its rules)."""
+
+    def move(self, dt: float) -> list:
+        """Everyone moves but the `FastIDMVehicle`s without a pending impact, which are returned to be moved all at
+        once (`_step_kinematics`); the lane updates are deferred (`_pending`) until `settle`."""
         self._pending = [] if not self.record_history else None
         batch = []
-        try:
-            for vehicle in self.vehicles:
-                if type(vehicle) is FastIDMVehicle and vehicle.impact is None and self._pending is not None:
-                    batch.append(vehicle)  # moved below, all at once
-                else:
-                    vehicle.step(dt)
-            if batch:
-                _step_kinematics(batch, dt)
-                self._pending.extend(batch)
-        finally:
-            pending, self._pending = self._pending, None
-        if pending:
-            self._update_lanes(pending)
-        self._handle_collisions(dt)
+        for vehicle in self.vehicles:
+            if type(vehicle) is FastIDMVehicle and vehicle.impact is None and self._pending is not None:
+                batch.append(vehicle)
+            else:
+                vehicle.step(dt)
+        return batch
 
-    def _lane_table(self):
+    @staticmethod
+    def settle(roads: list, batches: list[list], dt: float) -> None:
+        """After `move` and the batch's kinematics on each road: everyone's closest lane, then the collisions."""
+        pending = []
+        for road, batch in zip(roads, batches, strict=True):
+            moved, road._pending = road._pending, None
+            if moved is not None:
+                moved.extend(batch)
+            pending.append(moved or [])
+        update_lanes(roads, pending)
+        handle_collisions(roads, dt)
+
+    def lane_table(self) -> LaneTable:
         table = getattr(self, "_lanes_cache", None)
-        if table is None or table[0] is not self.network:
-            indexes, lanes = [], []
-            for _from, to_dict in self.network.graph.items():
-                for _to, lanes_ in to_dict.items():
-                    for _id, lane in enumerate(lanes_):
-                        indexes.append((_from, _to, _id))
-                        lanes.append(lane)
-            table = self._lanes_cache = (self.network, indexes, lanes)
-        return table[1], table[2]
+        if table is None or table.network is not self.network:
+            table = self._lanes_cache = LaneTable.of(self.network)
+        return table
 
-    def _straight_lanes(self):
-        """The network's straight lanes (rows of the lane table) and their parameters, stacked."""
-        _, lanes = self._lane_table()
-        cached = getattr(self, "_straight_cache", None)
-        if cached is None or cached[0] is not lanes:
-            rows = [k for k, lane in enumerate(lanes) if type(lane) is StraightLane]
-            chosen = [lanes[k] for k in rows]
-            arrays = (np.array([lane.start for lane in chosen], dtype=float).reshape(-1, 2),
-                      np.array([lane.direction for lane in chosen], dtype=float).reshape(-1, 2),
-                      np.array([lane.direction_lateral for lane in chosen], dtype=float).reshape(-1, 2),
-                      np.array([lane.heading for lane in chosen], dtype=float),
-                      np.array([lane.length for lane in chosen], dtype=float))
-            cached = self._straight_cache = (lanes, bool(rows), np.array(rows, dtype=np.intp), *arrays)
-        return cached[1:]
 
-    def _update_lanes(self, vehicles: list) -> None:
-        """Each vehicle's `on_state_update` (closest lane with heading), for all of them at once."""
-        indexes, lanes = self._lane_table()
+class LaneTable:
+    """A network's lanes in graph order, their parameters stacked by kind for distance passes, and a key that is
+    equal for networks whose lanes are equal in every parameter a lane distance reads (copies of one road): the
+    vehicles of such networks find their closest lanes in one pass."""
+
+    def __init__(self, network, indexes: list, lanes: list):
+        self.network, self.indexes, self.lanes = network, indexes, lanes
+        self.rows = {index: k for k, index in enumerate(indexes)}
+        kinds = [type(lane) for lane in lanes]
+        self.straight = np.array([k for k, kind in enumerate(kinds) if kind is StraightLane], dtype=np.intp)
+        self.circular = np.array([k for k, kind in enumerate(kinds) if kind is CircularLane], dtype=np.intp)
+        self.other = [k for k, kind in enumerate(kinds) if kind not in (StraightLane, CircularLane)]
+        straight = [lanes[k] for k in self.straight]
+        self.straight_parameters = (
+            np.array([lane.start for lane in straight], dtype=float).reshape(-1, 2),
+            np.array([lane.direction for lane in straight], dtype=float).reshape(-1, 2),
+            np.array([lane.direction_lateral for lane in straight], dtype=float).reshape(-1, 2),
+            np.array([lane.heading for lane in straight], dtype=float),
+            np.array([lane.length for lane in straight], dtype=float))
+        circular = [lanes[k] for k in self.circular]
+        self.circular_parameters = (
+            np.array([lane.center for lane in circular], dtype=float).reshape(-1, 2),
+            np.array([lane.radius for lane in circular], dtype=float),
+            np.array([lane.start_phase for lane in circular], dtype=float),
+            np.array([lane.direction for lane in circular], dtype=float),
+            np.array([lane.length for lane in circular], dtype=float))
+        others = tuple(_lane_parameters(lanes[k]) for k in self.other)
+        # a lane class this module does not know makes the table its own group (a copy's sentinel is a new object)
+        self.key = (tuple(indexes), tuple(kind.__name__ for kind in kinds),
+                    *(a.tobytes() for a in self.straight_parameters + self.circular_parameters),
+                    others if all(p is not None for p in others) else object())
+
+    @classmethod
+    def of(cls, network) -> LaneTable:
+        indexes, lanes = [], []
+        for _from, to_dict in network.graph.items():
+            for _to, lanes_ in to_dict.items():
+                for _id, lane in enumerate(lanes_):
+                    indexes.append((_from, _to, _id))
+                    lanes.append(lane)
+        return cls(network, indexes, lanes)
+
+    def distances(self, points: np.ndarray, headings: np.ndarray) -> np.ndarray:
+        """(lanes, points): `lane.distance_with_heading(p, h)` of every lane of the table and every point."""
+        distances = np.empty((len(self.lanes), len(points)), dtype=float)
+        if len(self.straight):
+            distances[self.straight] = straight_lane_distances(points, headings, *self.straight_parameters)
+        if len(self.circular):
+            distances[self.circular] = circular_lane_distances(points, headings, *self.circular_parameters)
+        for k in self.other:
+            distances[k] = lane_distances_with_heading(self.lanes[k], points, headings)
+        return distances
+
+
+def _lane_parameters(lane) -> tuple | None:
+    """What a sine lane's distance reads, or None for a lane class this module does not know."""
+    if type(lane) is SineLane:
+        return (lane.start.tobytes(), lane.direction.tobytes(), lane.direction_lateral.tobytes(), lane.heading,
+                lane.length, lane.amplitude, lane.pulsation, lane.phase)
+    return None
+
+
+def update_lanes(roads: list, pending: list[list]) -> None:
+    """Each pending vehicle's `on_state_update` (closest lane with heading), for the vehicles of many roads at
+    once: one distance pass per group of roads with equal lane tables."""
+    groups: dict = {}
+    for road, vehicles in zip(roads, pending, strict=True):
+        if vehicles:
+            table = road.lane_table()
+            groups.setdefault(table.key, []).append((table, vehicles))
+    for members in groups.values():
+        vehicles = [v for _, group in members for v in group]
         points = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)
         headings = np.array([v.heading for v in vehicles], dtype=float).reshape(-1)
-        straight, rows, starts, directions, laterals, lane_headings, lengths = self._straight_lanes()
-        distances = np.empty((len(lanes), len(vehicles)), dtype=float)
-        if straight:
-            distances[rows] = straight_lane_distances(points, headings, starts, directions, laterals,
-                                                      lane_headings, lengths)
-        for k, lane in enumerate(lanes):
-            if type(lane) is not StraightLane:
-                distances[k] = lane_distances_with_heading(lane, points, headings)
-        best = np.argmin(distances, axis=0).tolist()
-        for vehicle, k in zip(vehicles, best, strict=True):
-            vehicle.lane_index = indexes[k]
-            vehicle.lane = lanes[k]
+        best = np.argmin(members[0][0].distances(points, headings), axis=0).tolist()
+        at = 0
+        for table, group in members:
+            indexes, lanes = table.indexes, table.lanes
+            for vehicle, k in zip(group, best[at:at + len(group)], strict=True):
+                vehicle.lane_index = indexes[k]
+                vehicle.lane = lanes[k]
+            at += len(group)
 
-    def _handle_collisions(self, dt: float) -> None:
-        """Stock's all-pairs `handle_collisions`, on the pairs a conservative broad phase keeps, in stock's order.
 
-        Stock's own pre-check skips a pair when |p_j - p_i| > (d_i + d_j) / 2 + v_i dt; every pair within
-        that distance lies within the boxes of half-size R_i + R_j, R = d / 2 + max(v dt, 0) + slack.
-        """
-        vehicles, objects = self.vehicles, self.objects
-        items = vehicles + objects
-        if len(items) < 2:
-            return
-        points = np.array([item.position for item in items], dtype=float).reshape(-1, 2)
-        diagonal = np.array([item.diagonal for item in items], dtype=float)
-        speed = np.array([item.speed for item in items], dtype=float)
-        reach = diagonal / 2 + np.maximum(speed * dt, 0.0) + BROAD_PHASE_SLACK
-        i, j = sweep_pairs(points, reach)
-        keep = i < len(vehicles)  # objects are never tested against each other
-        i, j = i[keep], j[keep]
-        if len(i):
-            headings = np.array([item.heading for item in items], dtype=float)
-            lengths = np.array([item.LENGTH for item in items], dtype=float)
-            widths = np.array([item.WIDTH for item in items], dtype=float)
-            velocities = speed[:, None] * np.stack([np.cos(headings), np.sin(headings)], axis=1)
-            keep = ~separated(points, headings, lengths, widths, velocities, dt, i, j)
+_PAIRS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _candidate_pairs(items: int, vehicles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair (i < j) of a road's `vehicles + objects` with i a vehicle (objects never meet objects)."""
+    pairs = _PAIRS.get((items, vehicles))
+    if pairs is None:
+        i, j = np.triu_indices(items, 1)
+        keep = i < vehicles
+        pairs = _PAIRS[(items, vehicles)] = (i[keep], j[keep])
+    return pairs
+
+
+def handle_collisions(roads: list, dt: float) -> None:
+    """Stock's all-pairs `handle_collisions` on each road, on the pairs a conservative broad phase keeps, in stock's
+    order, for the items of many roads at once (pairs only within a road).
+
+    Stock's own pre-check skips a pair when |p_j - p_i| > (d_i + d_j) / 2 + v_i dt; every pair within that
+    distance lies within the boxes of half-size R_i + R_j, R = d / 2 + max(v dt, 0) + slack: those pairs, and any
+    others kept, go on to the separating-axis rejection (`separated`), the rest do nothing in stock.
+    """
+    everything, spans = [], []
+    for road in roads:
+        items = road.vehicles + road.objects
+        spans.append((len(everything), len(items), len(road.vehicles)))
+        everything += items
+    if len(everything) < 2:
+        return
+    points = np.array([item.position for item in everything], dtype=float).reshape(-1, 2)
+    diagonal = np.array([item.diagonal for item in everything], dtype=float)
+    speed = np.array([item.speed for item in everything], dtype=float)
+    reach = diagonal / 2 + np.maximum(speed * dt, 0.0) + BROAD_PHASE_SLACK
+    firsts, seconds = [], []
+    for at, items, vehicles in spans:
+        if items < 2:
+            continue
+        if items > ALL_PAIRS_ITEMS:  # a crowded road: sweep and prune
+            i, j = sweep_pairs(points[at:at + items], reach[at:at + items])
+            keep = i < vehicles
             i, j = i[keep], j[keep]
-        order = np.lexsort((j, i))  # vehicles j > i in list order, then objects: stock's loop order
-        for a, b in zip(i[order].tolist(), j[order].tolist(), strict=True):
-            items[a].handle_collisions(items[b], dt)
+        else:
+            i, j = _candidate_pairs(items, vehicles)
+        firsts.append(i + at)
+        seconds.append(j + at)
+    if not firsts:
+        return
+    i, j = np.concatenate(firsts), np.concatenate(seconds)
+    bound = reach[i] + reach[j]
+    keep = (np.abs(points[j, 0] - points[i, 0]) <= bound) & (np.abs(points[j, 1] - points[i, 1]) <= bound)
+    i, j = i[keep], j[keep]
+    if not len(i):
+        return
+    headings = np.array([item.heading for item in everything], dtype=float)
+    lengths = np.array([item.LENGTH for item in everything], dtype=float)
+    widths = np.array([item.WIDTH for item in everything], dtype=float)
+    velocities = speed[:, None] * np.stack([np.cos(headings), np.sin(headings)], axis=1)
+    keep = ~separated(points, headings, lengths, widths, velocities, dt, i, j)
+    i, j = i[keep], j[keep]
+    order = np.lexsort((j, i))  # vehicles j > i in list order, then objects: stock's loop order (roads in turn)
+    for a, b in zip(i[order].tolist(), j[order].tolist(), strict=True):
+        everything[a].handle_collisions(everything[b], dt)
 
 
 def _step_kinematics(vehicles: list, dt: float) -> None:
@@ -550,9 +718,34 @@ _CONTROL_PARAMETERS = attrgetter("speed", "heading", "LENGTH", "MAX_STEERING_ANG
                                  "DISTANCE_WANTED", "TIME_WANTED")
 
 
-def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
+def prime_motion(frames: list[_FrameIndex]) -> None:
+    """Every frame's `motion_arrays` in one pass over all their items (rows of one pair of arrays, which
+    `batch_controls` then indexes across frames): elementwise the same values as each frame's own."""
+    items = [item for frame in frames for item in frame.items]
+    directions, velocities = _motion_of(items)
+    at = 0
+    for frame in frames:
+        n = len(frame.items)
+        frame._motion_arrays = (directions[at:at + n], velocities[at:at + n])
+        frame.motion_rows = (directions, velocities, at)
+        at += n
+
+
+def _motion_rows(frames: list[_FrameIndex]) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(directions, velocities, each frame's first row) of the frames' items as one pair of arrays."""
+    shared = [getattr(frame, "motion_rows", None) for frame in frames]
+    if all(rows is not None and rows[0] is shared[0][0] for rows in shared):
+        return shared[0][0], shared[0][1], [rows[2] for rows in shared]
+    arrays = [frame.motion_arrays() for frame in frames]
+    offsets = np.cumsum([0] + [len(d) for d, _ in arrays[:-1]]).tolist()
+    if len(arrays) == 1:
+        return arrays[0][0], arrays[0][1], offsets
+    return np.concatenate([d for d, _ in arrays]), np.concatenate([v for _, v in arrays]), offsets
+
+
+def batch_controls(groups: list[tuple[_FrameIndex, list[int]]]) -> None:
     """The second half of `FastIDMVehicle.act` (steering, then IDM on the current and target lanes) for the
-    vehicles at `slots` (not crashed, lanes decided), all at once.
+    vehicles at the slots of each frame (not crashed, lanes decided), for all frames at once.
 
     Elementwise the same operations in the same order as `ControlledVehicle.steering_control` and
     `IDMVehicle.acceleration` (numpy's arcsin/tan/arctan/power give a contiguous array's elements the values
@@ -560,48 +753,55 @@ def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
     is `0 if 0 > x else x` and `min(a, b)` is `b if b < a else a`); the neighbours are stock's
     (`_FrameIndex.front`).
     """
-    items, network = frame.items, frame.road.network
-    get_lane, view_of, front_of = network.get_lane, frame.view, frame.front
-    n = len(slots)
-    vehicles = [items[k] for k in slots]
+    groups = [(frame, slots) for frame, slots in groups if slots]
+    if not groups:
+        return
+    _, _, offsets = rows_of = _motion_rows([frame for frame, _ in groups])
+    vehicles = [frame.items[k] for frame, slots in groups for k in slots]
+    n = len(vehicles)
     (speed, heading, length, max_steering, kp_lateral, kp_heading, tau_pursuit, comfort_max, comfort_min, delta,
      acc_max, distance_wanted, time_wanted) = np.array([_CONTROL_PARAMETERS(v) for v in vehicles],
                                                        dtype=float).reshape(n, -1).T.copy()
-    lateral, lateral_s, target_speed = [], [], []
-    rows, egos, fronts, gaps_d = [], [], [], []  # rows with a front vehicle: (row, slot, front slot, distance)
+    lateral, lateral_s, target_speed, future_lanes = [], [], [], []
+    rows, egos, fronts, gaps_d = [], [], [], []  # rows with a front vehicle: (row, ego row, front row, distance)
     second = []  # the vehicle (by number) of each target-lane row: rows n, n + 1, ...
-    for i, (k, v) in enumerate(zip(slots, vehicles, strict=True)):
-        target_lane_index = v.target_lane_index
-        target_lane = get_lane(target_lane_index)
-        view = view_of(target_lane)
-        lateral.append(view.r[k])
-        lateral_s.append(view.s[k])
-        lane = v.lane
-        ego_target_speed = getattr(v, "target_speed", 0)
-        if lane and lane.speed_limit is not None:
-            ego_target_speed = _clip(ego_target_speed, 0, lane.speed_limit)
-        target_speed.append(ego_target_speed)
-        lane_index = v.lane_index
-        f = front_of(k, get_lane(lane_index))
-        if f >= 0:
-            s = view_of(lane).s
-            rows.append(i)
-            egos.append(k)
-            fronts.append(f)
-            gaps_d.append(s[f] - s[k])
-        if lane_index != target_lane_index:
-            f = front_of(k, target_lane)
+    i = 0
+    for (frame, slots), at in zip(groups, offsets, strict=True):
+        get_lane, view_of, front_of, items = frame.road.network.get_lane, frame.view, frame.front, frame.items
+        for k in slots:
+            v = items[k]
+            target_lane_index = v.target_lane_index
+            target_lane = get_lane(target_lane_index)
+            future_lanes.append(target_lane)
+            view = view_of(target_lane)
+            lateral.append(view.r[k])
+            lateral_s.append(view.s[k])
+            lane = v.lane
+            ego_target_speed = getattr(v, "target_speed", 0)
+            if lane and lane.speed_limit is not None:
+                ego_target_speed = _clip(ego_target_speed, 0, lane.speed_limit)
+            target_speed.append(ego_target_speed)
+            lane_index = v.lane_index
+            f = front_of(k, get_lane(lane_index))
             if f >= 0:
                 s = view_of(lane).s
-                rows.append(n + len(second))
-                egos.append(k)
-                fronts.append(f)
+                rows.append(i)
+                egos.append(at + k)
+                fronts.append(at + f)
                 gaps_d.append(s[f] - s[k])
-            second.append(i)
+            if lane_index != target_lane_index:
+                f = front_of(k, target_lane)
+                if f >= 0:
+                    s = view_of(lane).s
+                    rows.append(n + len(second))
+                    egos.append(at + k)
+                    fronts.append(at + f)
+                    gaps_d.append(s[f] - s[k])
+                second.append(i)
+            i += 1
     # -- steering_control(target_lane_index), then act's clip --------------------------------------
     future_s = np.array(lateral_s, dtype=float) + speed * tau_pursuit
-    future_heading = [get_lane(v.target_lane_index).heading_at(x) for v, x in zip(vehicles, future_s.tolist(),
-                                                                                     strict=True)]
+    future_heading = [lane.heading_at(x) for lane, x in zip(future_lanes, future_s.tolist(), strict=True)]
     speed_nz = _not_zero(speed)
     lateral_speed_command = -kp_lateral * np.array(lateral, dtype=float)
     heading_command = np.arcsin(np.clip(lateral_speed_command / speed_nz, -1, 1))
@@ -618,7 +818,7 @@ def _batch_controls(frame: _FrameIndex, slots: list[int]) -> None:
     if rows:
         rows_ = np.array(rows, dtype=np.intp)
         who = owner[rows_]
-        directions, velocities = frame.motion_arrays()
+        directions, velocities, _ = rows_of
         egos_, fronts_ = np.array(egos, dtype=np.intp), np.array(fronts, dtype=np.intp)
         dv = np.vecdot(velocities[egos_] - velocities[fronts_], directions[egos_])
         v_speed, c_max = speed[who], comfort_max[who]
@@ -683,10 +883,12 @@ class FastRegulatedRoad(FastRoadMixin, RegulatedRoad):
     """`RegulatedRoad` (right of way by lane priority) on the fast road, with linear-time conflict search."""
 
     def step(self, dt: float) -> None:
-        self.steps += 1
+        FastRoadMixin.step(self, dt)
+
+    def before_moves(self, dt: float) -> None:
+        self.steps += 1  # RegulatedRoad.step, before Road.step
         if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
             self.enforce_road_rules()
-        FastRoadMixin.step(self, dt)
 
     def enforce_road_rules(self) -> None:
         for v in self.vehicles:

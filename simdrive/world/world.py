@@ -8,8 +8,8 @@ are counted as integers (highway-env's float `env.time` drifts). `snapshot()` ex
 
 from __future__ import annotations
 
-import copy
 import dataclasses
+import pickle
 import zlib
 from dataclasses import dataclass
 
@@ -291,7 +291,17 @@ class World:
 
     # -- simulation ------------------------------------------------------------------------------
     def step(self) -> None:
-        """Advance 0.1 s: everyone decides, everyone moves, collisions are resolved."""
+        """Advance 0.1 s: everyone decides, everyone moves, collisions are resolved. `simdrive.world.batch` steps
+        many worlds as one with the same phases: `start_step`, the road's act and step, `finish_step`, `keep_past`."""
+        self.start_step()
+        self.road.act()
+        self.road.step(SIM_DT)
+        self.finish_step()
+        if self.keeps_past():
+            self.keep_past(self.objects())
+
+    def start_step(self) -> None:
+        """What happens before anyone decides: the scripted cut-in starts, the lights change."""
         if self._cut_in is not None and self.step_count >= self._cut_in[1]:
             vehicle, _, target = self._cut_in
             if vehicle in self.road.vehicles and vehicle.lane_index[:2] == target[:2]:
@@ -299,8 +309,9 @@ class World:
             self._cut_in = None
         if self.signals is not None:
             self.signals.update(self.road)
-        self.road.act()
-        self.road.step(SIM_DT)
+
+    def finish_step(self) -> None:
+        """What happens after everyone moved: traffic leaves and enters, the clock and the ego's record advance."""
         self._remove_departed()
         if self._inflow:
             self._spawn_inflow()
@@ -309,11 +320,16 @@ class World:
             self.signals.step = self.step_count
         self.ego_record.steps.append(self.step_count)
         self.ego_record.rows.append(self.ego.record())
-        if self.step_count % STEPS_PER_PLAN_POSE == 0:  # NAVSIM's 2 Hz past, for the sensors' history frames
-            past = self._past_objects
-            past[self.step_count] = self.objects()
-            for step in [s for s in past if s <= self.step_count - STEPS_PER_PLAN_POSE * HISTORY_FRAMES]:
-                del past[step]
+
+    def keeps_past(self) -> bool:
+        """Whether this step's objects join NAVSIM's 2 Hz past (for the sensors' history frames)."""
+        return self.step_count % STEPS_PER_PLAN_POSE == 0
+
+    def keep_past(self, objects: ObjectStates) -> None:
+        past = self._past_objects
+        past[self.step_count] = objects
+        for step in [s for s in past if s <= self.step_count - STEPS_PER_PLAN_POSE * HISTORY_FRAMES]:
+            del past[step]
 
     def step_and_export(self) -> ObjectStates:
         """`step`, then the objects after it: the export `step` made for the 2 Hz past, where it made one (nothing
@@ -326,18 +342,27 @@ class World:
         """Traffic leaves the map at dead ends and at exit nodes (highway-env would drive it on: off the end
         of roundabout exits, or in a U-turn at intersection exits, whose nodes double as entries), and,
         with a radius, when it is farther than that from the ego."""
-        network, sinks = self.road.network, self.layout.exit_nodes
-        kept = []
+        network, sinks, ego = self.road.network, self.layout.exit_nodes, self.ego
+        others = [v for v in self.road.vehicles if v is not ego]
+        far = [False] * len(others)
+        if self.radius is not None and others:  # np.linalg.norm of a 2-vector is sqrt(x.dot(x)): the same bits
+            delta = np.array([v.position for v in others], dtype=float).reshape(-1, 2) - ego.position
+            far = (np.sqrt(np.vecdot(delta, delta)) > self.radius).tolist()
+        kept, k = [], 0
         for vehicle in self.road.vehicles:
-            if vehicle is not self.ego:
-                if self.radius is not None and np.linalg.norm(vehicle.position - self.ego.position) > self.radius:
+            if vehicle is not ego:
+                beyond, k = far[k], k + 1
+                if beyond:
                     continue
-                lane = network.get_lane(vehicle.lane_index)
-                s = lane.local_coordinates(vehicle.position)[0]
-                if vehicle.lane_index[1] in sinks and s > lane.length - SINK_MARGIN:
-                    continue
-                if not network.graph.get(vehicle.lane_index[1]) and s > lane.length + DEPARTED_MARGIN:
-                    continue
+                to = vehicle.lane_index[1]
+                sink, dead_end = to in sinks, not network.graph.get(to)
+                if sink or dead_end:  # only these can have left the map
+                    lane = network.get_lane(vehicle.lane_index)
+                    s = lane.local_coordinates(vehicle.position)[0]
+                    if sink and s > lane.length - SINK_MARGIN:
+                        continue
+                    if dead_end and s > lane.length + DEPARTED_MARGIN:
+                        continue
             kept.append(vehicle)
         self.road.vehicles = kept
 
@@ -368,10 +393,9 @@ class World:
         shape; the ego leaves human mode and waits for `set_plan`."""
         pose = np.asarray(pose, dtype=float)
         old = self.ego.state[:3].copy()
-        rows = [row.copy() for row in self.ego_record.rows]
-        for row in rows:
-            row[:3] = frames.poses_to_world(frames.poses_to_local(row[:3], old), pose)
-        self.ego_record = _EgoRecord(list(self.ego_record.steps), rows)
+        rows = np.array(self.ego_record.rows, dtype=float).reshape(-1, 9)  # row by row, the same operations
+        rows[:, :3] = frames.poses_to_world(frames.poses_to_local(rows[:, :3], old), pose)
+        self.ego_record = _EgoRecord(list(self.ego_record.steps), list(rows))
         self.ego.place(np.array([*pose, speed, acceleration, 0.0]))
         self.ego_record.rows[-1] = self.ego.record()
 
@@ -403,31 +427,13 @@ class World:
         return self.signals.states(step) if self.signals is not None else ()
 
     def copy(self) -> World:
-        """An independent world in the same state, RNG included (deepcopy restores bit-identically)."""
-        return copy.deepcopy(self)
+        """An independent world in the same state, RNG included: a pickle round trip (every float and generator
+        state restored exactly, as by deepcopy, in two thirds of deepcopy's time)."""
+        return pickle.loads(pickle.dumps(self, protocol=pickle.HIGHEST_PROTOCOL))
 
     # -- export ----------------------------------------------------------------------------------
     def objects(self) -> ObjectStates:
-        vehicles = [v for v in self.road.vehicles if v is not self.ego]
-        statics = [o for o in self.road.objects if not is_signal_obstacle(o)]  # stop obstacles are no objects
-        things = vehicles + statics
-        if not things:
-            return ObjectStates.empty()
-        heading_hw = np.array([t.heading for t in things])
-        heading = frames.heading_from_hw(heading_hw)
-        speed = np.array([getattr(t, "speed", 0.0) for t in things])
-        accel = np.array([float(t.action["acceleration"]) if hasattr(t, "action") else 0.0 for t in things])
-        direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-        return ObjectStates(
-            ids=np.array([t.simdrive_id for t in things]),
-            types=np.array([ObjectType.VEHICLE] * len(vehicles) + [ObjectType.STATIC] * len(statics)),
-            center=frames.points_from_hw(np.array([t.position for t in things])),
-            heading=heading,
-            length=np.array([t.LENGTH for t in things]),
-            width=np.array([t.WIDTH for t in things]),
-            velocity=speed[:, None] * direction,
-            acceleration=accel[:, None] * direction,
-        )
+        return export_objects([self])[0]
 
     def history(self) -> EgoStates:
         return self.ego_record.states(self.step_count - HISTORY_STEPS, self.step_count + 1)
@@ -463,6 +469,41 @@ class World:
 
     def current_lane_id(self) -> str:
         return lane_id(self.ego.lane_index)
+
+
+def export_objects(worlds: list[World]) -> list[ObjectStates]:
+    """The objects of every world (`World.objects`), computed in one pass (`simdrive.world.batch`)."""
+    things_of = []
+    for world in worlds:
+        vehicles = [v for v in world.road.vehicles if v is not world.ego]
+        statics = [o for o in world.road.objects if not is_signal_obstacle(o)]  # stop obstacles are no objects
+        things_of.append((vehicles, statics))
+    things = [t for vehicles, statics in things_of for t in vehicles + statics]
+    if not things:
+        return [ObjectStates.empty() for _ in worlds]
+    heading = frames.heading_from_hw(np.array([t.heading for t in things]))
+    speed = np.array([getattr(t, "speed", 0.0) for t in things])
+    accel = np.array([float(t.action["acceleration"]) if hasattr(t, "action") else 0.0 for t in things])
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    center = frames.points_from_hw(np.array([t.position for t in things]))
+    ids = np.array([t.simdrive_id for t in things])
+    length = np.array([t.LENGTH for t in things])
+    width = np.array([t.WIDTH for t in things])
+    velocity = speed[:, None] * direction
+    acceleration = accel[:, None] * direction
+    result, at = [], 0
+    for vehicles, statics in things_of:
+        n = len(vehicles) + len(statics)
+        if not n:
+            result.append(ObjectStates.empty())
+            continue
+        rows = slice(at, at + n)
+        result.append(ObjectStates(
+            ids=ids[rows], types=[ObjectType.VEHICLE] * len(vehicles) + [ObjectType.STATIC] * len(statics),
+            center=center[rows], heading=heading[rows], length=length[rows], width=width[rows],
+            velocity=velocity[rows], acceleration=acceleration[rows]))
+        at += n
+    return result
 
 
 assert STEPS_PER_PLAN_POSE * SIM_DT == 0.5
