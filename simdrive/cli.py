@@ -262,9 +262,12 @@ def _cmd_study(args) -> int:
     if args.analyse_only:
         report = analyse(args.out or default_out(args.split), agents, engines=args.engines)
     else:
+        from simdrive.eval.settings import EvalSettings
+
         report = run_study(args.split, agents, out=args.out, workers=args.workers, backend=args.backend,
                            ray_address=args.ray_address, cache_root=args.cache_dir, tokens=args.scenes,
-                           families=args.families, limit=args.limit, engines=args.engines)
+                           families=args.families, limit=args.limit, engines=args.engines,
+                           settings=EvalSettings(frames=args.frames))
     print(f"pseudo-vs-closed: {len(report.agents)} agents, {report.scenes} scenes -> {report.out}")
     for row in report.correlations:
         if row["target"] == "closed_loop" and row["level"] == "agents":
@@ -463,6 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     pvc.add_argument("--engines", nargs="+", metavar="ENGINE",
                      help="traffic engines (default the run's); several: runs per engine, correlations crossed")
     pvc.add_argument("--analyse-only", action="store_true", help="run nothing: analyse the run folders there are")
+    pvc.add_argument("--frames", choices=("batched", "sequential"), default="batched",
+                     help="execute each scene's frames as one batched world (default) or one at a time (the same "
+                          "results)")
     pvc.set_defaults(func=_cmd_study)
     collect_parser = commands.add_parser("collect", help="record a split as a training dataset: the human's drive, "
                                                     "plus perturbed states labelled by PDM-Closed")

@@ -17,7 +17,17 @@ from simdrive import metrics
 from simdrive.agents.base import Agent, SceneInfo
 from simdrive.eval.cache import SceneCache, reference
 from simdrive.eval.drive import displacement_errors, evaluate_drive
-from simdrive.eval.execute import FRAME_STEPS, PREV_STEP, AgentFailure, Frame, call_agent, plan_frames, reset_agent
+from simdrive.eval.execute import (
+    FRAME_STEPS,
+    PREV_STEP,
+    AgentFailure,
+    Frame,
+    call_agent,
+    plan_frames,
+    plan_starts,
+    reset_agent,
+    run_frames,
+)
 from simdrive.eval.settings import EvalSettings
 from simdrive.world import World
 
@@ -25,6 +35,17 @@ from simdrive.world import World
 def _plan_frames(agent: Agent, worlds: list[World], cache: SceneCache, settings: EvalSettings) -> list[Frame]:
     return plan_frames(agent, worlds, cache.human_log, settings.plan_time_limit, settings.comfort_feed,
                        batched=settings.frames == "batched")
+
+def _stage_two_worlds(cache: SceneCache) -> list[World]:
+    """The start worlds of stage two: every start point at 4 s, then every one at 3.5 s (now_i pairs with prev_i)."""
+    worlds = []
+    for label, starts in (("now", cache.starts_now), ("prev", cache.starts_prev)):
+        for start in starts:
+            world = cache.world(FRAME_STEPS if label == "now" else FRAME_STEPS + PREV_STEP)
+            world.place_ego(start.pose, start.speed, start.acceleration)
+            worlds.append(world)
+    return worlds
+
 
 def _anchor(frame: Frame, settings: EvalSettings) -> np.ndarray:
     return metrics.weight_anchor(frame.inputs, settings.endpoint)
@@ -68,7 +89,15 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings, trac
             return evaluate_drive(agent, cache, settings,
                                   lambda observation: call_agent(agent, observation, settings.plan_time_limit), extra,
                                   states)
-        orig, prev = _plan_frames(agent, [cache.world(0), cache.world(PREV_STEP)], cache, settings)
+        # The agent plans stage one, then (two-stage) stage two from the cached start points, each in one batch;
+        # all their frames then execute as one batched world (stage two's starts do not depend on stage one).
+        starts = [cache.world(0), cache.world(PREV_STEP)]
+        plans = plan_starts(agent, starts, cache.human_log, settings.plan_time_limit)
+        if settings.protocol == "two-stage":
+            worlds_two = _stage_two_worlds(cache)
+            starts += worlds_two
+            plans += plan_starts(agent, worlds_two, cache.human_log, settings.plan_time_limit) if worlds_two else []
+        orig, prev, *frames_two = run_frames(starts, plans, settings.comfort_feed, settings.frames == "batched")
         extra.update(displacement_errors(orig.plan, cache, 0))
         human = cache.human_scores if settings.human_filter else (None, None)
         s_orig, s_prev = metrics.score_pair(
@@ -88,14 +117,7 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings, trac
             result = metrics.epdms_scene(cache.token, s_orig, s_prev, [s_now], [s_before], [1.0], [1.0], extra=extra)
             return _with_forensics(result, [*stage_one, ("stage_two", "now", now, s_now),
                                             ("stage_two", "prev", before, s_before)], states)
-        # Stage two: every start point of both times in one batch; now_i and prev_i are scored as a pair (EC).
-        worlds = []
-        for label, starts in (("now", cache.starts_now), ("prev", cache.starts_prev)):
-            for start in starts:
-                world = cache.world(FRAME_STEPS if label == "now" else FRAME_STEPS + PREV_STEP)
-                world.place_ego(start.pose, start.speed, start.acceleration)
-                worlds.append(world)
-        frames_two = _plan_frames(agent, worlds, cache, settings) if worlds else []
+        # Stage two: now_i and prev_i are scored as a pair (EC).
         n = len(cache.starts_now)
         pairs = [metrics.score_pair(
             now.inputs, before.inputs, reference_later=cache.reference(f"now_{i}", now.inputs),
