@@ -145,7 +145,7 @@ def test_human_drives_the_whole_scene_closed_loop_long():
     assert result.score > 0.8 and not math.isnan(result.stage_two_score)
     assert result.extra["ade"] < 0.05  # the first plan is the log itself
     one_at_a_time = evaluate_scene(load_agent("human"), cache, dataclasses.replace(settings, frames="sequential"))
-    assert repr(one_at_a_time) == repr(result)  # each window's reference beside the drive, or after it
+    assert repr(one_at_a_time) == repr(result)  # the references batched or one world at a time
 
 
 def test_the_drive_ends_at_the_route_s_end():
@@ -161,7 +161,7 @@ def test_the_drive_ends_at_the_route_s_end():
     result = evaluate_scene(load_agent("human"), cache, settings)
     assert result.extra["drive_end"] == "route end" and 14.0 < result.extra["drive_s"] < 16.0
     assert result.valid and len(result.detail["windows"]) == 4  # the last one shorter
-    # the references executed beside the drive (the last one on alone after the drive ended) are the same
+    # each window's PDM-Closed reference executes batched or one world at a time: the same drive
     one_at_a_time = evaluate_scene(load_agent("human"), cache, dataclasses.replace(settings, frames="sequential"))
     assert repr(one_at_a_time) == repr(result)
     assert result.detail["windows"][-1]["stop_s"] == result.extra["drive_s"]

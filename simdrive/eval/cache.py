@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from simdrive import metrics
-from simdrive.eval.execute import FRAME_STEPS, PREV_STEP, PendingFrame, call_agent, run_frame, start_frames
+from simdrive.eval.execute import FRAME_STEPS, PREV_STEP, call_agent, run_frame, run_frames
 from simdrive.eval.settings import EvalSettings, cache_key
 from simdrive.eval.startpoints import StartPoint, paired_start_points, start_points
 from simdrive.scenarios import SceneRef, load_family
-from simdrive.world import World, batch
+from simdrive.world import World
 from simdrive.world.human import HumanLog, record_human
 from simdrive.world.traffic import DEFAULT_ENGINE
 
@@ -89,19 +89,11 @@ def reference(world: World) -> metrics.EgoStates:
 
 def references(worlds: list[World]) -> list[metrics.EgoStates]:
     """`reference` of each world, the plans executed as one batch (the worlds are left as they are)."""
-    pending = start_references(worlds)
-    batch.record_together([frame.recording for frame in pending], FRAME_STEPS)
-    return [frame.finish().inputs.ego for frame in pending]
-
-
-def start_references(worlds: list[World]) -> list[PendingFrame]:
-    """PDM-Closed's plans from copies of `worlds`, under way: step them (with any other worlds) for 4 s, then
-    `finish` each; its ego states are the reference."""
     from simdrive.rollout import agent_observation
 
     agent = reference_agent()
     plans = [call_agent(agent, agent_observation(world.snapshot(), agent), time_limit=0) for world in worlds]
-    return start_frames([world.copy() for world in worlds], plans)
+    return [frame.inputs.ego for frame in run_frames([world.copy() for world in worlds], plans)]
 
 
 def build_scene_cache(scene: SceneRef, settings: EvalSettings) -> SceneCache:

@@ -29,8 +29,7 @@ import numpy as np
 from simdrive import metrics
 from simdrive.agents.pdm_closed import metric_ego
 from simdrive.eval.adapter import frame_inputs
-from simdrive.eval.cache import SceneCache, reference, start_references
-from simdrive.eval.execute import FRAME_STEPS, PendingFrame
+from simdrive.eval.cache import SceneCache, reference
 from simdrive.eval.settings import EvalSettings
 from simdrive.metrics.collisions import nc_details
 from simdrive.metrics.comfort import extended_comfort_failures, extended_comfort_rms
@@ -38,7 +37,6 @@ from simdrive.metrics.forensics import Finding, extended_comfort_finding
 from simdrive.rollout import agent_observation
 from simdrive.tracker import track_plan
 from simdrive.types import HISTORY_STEPS, EgoStates, MapGeometry, ObjectStates, Rollout, Route, Trajectory
-from simdrive.world import batch
 from simdrive.world.world import SIM_DT, steps_of
 
 WINDOW_STEPS = 40  # 4 s: EPDMS's frame
@@ -210,60 +208,36 @@ def _route_position(route: Route, xy) -> float:
 
 def run_drive(agent, cache: SceneCache, settings: EvalSettings, call) -> tuple[Drive, float]:
     """Drive the scene with `agent` (each plan through `call(observation)`, which checks it); returns the drive
-    and the ego's progress along the route [m]. Each window's PDM-Closed reference executes in lock-step with the
-    drive (one batched world of two, `settings.frames == "batched"`), the same states as one after the other."""
+    and the ego's progress along the route [m]."""
     world = cache.world(0)
     replan = steps_of(settings.replan_interval)
     last = steps_of(settings.drive_seconds)
     route_end = float(world.route.arc_length[-1]) - ROUTE_END_MARGIN
     start = _route_position(world.route, world.ego.state)
     objects, signals, maps, plans, references = [world.objects()], [world.signal_states()], {}, [], {}
-    under_way: dict[int, PendingFrame] = {}  # window start -> its reference, executing beside the drive
-    batched = settings.frames == "batched"
     collision_step, end = None, "time"
     while world.step_count < last:
         step = world.step_count
         if step % WINDOW_STEPS == 0:
             maps[step] = world.map
-            if step == 0:
-                references[step] = cache.references["orig"]
-            elif batched:
-                under_way[step] = start_references([world])[0]
-            else:
-                references[step] = reference(world)
+            references[step] = cache.references["orig"] if step == 0 else reference(world)
         if step % replan == 0:
             future = (cache.human_log.future(step, world.ego.state[:3], motion_headings=True)
                       if agent.privileged else None)
             plan = call(agent_observation(world.snapshot(future), agent))
             plans.append(PlanRecord(step, world.ego.state[:6].copy(), plan.poses))
             world.set_plan(plan)
-        if under_way:
-            now, *others = batch.step_and_export([world] + [frame.recording.world for frame in under_way.values()])
-            objects.append(now)
-            for frame, exported in zip(under_way.values(), others, strict=True):
-                frame.recording.record(exported)
-            _finish_references(under_way, references)
-        else:
-            objects.append(world.step_and_export())
+        objects.append(world.step_and_export())
         signals.append(world.signal_states())
         if collision_step is None and world.crashed:
             collision_step = world.step_count
         if _route_position(world.route, world.ego.state) >= route_end:
             end = "route end"
             break
-    for frame in under_way.values():  # the drive ended first: the reference goes on alone
-        batch.record_together([frame.recording], FRAME_STEPS - frame.recording.steps)
-    _finish_references(under_way, references)
     drive = Drive(world.ego_record.states(-HISTORY_STEPS, world.step_count + 1), tuple(objects),
                   tuple(signals) if world.signals is not None else (), maps, world.route, tuple(plans), references,
                   collision_step, end)
     return drive, _route_position(world.route, world.ego.state) - start
-
-
-def _finish_references(under_way: dict[int, PendingFrame], references: dict) -> None:
-    """The references whose 4 s are done leave `under_way` for `references`."""
-    for step in [s for s, frame in under_way.items() if frame.recording.steps == FRAME_STEPS]:
-        references[step] = under_way.pop(step).finish().inputs.ego
 
 
 def human_progress(cache: SceneCache, route: Route, step: int) -> float:

@@ -19,7 +19,7 @@ from simdrive import frames, metrics
 from simdrive.agents.base import Agent, SceneInfo
 from simdrive.eval.adapter import frame_inputs
 from simdrive.rollout import agent_observation
-from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE, Rollout, Trajectory
+from simdrive.types import PLAN_POSES, STEPS_PER_PLAN_POSE, Trajectory
 from simdrive.world import World, batch
 from simdrive.world.human import HumanLog
 
@@ -138,42 +138,21 @@ class Frame:
     plan: Trajectory
 
 
-class PendingFrame:
-    """A frame under way: its plan executing in its world (`batch.Recording`), with what its metric inputs take
-    from the start (the ego's history, the map, the route). Step it with any other worlds, `finish` it after 4 s."""
-
-    def __init__(self, world: World, plan: Trajectory, objects=None, record: bool = True):
-        self.world, self.plan = world, plan
-        self.history, self.map, self.route = world.history(), world.map, world.route
-        self.recording = batch.Recording(world, plan, objects) if record else None
-
-    def finish(self, comfort_feed: str = "navsim", rollout: Rollout | None = None) -> Frame:
-        """The frame, from its recording (or from `rollout`, where the world rolled out on its own)."""
-        if rollout is None:
-            if self.recording.steps != FRAME_STEPS:
-                raise RuntimeError(f"a frame is finished after {FRAME_STEPS} steps, not {self.recording.steps}")
-            rollout = self.recording.rollout()
-        final = frames.poses_to_world(self.plan.poses[-1], self.history.pose[-1])
-        return Frame(frame_inputs(rollout, self.history, self.map, self.route, final, comfort_feed), self.world,
-                     self.plan)
-
-
-def start_frames(worlds: list[World], plans: list[Trajectory]) -> list[PendingFrame]:
-    return [PendingFrame(w, plan, objects) for w, plan, objects in zip(worlds, plans, batch.export_objects(worlds),
-                                                                       strict=True)]
-
-
 def run_frames(worlds: list[World], plans: list[Trajectory], comfort_feed: str = "navsim",
                batched: bool = True) -> list[Frame]:
     """Execute each plan from its world for 4 s; the worlds are stepped in place (pass copies to keep them) and
     become the frames' `world_after`. Batched, all worlds step as one (`simdrive.world.batch`): the same states,
     bit for bit, as one world at a time (`World.rollout`). The planned final pose goes with each frame (x_hat)."""
-    if not batched:
-        pending = [PendingFrame(w, plan, record=False) for w, plan in zip(worlds, plans, strict=True)]
-        return [frame.finish(comfort_feed, frame.world.rollout(frame.plan, FRAME_STEPS)) for frame in pending]
-    pending = start_frames(worlds, plans)
-    batch.record_together([frame.recording for frame in pending], FRAME_STEPS)
-    return [frame.finish(comfort_feed) for frame in pending]
+    starts = [(w.history(), w.map, w.route) for w in worlds]
+    if batched:
+        rollouts = batch.rollouts(worlds, plans, FRAME_STEPS)
+    else:
+        rollouts = [w.rollout(plan, FRAME_STEPS) for w, plan in zip(worlds, plans, strict=True)]
+    result = []
+    for world, plan, (history, map_, route), rollout in zip(worlds, plans, starts, rollouts, strict=True):
+        final = frames.poses_to_world(plan.poses[-1], history.pose[-1])
+        result.append(Frame(frame_inputs(rollout, history, map_, route, final, comfort_feed), world, plan))
+    return result
 
 
 def run_frame(world: World, plan: Trajectory, comfort_feed: str = "navsim") -> Frame:

@@ -14,7 +14,7 @@ Worlds on the stock engine (or recording highway-env's history) are stepped alon
 
 from __future__ import annotations
 
-from simdrive.types import ObjectStates, Rollout, Trajectory
+from simdrive.types import Rollout, Trajectory
 from simdrive.world.fast_traffic import (
     FastRoadMixin,
     _FrameIndex,
@@ -37,16 +37,6 @@ def step(worlds: list[World]) -> None:
     keeping = [w for w in worlds if w.keeps_past()]
     for world, objects in zip(keeping, export_objects(keeping), strict=True):
         world.keep_past(objects)
-
-
-def step_and_export(worlds: list[World]) -> list[ObjectStates]:
-    """`world.step_and_export()` of every world: one step of each, then each world's objects after it."""
-    _step(worlds)
-    exported = export_objects(worlds)
-    for world, objects in zip(worlds, exported, strict=True):
-        if world.keeps_past():
-            world.keep_past(objects)
-    return exported
 
 
 def _step(worlds: list[World]) -> None:
@@ -80,43 +70,21 @@ def _step(worlds: list[World]) -> None:
         world.finish_step()
 
 
-class Recording:
-    """A world executing a plan, recorded step by step as `World.rollout` records it: a rollout in the making, which
-    can be stepped together with any other worlds (`step_and_export`, then `record`)."""
-
-    def __init__(self, world: World, plan: Trajectory, objects: ObjectStates | None = None):
-        self.world, self.first = world, world.step_count
-        self.objects = [world.objects() if objects is None else objects]
-        self.signals = [world.signal_states()]
-        world.set_plan(plan)
-
-    def record(self, objects: ObjectStates) -> None:
-        """The world's objects after the step it just made."""
-        self.objects.append(objects)
-        self.signals.append(self.world.signal_states())
-
-    @property
-    def steps(self) -> int:
-        return len(self.objects) - 1
-
-    def rollout(self) -> Rollout:
-        world = self.world
-        return Rollout(ego=world.ego_record.states(self.first, world.step_count + 1), objects=tuple(self.objects),
-                       signal_states=tuple(self.signals) if world.signals is not None else ())
-
-
-def record_together(recordings: list[Recording], steps: int) -> None:
-    """Step the recorded worlds `steps` times as one batch."""
-    worlds = [r.world for r in recordings]
-    for _ in range(steps):
-        for recording, objects in zip(recordings, step_and_export(worlds), strict=True):
-            recording.record(objects)
-
-
 def rollouts(worlds: list[World], plans: list[Trajectory], steps: int = 40) -> list[Rollout]:
     """`world.rollout(plan, steps)` of every world, all stepped as one batch (in place, as `rollout` steps its
     world)."""
-    recordings = [Recording(w, plan, objects) for w, plan, objects in zip(worlds, plans, export_objects(worlds),
-                                                                           strict=True)]
-    record_together(recordings, steps)
-    return [r.rollout() for r in recordings]
+    firsts = [w.step_count for w in worlds]
+    objects = [[o] for o in export_objects(worlds)]
+    signals = [[w.signal_states()] for w in worlds]
+    for world, plan in zip(worlds, plans, strict=True):
+        world.set_plan(plan)
+    for _ in range(steps):
+        _step(worlds)
+        for world, kept, states, now in zip(worlds, objects, signals, export_objects(worlds), strict=True):
+            if world.keeps_past():
+                world.keep_past(now)
+            kept.append(now)
+            states.append(world.signal_states())
+    return [Rollout(ego=w.ego_record.states(first, w.step_count + 1), objects=tuple(kept),
+                    signal_states=tuple(states) if w.signals is not None else ())
+            for w, first, kept, states in zip(worlds, firsts, objects, signals, strict=True)]
