@@ -27,21 +27,11 @@ import numpy as np  # noqa: E402
 from simdrive.scenarios import split_scenes  # noqa: E402
 
 from simdrive.eval.cache import cache_dir, get_or_build  # noqa: E402
-from simdrive.eval.execute import FRAME_STEPS, PREV_STEP, run_frames  # noqa: E402
+from simdrive.eval.execute import PREV_STEP, run_frames  # noqa: E402
+from simdrive.eval.protocol import stage_two_worlds  # noqa: E402
 from simdrive.eval.runner import build_cache, run_eval  # noqa: E402
 from simdrive.eval.settings import EvalSettings  # noqa: E402
 from simdrive.types import Trajectory  # noqa: E402
-
-
-def _frame_worlds(cache) -> list:
-    """The start worlds of a two-stage scene's frames: orig, prev and every stage-two start point."""
-    worlds = [cache.world(0), cache.world(PREV_STEP)]
-    for step, starts in ((FRAME_STEPS, cache.starts_now), (FRAME_STEPS + PREV_STEP, cache.starts_prev)):
-        for start in starts:
-            world = cache.world(step)
-            world.place_ego(start.pose, start.speed, start.acceleration)
-            worlds.append(world)
-    return worlds
 
 
 def _constant_velocity(world) -> Trajectory:
@@ -69,7 +59,7 @@ def frames_alone(split: str, settings: EvalSettings, cache_root: str, rounds: in
         for mode in ("sequential", "batched"):
             elapsed, done = 0.0, []
             for cache in caches:
-                worlds = _frame_worlds(cache)
+                worlds = [cache.world(0), cache.world(PREV_STEP), *stage_two_worlds(cache)]
                 plans = [_constant_velocity(world) for world in worlds]
                 start = time.perf_counter()
                 done.append(run_frames(worlds, plans, batched=mode == "batched"))

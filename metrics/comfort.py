@@ -330,13 +330,6 @@ def extended_comfort_rms(later: EgoStates, earlier: EgoStates, dt: float, gap: i
     return {k: float(np.sqrt(np.mean((now[k] - before[k]) ** 2))) for k in EC_FEATURES}
 
 
-def two_frame_extended_comfort_value(later: EgoStates, earlier: EgoStates, dt: float, gap: int | None = None
-                                     ) -> float:
-    """EC in {0, 1} of a frame pair planned `gap` steps apart (NAVSIM's 0.5 s; the long closed loop's replanning
-    interval)."""
-    return 0.0 if extended_comfort_failures(extended_comfort_rms(later, earlier, dt, gap)) else 1.0
-
-
 EC_BOUNDS = {"acceleration": EC_ACCELERATION, "jerk": EC_JERK, "yaw_rate": EC_YAW_RATE,
              "yaw_acceleration": EC_YAW_ACCEL}
 

@@ -36,7 +36,7 @@ def _plan_frames(agent: Agent, worlds: list[World], cache: SceneCache, settings:
     return plan_frames(agent, worlds, cache.human_log, settings.plan_time_limit, settings.comfort_feed,
                        batched=settings.frames == "batched")
 
-def _stage_two_worlds(cache: SceneCache) -> list[World]:
+def stage_two_worlds(cache: SceneCache) -> list[World]:
     """The start worlds of stage two: every start point at 4 s, then every one at 3.5 s (now_i pairs with prev_i)."""
     worlds = []
     for label, starts in (("now", cache.starts_now), ("prev", cache.starts_prev)):
@@ -94,7 +94,7 @@ def evaluate_scene(agent: Agent, cache: SceneCache, settings: EvalSettings, trac
         starts = [cache.world(0), cache.world(PREV_STEP)]
         plans = plan_starts(agent, starts, cache.human_log, settings.plan_time_limit)
         if settings.protocol == "two-stage":
-            worlds_two = _stage_two_worlds(cache)
+            worlds_two = stage_two_worlds(cache)
             starts += worlds_two
             plans += plan_starts(agent, worlds_two, cache.human_log, settings.plan_time_limit) if worlds_two else []
         orig, prev, *frames_two = run_frames(starts, plans, settings.comfort_feed, settings.frames == "batched")

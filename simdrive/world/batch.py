@@ -33,15 +33,19 @@ def _batched(world: World) -> bool:
 
 def step(worlds: list[World]) -> None:
     """One step of every world (each exactly as `world.step()`), the objects it keeps for its 2 Hz past included."""
+    _distinct(worlds)
     _step(worlds)
     keeping = [w for w in worlds if w.keeps_past()]
     for world, objects in zip(keeping, export_objects(keeping), strict=True):
         world.keep_past(objects)
 
 
-def _step(worlds: list[World]) -> None:
+def _distinct(worlds: list[World]) -> None:
     if len({id(w) for w in worlds}) != len(worlds):
         raise ValueError("a batch holds the same world twice")
+
+
+def _step(worlds: list[World]) -> None:
     alone = [w for w in worlds if not _batched(w)]
     together = [w for w in worlds if _batched(w)]
     for world in alone:
@@ -73,6 +77,7 @@ def _step(worlds: list[World]) -> None:
 def rollouts(worlds: list[World], plans: list[Trajectory], steps: int = 40) -> list[Rollout]:
     """`world.rollout(plan, steps)` of every world, all stepped as one batch (in place, as `rollout` steps its
     world)."""
+    _distinct(worlds)
     firsts = [w.step_count for w in worlds]
     objects = [[o] for o in export_objects(worlds)]
     signals = [[w.signal_states()] for w in worlds]

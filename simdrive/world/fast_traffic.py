@@ -245,6 +245,7 @@ class _FrameIndex:
         self.views: dict[int, _LaneView] = {}
         self.motion: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (direction, velocity), as stock's
         self._motion_arrays: tuple[np.ndarray, np.ndarray] | None = None
+        self.motion_rows: tuple | None = None  # (directions, velocities, first row) shared with a batch's frames
         self.powers: dict = {}  # (base, exponent) -> np.power(base, exponent)
         self.dvs: dict[tuple[int, int], float] = {}  # (ego slot, front slot) -> projected speed difference
         # Lane changers (target lane other than the current lane) by target lane, in list order, for the
@@ -733,13 +734,14 @@ def prime_motion(frames: list[_FrameIndex]) -> None:
 
 def _motion_rows(frames: list[_FrameIndex]) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """(directions, velocities, each frame's first row) of the frames' items as one pair of arrays."""
-    shared = [getattr(frame, "motion_rows", None) for frame in frames]
-    if all(rows is not None and rows[0] is shared[0][0] for rows in shared):
-        return shared[0][0], shared[0][1], [rows[2] for rows in shared]
+    first = frames[0].motion_rows
+    if first is not None and all(frame.motion_rows is not None and frame.motion_rows[0] is first[0]
+                                 for frame in frames):  # primed together (`prime_motion`)
+        return first[0], first[1], [frame.motion_rows[2] for frame in frames]
     arrays = [frame.motion_arrays() for frame in frames]
-    offsets = np.cumsum([0] + [len(d) for d, _ in arrays[:-1]]).tolist()
     if len(arrays) == 1:
-        return arrays[0][0], arrays[0][1], offsets
+        return arrays[0][0], arrays[0][1], [0]
+    offsets = np.cumsum([0] + [len(d) for d, _ in arrays[:-1]]).tolist()
     return np.concatenate([d for d, _ in arrays]), np.concatenate([v for _, v in arrays]), offsets
 
 
