@@ -318,8 +318,32 @@ def _cmd_train(args) -> int:
         if args.without:  # a separately trained ablation: the component is off in training too
             overrides.update({f"use_{name}": False for name in args.without})
         path = train_diffvla(args.data, out, DiffVLAConfig().replace(**overrides), threads=args.threads,
-                             init=args.init, relabel=args.relabel)
+                             init=args.init, relabel=args.relabel, dagger=args.dagger)
     print(f"{args.model} -> {path} (metadata {Path(path).with_suffix('.json')})")
+    return 0
+
+
+def _cmd_dagger(args) -> int:
+    from simdrive.agents.diffvla.dagger import run_rounds
+
+    record = run_rounds(args.data, args.init, args.root, rounds=args.rounds, scenes=args.scenes, epochs=args.epochs,
+                        workers=args.workers, threads=args.threads, validation=args.validation)
+    start = record["init_validation"]
+    print(f"round 0 ({args.init}): closed-loop-long EPDMS {start['epdms']:.4f}, episode {start['episode_score']:.4f}"
+          f" on {args.validation}")
+    for entry in record["rounds"]:
+        scores = entry["validation"]
+        print(f"round {entry['round']} ({entry['samples']} samples): EPDMS {scores['epdms']:.4f}, episode "
+              f"{scores['episode_score']:.4f} -> {entry['checkpoint']}")
+    best = record["best"]["checkpoint"]
+    if args.out:
+        import shutil
+
+        for suffix in (".pt", ".json", "_training.png"):
+            source = Path(best).with_name(Path(best).stem + suffix) if suffix != ".pt" else Path(best)
+            if source.is_file():
+                shutil.copyfile(source, Path(args.out).with_name(Path(args.out).stem + suffix))
+        print(f"best: {best} -> {args.out}")
     return 0
 
 
@@ -499,7 +523,23 @@ def build_parser() -> argparse.ArgumentParser:
                        "the same samples; train stage 1 (the VLM) again before stage 3")
     train.add_argument("--without", nargs="+", choices=("vlm", "sparse", "dense"), default=(),
                        help="train an ablation without these components")
+    train.add_argument("--dagger", nargs="+", default=(), metavar="DIR",
+                       help="DAgger rounds' data (simdrive dagger) to aggregate with --data (stage 3, with --init)")
     train.set_defaults(func=_cmd_train)
+
+    dagger = commands.add_parser("dagger", help="closed-loop training of DiffVLA: rounds of driving closed-loop-long "
+                                 "on navtrain, PDM-Closed labelling the states reached, stage 3 on the aggregate")
+    dagger.add_argument("--data", default="data/navtrain", help="the base dataset (simdrive collect)")
+    dagger.add_argument("--init", required=True, help="the DiffVLA checkpoint round 1 drives with")
+    dagger.add_argument("--root", default="runs/dagger", help="rounds' data, checkpoints and validation runs")
+    dagger.add_argument("--rounds", type=_positive_int, default=3, help="at most this many rounds (default 3)")
+    dagger.add_argument("--scenes", type=_positive_int, default=600, help="training scenes driven per round")
+    dagger.add_argument("--epochs", type=_positive_int, default=2, help="stage-3 epochs per round (default 2)")
+    dagger.add_argument("--validation", default="navholdout", help="the split that chooses between rounds")
+    dagger.add_argument("--workers", type=_positive_int, default=2)
+    dagger.add_argument("--threads", type=_positive_int, default=2, help="torch threads of training")
+    dagger.add_argument("--out", default=None, help="copy the best round's checkpoint (and metadata) here")
+    dagger.set_defaults(func=_cmd_dagger)
 
     for name, module, function, text in (
             ("leaderboard", "simdrive.report.leaderboard", "leaderboard_main", "merge runs into a ranked table"),

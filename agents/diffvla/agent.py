@@ -115,9 +115,15 @@ class DiffVLAAgent(Agent):
         return self.plan_batch([observation])[0]
 
     def plan_batch(self, observations: Sequence[Observation]) -> list[Trajectory]:
-        snapshots = [observation["snapshot"] for observation in observations]
-        batch = _stack([features_from_snapshot(s, self.noise, noise_rng(s.token, s.step) if self.noise else None)
-                        for s in snapshots])
+        return self.plan_snapshots([observation["snapshot"] for observation in observations])
+
+    def plan_snapshots(self, snapshots, features: list[dict] | None = None) -> list[Trajectory]:
+        """The plans from `snapshots`; `features`: theirs, when the caller has made them already (DAgger's
+        collection stores them as the samples)."""
+        if features is None:
+            features = [features_from_snapshot(s, self.noise, noise_rng(s.token, s.step) if self.noise else None)
+                        for s in snapshots]
+        batch = _stack(features)
         decisions = None
         if self.config.oracle_decisions:  # ground truth from the human's future: the upper bound, privileged
             decisions = _decisions([oracle_decisions(s) for s in snapshots])

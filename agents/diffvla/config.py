@@ -132,6 +132,7 @@ class DiffVLAConfig:
     # samples (labels from PDM-Closed) this share of the time, and their lateral (ego y) error counts this much
     # more (the progress along the path is refitted at inference anyway).
     guidance_recovery_share: float = 0.35
+    guidance_dagger_share: float = 0.3  # the DAgger rounds' samples' share of stage 3's draws (when there are any)
     guidance_lateral_weight: float = 5.0
 
     def replace(self, **overrides) -> DiffVLAConfig:

@@ -50,7 +50,13 @@ from .features import (
 )
 
 FORMAT_VERSION = 2
-SOURCES = ("human", "pdm_closed")  # `source` index -> where the sample's labels come from
+SOURCES = ("human", "pdm_closed", "dagger")  # `source` index -> where the sample's labels come from
+SOURCE_LABELS = {
+    "human": "the human driver's next 4 s from its own state",
+    "pdm_closed": "PDM-Closed's plan from a perturbed state (privileged teacher, collection only)",
+    "dagger": "PDM-Closed's plan from a state DiffVLA reached driving the closed loop itself (privileged teacher, "
+              "collection only; agents/diffvla/dagger.py)",
+}
 SAMPLE_EVERY = STEPS_PER_PLAN_POSE  # a sample every 0.5 s
 HORIZON = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps of future labels
 
@@ -238,22 +244,34 @@ def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
     scenes = split_scenes(split)
     if limit is not None:
         scenes = scenes[:limit]
+    meta = {"split": split, "limit": limit, "noise": (noise or PerceptionNoise()).to_dict(),
+            "recovery": recovery.to_dict() if recovery is not None else None}
+    return write_dataset(out_dir, scenes, functools.partial(collect_scene, noise=noise, recovery=recovery),
+                         f"diffvla data {split}", workers, meta)
+
+
+def write_dataset(out_dir, scenes: list[SceneRef], collect_one, desc: str, workers: int, meta: dict,
+                  scene_indices: list[int] | None = None) -> Path:
+    """Run `collect_one(scene) -> arrays` (a picklable function) over `scenes` in `workers` processes and write
+    the samples in scene order to `out_dir` (`FIELDS`, then `meta.json` last with `meta` in it). Each scene's
+    samples get `scene_indices[k]` (default k) as their `scene_index`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "meta.json").unlink(missing_ok=True)  # the directory is incomplete until meta.json is back
     writers = {name: _NpyWriter(out / f"{name}.npy", shape, dtype) for name, (shape, dtype) in FIELDS.items()}
+    indices = list(range(len(scenes))) if scene_indices is None else list(scene_indices)
     tokens, steps, sources = [], [], np.zeros(len(SOURCES), np.int64)
-    progress = tqdm(total=len(scenes), desc=f"diffvla data {split}", unit="scene", dynamic_ncols=True,
+    progress = tqdm(total=len(scenes), desc=desc, unit="scene", dynamic_ncols=True,
                     disable=os.environ.get("SIMDRIVE_NO_PROGRESS") == "1")
     try:
         if workers <= 1:
-            results = (collect_scene(scene, noise, recovery) for scene in scenes)
+            results = (collect_one(scene) for scene in scenes)
             pool = None
         else:
             pool = ProcessPoolExecutor(max_workers=workers)
-            results = pool.map(collect_scene, scenes, [noise] * len(scenes), [recovery] * len(scenes), chunksize=1)
+            results = pool.map(collect_one, scenes, chunksize=1)
         try:
-            for index, (scene, arrays) in enumerate(zip(scenes, results, strict=True)):
+            for index, scene, arrays in zip(indices, scenes, results, strict=True):
                 arrays["scene_index"][:] = index
                 for name, writer in writers.items():
                     writer.append(arrays[name])
@@ -275,19 +293,14 @@ def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
         progress.close()
     meta = {
         "format_version": FORMAT_VERSION,
-        "split": split,
-        "limit": limit,
+        **meta,
         "count": len(tokens),
         "scenes": [scene.token for scene in scenes],
         "fields": {name: {"shape": list(shape), "dtype": dtype} for name, (shape, dtype) in FIELDS.items()},
         "packed": {"bev": BEV_SIZE, "seg_future": SEG_SIZE},
-        "noise": (noise or PerceptionNoise()).to_dict(),
-        "recovery": recovery.to_dict() if recovery is not None else None,
         "label_sources": {  # where the labels of how many samples come from
-            "human": {"samples": int(sources[0]), "labels": "the human driver's next 4 s from its own state"},
-            "pdm_closed": {"samples": int(sources[1]),
-                           "labels": "PDM-Closed's plan from a perturbed state (privileged teacher, collection only)"},
-        },
+            name: {"samples": int(count), "labels": SOURCE_LABELS[name]}
+            for name, count in zip(SOURCES, sources, strict=True) if count or name != "dagger"},
         "tokens": tokens,
         "steps": steps,
     }
@@ -337,6 +350,7 @@ class DiffVLADataset:
         self.tokens = list(self.meta["tokens"])
         self.steps = np.asarray(self.meta["steps"], dtype=np.int64)
         self.scene_index = np.asarray(self.arrays["scene_index"], dtype=np.int64)
+        self.sources = np.asarray(self.arrays["source"], dtype=np.int64)
 
     def __len__(self) -> int:
         return self.count
@@ -373,5 +387,42 @@ class DiffVLADataset:
         return np.flatnonzero(~val), np.flatnonzero(val)
 
 
-__all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "FIELDS", "FORMAT_VERSION", "Recovery",
+class DatasetUnion:
+    """A base dataset and the DAgger rounds aggregated with it, read as one (the `DiffVLADataset` interface the
+    trainer uses). The rounds drove scenes of the base's split: each of their samples takes the base's index of
+    its scene, so `held_out` holds out the same scenes of every part as the base alone would."""
+
+    def __init__(self, base: DiffVLADataset, parts: list[DiffVLADataset]):
+        self.base, self.parts = base, [base, *parts]
+        self.meta = base.meta
+        self.offsets = np.cumsum([0] + [len(part) for part in self.parts])
+        self.count = int(self.offsets[-1])
+        index_of = {token: k for k, token in enumerate(base.meta["scenes"])}
+        mapped = [base.scene_index]
+        for part in parts:
+            unknown = sorted(set(part.meta["scenes"]) - set(index_of))
+            if unknown:
+                raise DatasetError(f"{part.path}: scene {unknown[0]!r} is not in the base dataset {base.path}")
+            mapped.append(np.asarray([index_of[token] for token in part.tokens], dtype=np.int64))
+        self.scene_index = np.concatenate(mapped)
+        self.sources = np.concatenate([part.sources for part in self.parts])
+        self.tokens = [token for part in self.parts for token in part.tokens]
+
+    def __len__(self) -> int:
+        return self.count
+
+    def batch(self, indices, keys=None, label_keys=None):
+        index = np.asarray(indices, dtype=np.int64).reshape(-1)
+        owner = np.searchsorted(self.offsets, index, side="right") - 1
+        pieces = [(k, index[owner == k] - self.offsets[k]) for k in np.unique(owner)]
+        results = [self.parts[k].batch(local, keys, label_keys) for k, local in pieces]
+        order = np.argsort(np.concatenate([np.flatnonzero(owner == k) for k, _ in pieces]), kind="stable")
+        return tuple({key: np.concatenate([r[side][key] for r in results])[order] for key in results[0][side]}
+                     for side in (0, 1))
+
+    held_out = DiffVLADataset.held_out
+
+
+__all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "DatasetUnion", "write_dataset",
+           "SOURCE_LABELS", "FIELDS", "FORMAT_VERSION", "Recovery",
            "SOURCES"]

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from simdrive.agents.diffvla import checkpoint
 from simdrive.agents.diffvla.config import LATERAL, LONGITUDINAL, DiffVLAConfig
-from simdrive.agents.diffvla.dataset import SOURCES, DiffVLADataset
+from simdrive.agents.diffvla.dataset import SOURCES, DatasetUnion, DiffVLADataset
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import PROMPT_VOCAB
 from simdrive.agents.diffvla.model import DiffVLA
@@ -64,16 +64,31 @@ def _cosine(optimizer, total_steps: int, warmup: int = 100):
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def _data_meta(dataset: DiffVLADataset, train: np.ndarray, val: np.ndarray, path) -> dict:
-    return {"path": str(path), "split": dataset.meta.get("split"), "samples": len(dataset),
+def _data_meta(dataset, train: np.ndarray, val: np.ndarray, path) -> dict:
+    """The training data: the base dataset (`samples`, `label_sources`: its own), and per DAgger round
+    aggregated with it (`dagger`) how many of its labels there are and who drove for them."""
+    base = dataset.base if isinstance(dataset, DatasetUnion) else dataset
+    meta = {"path": str(path), "split": base.meta.get("split"), "samples": len(base),
             "train_samples": int(len(train)), "val_samples": int(len(val)),
-            "val_scenes": int(len(np.unique(dataset.scene_index[val]))), "noise": dataset.meta.get("noise"),
-            "recovery": dataset.meta.get("recovery"), "label_sources": dataset.meta.get("label_sources")}
+            "val_scenes": int(len(np.unique(dataset.scene_index[val]))), "noise": base.meta.get("noise"),
+            "recovery": base.meta.get("recovery"), "label_sources": base.meta.get("label_sources")}
+    if isinstance(dataset, DatasetUnion):
+        rounds = []
+        for k, part in enumerate(dataset.parts[1:], start=1):
+            inside = np.arange(dataset.offsets[k], dataset.offsets[k + 1])
+            rounds.append({"path": str(part.path), **part.meta["dagger"], "samples": len(part),
+                           "train_samples": int(np.isin(inside, train).sum()),
+                           "driven_scenes": len(part.meta["scenes"])})
+        meta["dagger"] = rounds
+    return meta
 
 
 class Trainer:
-    def __init__(self, data_dir, config: DiffVLAConfig, threads: int = 2, progress: bool = True):
+    def __init__(self, data_dir, config: DiffVLAConfig, threads: int = 2, progress: bool = True, dagger=()):
+        """`dagger`: the folders of DAgger rounds (`dagger.collect_round`) to aggregate with `data_dir`."""
         self.dataset = DiffVLADataset(data_dir)
+        if dagger:
+            self.dataset = DatasetUnion(self.dataset, [DiffVLADataset(path) for path in dagger])
         self.data_dir = data_dir
         self.config = config
         self.progress = progress
@@ -170,10 +185,11 @@ class Trainer:
         config = self.config
         longitudinal = self._labels("longitudinal", self.train_idx)
         lateral = self._labels("lateral", self.train_idx)
-        source = np.asarray(self.dataset.arrays["source"][self.train_idx], dtype=np.int64)
-        recovery = source == SOURCES.index("pdm_closed")
+        source = self.dataset.sources[self.train_idx]
         weights = decision_weights(longitudinal, lateral, config.guidance_balance, config.guidance_max_weight)
-        weights = with_share(weights, recovery, config.guidance_recovery_share)
+        weights = with_shares(weights, {"pdm_closed": (source == SOURCES.index("pdm_closed"),
+                                                       config.guidance_recovery_share),
+                                        "dagger": (source == SOURCES.index("dagger"), config.guidance_dagger_share)})
         epochs = [self.rng.choice(self.train_idx, size=len(self.train_idx), p=weights / weights.sum())
                   for _ in range(config.guidance_epochs)]
         result = self._fit(model, epochs, config.guidance_lr, config.guidance_label_rate, stage="guidance",
@@ -263,12 +279,30 @@ def decision_weights(longitudinal: np.ndarray, lateral: np.ndarray, balance: flo
 def with_share(weights: np.ndarray, chosen: np.ndarray, share: float) -> np.ndarray:
     """`weights` with those of the `chosen` samples scaled so that they hold `share` of the total (unchanged
     when either side is empty)."""
-    if not 0.0 <= share < 1.0:
-        raise ValueError(f"a share of draws must lie in [0, 1), got {share}")
-    inside, outside = weights[chosen].sum(), weights[~chosen].sum()
-    if inside == 0 or outside == 0:
+    return with_shares(weights, {"chosen": (chosen, share)})
+
+
+def with_shares(weights: np.ndarray, groups: dict[str, tuple[np.ndarray, float]]) -> np.ndarray:
+    """`weights` with each group's (disjoint masks) scaled so that it holds its share of the total, the rest
+    keeping theirs relative to each other; an empty group is left out, and with no samples outside the groups
+    the weights are unchanged."""
+    present = {name: (mask, share) for name, (mask, share) in groups.items() if weights[mask].sum() > 0}
+    for name, (_, share) in groups.items():
+        if not 0.0 <= share < 1.0:
+            raise ValueError(f"the share of draws of {name!r} must lie in [0, 1), got {share}")
+    total_share = sum(share for _, share in present.values())
+    if total_share >= 1.0:
+        raise ValueError(f"the shares of {', '.join(present)} add up to {total_share}, not below 1")
+    inside = np.zeros(len(weights), bool)
+    for mask, _ in present.values():
+        inside |= mask
+    outside = weights[~inside].sum()
+    if not present or outside == 0:
         return weights
-    return np.where(chosen, weights * (share / (1.0 - share) * outside / inside), weights)
+    scaled = weights.astype(np.float64, copy=True)
+    for mask, share in present.values():  # the total becomes outside / (1 - total_share)
+        scaled[mask] = weights[mask] * (share / (1.0 - total_share) * outside / weights[mask].sum())
+    return scaled
 
 
 def _shares(labels: np.ndarray, drawn: np.ndarray, classes: tuple[str, ...]) -> dict:
@@ -287,16 +321,16 @@ def build_model(config: DiffVLAConfig, anchors: np.ndarray, normaliser: Trajecto
 VLM_FIELDS = ("vlm_epochs", "vlm_lr", "vlm_batch")  # stage 1's training settings (not its architecture)
 GROWN_FIELDS = ("lane_token",)  # inputs a model without them gains, zero-initialised, when stage 3 goes on from it
 GUIDANCE_FIELDS = ("guidance_epochs", "guidance_lr", "guidance_label_rate", "guidance_balance", "guidance_max_weight",
-                   "guidance_recovery_share", "guidance_lateral_weight")
+                   "guidance_recovery_share", "guidance_dagger_share", "guidance_lateral_weight")
 
 
 def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: int = 2, progress: bool = True,
-                  init=None, relabel: bool = False) -> Path:
+                  init=None, relabel: bool = False, dagger=()) -> Path:
     """All three stages; or, with `init` (a DiffVLA checkpoint trained on this data), stage 3 alone on top of
     it: its architecture, anchors, VLM and stage-2 weights and metadata are kept, `config` gives stage 3's
     settings (`GUIDANCE_FIELDS`). `relabel` (with `init`): for decision labels made anew on the same samples,
     stage 1 runs again first (`config` gives its `VLM_FIELDS` too), from the same fresh VLM and draws as a run
-    from scratch; stage 2 is kept."""
+    from scratch; stage 2 is kept. `dagger`: DAgger rounds' folders aggregated with `data_dir` (`Trainer`)."""
     config = config or DiffVLAConfig()
     if relabel and init is None:
         raise ValueError("relabel retrains stage 1 under a kept stage 2: it needs `init`")
@@ -314,7 +348,7 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
             parameter.requires_grad_(False)
         base = checkpoint.read(init, "diffvla")["metadata"]
         anchors, normaliser = model.anchors.numpy(), model.normaliser
-    trainer = Trainer(data_dir, config, threads, progress)
+    trainer = Trainer(data_dir, config, threads, progress, dagger)
     started = time.time()
     if init is None:
         targets = trainer._labels("target", trainer.train_idx)
@@ -327,9 +361,10 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
         seconds = {"vlm": round(vlm_seconds, 1), "planner": round(time.time() - started - vlm_seconds, 1)}
         earlier = {}
     else:
-        if base["data"]["samples"] != len(trainer.dataset):
+        held = len(DiffVLADataset(data_dir)) if dagger else len(trainer.dataset)
+        if base["data"]["samples"] != held:
             raise checkpoint.CheckpointError(f"{init}: trained on {base['data']['samples']} samples, but {data_dir} "
-                                             f"holds {len(trainer.dataset)}: not the same data")
+                                             f"holds {held}: not the same data")
         vlm, planner, seconds = base["vlm"], base["planner"], dict(base["seconds"])
         earlier = {"init": {"path": str(init), "commit": base.get("commit"), "final": base.get("final"),
                             "relabel": relabel, "grown": grown}}

@@ -1,0 +1,187 @@
+"""DAgger for DiffVLA: the model drives the closed loop itself, a privileged teacher labels the states it reaches.
+
+A round (`collect_round`) drives training scenes of the base dataset's split as `closed-loop-long` does (from
+the human's state at t = 0, replanning every 0.5 s for 16 s, the LQR tracker at 10 Hz, traffic reacting), with a
+given DiffVLA checkpoint. Every `every` steps of that drive, while the ego has not collided and its centre is on
+the drivable area, it stores the features DiffVLA saw and, as the sample's label, PDM-Closed's plan from that
+state (the teacher of the recovery samples, used at collection only); the seg future and the decisions come from
+the drive itself, as for the human's samples. The round is a dataset of `dataset.FIELDS` (`source` "dagger")
+beside the base one; training aggregates them (`dataset.DatasetUnion`, `train_diffvla(..., dagger=[...])`), and
+`run_rounds` repeats collection and training while the closed-loop score on a validation split rises.
+
+The scenes of a round are a seeded draw from the base dataset's training scenes: its held-out scenes stay out of
+every round, so the validation numbers stay on scenes no round drove.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import shapely
+from simdrive.scenarios import split_scenes
+
+from simdrive import frames
+from simdrive.eval.settings import EvalSettings
+from simdrive.world import World
+from simdrive.world.traffic import DEFAULT_ENGINE
+from simdrive.world.world import steps_of
+
+from .dataset import FIELDS, DiffVLADataset, _add_inputs, _add_labels, _teacher_plan, write_dataset
+from .features import FUTURE_STEPS, features_from_snapshot
+
+HELD_OUT = 0.1  # the trainer's held-out share of scenes (train.HELD_OUT), kept out of every round
+
+
+@dataclass(frozen=True)
+class Round:
+    """One DAgger round's collection: `scenes` training scenes (a draw seeded by `seed` and the round number),
+    a sample every `every` steps of each drive."""
+
+    number: int
+    scenes: int = 600
+    every: int = 5  # [steps] every plan (0.5 s)
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def round_scenes(base: DiffVLADataset, spec: Round) -> list[int]:
+    """Indices (into the base's scene list) of the training scenes the round drives, in scene order."""
+    _, val = base.held_out(HELD_OUT, seed=spec.seed)
+    held = set(np.unique(base.scene_index[val]).tolist())
+    training = [k for k in range(len(base.meta["scenes"])) if k not in held]
+    rng = np.random.default_rng([spec.seed, spec.number, zlib.crc32(b"dagger")])
+    chosen = rng.choice(len(training), size=min(spec.scenes, len(training)), replace=False)
+    return sorted(training[k] for k in chosen)
+
+
+@functools.cache
+def _learner(checkpoint_path: str):
+    from .agent import DiffVLAAgent  # torch and the model only in the collecting processes
+
+    return DiffVLAAgent(checkpoint_path, threads=1)
+
+
+def _on_road(world: World) -> bool:
+    """The ego's centre on the drivable area: a state a corner has left still teaches the way back."""
+    pose = world.ego.state[:3]
+    centre = frames.center_from_rear_axle(pose[:2], float(pose[2]))
+    return bool(shapely.contains_xy(world.map.drivable_area, *centre))
+
+
+def drive_scene(scene, checkpoint_path: str, every: int = 5) -> dict[str, np.ndarray]:
+    """The DAgger samples of one scene (field -> (K, ...) arrays per `FIELDS`, scene_index left 0): the model of
+    `checkpoint_path` drives the scene as closed-loop-long does; every `every` steps (a multiple of the replanning
+    interval) the state it reached is a sample labelled by PDM-Closed, until its centre leaves the drivable area
+    or it collides."""
+    settings = EvalSettings(protocol="closed-loop-long")
+    replan = steps_of(settings.replan_interval)
+    if every % replan:
+        raise ValueError(f"every={every} steps is not a multiple of the replanning interval ({replan} steps)")
+    learner = _learner(str(checkpoint_path))
+    world = World.from_scene(scene, traffic=settings.traffic or DEFAULT_ENGINE, radius=settings.traffic_radius)
+    last = steps_of(settings.drive_seconds)
+    objects, rows, samples = {}, {name: [] for name in FIELDS}, []
+    sampling = True
+    while world.step_count < last + FUTURE_STEPS[-1]:
+        step = world.step_count
+        objects[step] = world.objects()
+        if step < last and step % replan == 0:
+            snapshot = world.snapshot()
+            features = features_from_snapshot(snapshot)
+            sampling = sampling and not world.crashed and _on_road(world)
+            if sampling and step % every == 0:
+                samples.append((step, world.ego.state[:3].copy(), float(world.ego.state[3]), features,
+                                _teacher_plan(snapshot)))
+            world.set_plan(learner.plan_snapshots([snapshot], [features])[0])
+        world.step()
+    for step, pose, speed, features, plan in samples:
+        _add_inputs(rows, features, step, "dagger")
+        _add_labels(rows, plan, speed, pose, world, objects, step)
+    return {name: np.asarray(values, dtype=FIELDS[name][1]).reshape(-1, *FIELDS[name][0])
+            for name, values in rows.items()}
+
+
+def file_digest(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def collect_round(base_dir, checkpoint_path, out_dir, spec: Round, workers: int = 2) -> Path:
+    """Round `spec.number`'s samples, driven by `checkpoint_path`, into `out_dir` (a dataset beside the base)."""
+    base = DiffVLADataset(base_dir)
+    indices = round_scenes(base, spec)
+    by_token = {scene.token: scene for scene in split_scenes(base.meta["split"])}
+    scenes = [by_token[base.meta["scenes"][k]] for k in indices]
+    meta = {"split": base.meta["split"], "limit": None, "noise": base.meta.get("noise"), "recovery": None,
+            "dagger": {**spec.to_dict(), "base": str(base_dir), "driver": str(checkpoint_path),
+                       "driver_sha256": file_digest(checkpoint_path), "teacher": "pdm_closed",
+                       "protocol": "closed-loop-long"}}
+    work = functools.partial(drive_scene, checkpoint_path=str(checkpoint_path), every=spec.every)
+    return write_dataset(out_dir, scenes, work, f"dagger round {spec.number}", workers, meta, scene_indices=indices)
+
+
+def validate(checkpoint_path, split: str, out_dir, workers: int = 2) -> dict:
+    """The checkpoint's closed-loop-long scores on `split` (a validation split: it chooses between rounds)."""
+    from simdrive.eval.runner import run_eval
+    from simdrive.eval.settings import EvalSettings
+
+    summary = run_eval("diffvla", split, EvalSettings(protocol="closed-loop-long"), out=out_dir, workers=workers,
+                       resume=True, agent_args={"checkpoint_path": str(checkpoint_path)})
+    from simdrive.report.tables import read_report, split_report
+
+    scenes, _ = split_report(read_report(Path(summary.out) / "report.csv"))
+    episode = pd.to_numeric(scenes["episode_score"], errors="coerce").where(scenes["valid"].astype(bool), 0.0)
+    return {"split": split, "epdms": round(float(summary.combined), 4),
+            "episode_score": round(float(episode.mean()), 4), "scenes": int(summary.evaluated),
+            "out": str(summary.out)}
+
+
+def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs: int = 2, workers: int = 2,
+               threads: int = 2, validation: str = "navholdout", config=None, progress: bool = True) -> dict:
+    """DAgger from `init`: round k collects the states the round k-1 model (round 0: `init`) reaches driving
+    `scenes` training scenes, aggregates every round so far with the base data and trains stage 3 for `epochs`
+    on top of the round k-1 model; then scores the new model closed-loop-long on `validation`. It stops after
+    `rounds`, or earlier at the first round whose validation EPDMS does not rise. Everything lands in `root`
+    (round k: `round{k}/` data, `round{k}.pt`, `eval-round{k}/`) and `root/rounds.json` records it; a rerun
+    skips what is finished (a round's data is redone when its driver's bytes changed). Returns the record, whose
+    `best` names the checkpoint with the highest validation EPDMS."""
+    from .config import DiffVLAConfig
+    from .train import train_diffvla
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    config = (config or DiffVLAConfig()).replace(guidance_epochs=epochs)
+    record = {"init": str(init), "base": str(base_dir), "validation": validation, "rounds": []}
+    record["init_validation"] = validate(init, validation, root / "eval-round0", workers)
+    driver, best = Path(init), (record["init_validation"]["epdms"], str(init))
+    for number in range(1, rounds + 1):
+        data = root / f"round{number}"
+        meta = data / "meta.json"
+        spec = Round(number, scenes=scenes, seed=config.seed)
+        if not meta.is_file() or json.loads(meta.read_text())["dagger"]["driver_sha256"] != file_digest(driver):
+            collect_round(base_dir, driver, data, spec, workers)
+        model = root / f"round{number}.pt"
+        if not model.is_file():
+            train_diffvla(base_dir, model, config, threads=threads, progress=progress, init=driver,
+                          dagger=[root / f"round{k}" for k in range(1, number + 1)])
+        scores = validate(model, validation, root / f"eval-round{number}", workers)
+        record["rounds"].append({"round": number, "data": str(data), "checkpoint": str(model),
+                                 "samples": int(json.loads(meta.read_text())["count"]), "validation": scores})
+        (root / "rounds.json").write_text(json.dumps(record, indent=1))
+        if scores["epdms"] <= best[0]:
+            break  # the closed-loop score stopped rising
+        driver, best = model, (scores["epdms"], str(model))
+    record["best"] = {"checkpoint": best[1], "validation_epdms": best[0]}
+    (root / "rounds.json").write_text(json.dumps(record, indent=1))
+    return record
+
+
+__all__ = ["Round", "collect_round", "drive_scene", "round_scenes", "run_rounds", "validate"]
