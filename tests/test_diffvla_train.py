@@ -200,3 +200,40 @@ def test_ego_mlp_training_lowers_its_loss_and_loads(data, tmp_path):
     curve = json.loads(path.with_suffix(".json").read_text())["curve"]
     assert curve[-1]["train_loss"] < 0.5 * curve[0]["train_loss"]
     assert isinstance(load_ego_mlp(path), torch.nn.Module)
+
+
+class Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_run_goes_on_from_its_last_epoch_and_ends_with_the_same_weights(data, tmp_path, monkeypatch):
+    """A session that ends mid-training: run again with the same arguments, the finished stages and epochs are
+    not redone and the checkpoint is the one an uninterrupted run makes."""
+    from simdrive.agents.diffvla import train as train_module
+
+    config = TINY.replace(vlm_epochs=1, planner_epochs=2, guidance_epochs=2)
+    whole = train_diffvla(data, tmp_path / "whole.pt", config, threads=1, progress=False)
+    original, calls = train_module.Trainer.validate, []
+
+    def stop_in_stage_three(self, model, decided):
+        calls.append(1)
+        if len(calls) == 4:  # planner epochs 1 and 2, guidance epoch 1 done: stop in guidance epoch 2
+            raise Interrupted
+        return original(self, model, decided)
+
+    monkeypatch.setattr(train_module.Trainer, "validate", stop_in_stage_three)
+    out = tmp_path / "resumed.pt"
+    with pytest.raises(Interrupted):
+        train_diffvla(data, out, config, threads=1, progress=False)
+    saved = sorted(path.name for path in (tmp_path / "resumed.pt.resume").iterdir())
+    assert saved == ["guidance-epoch.pt", "planner.pt", "vlm.pt"] and not out.exists()
+    monkeypatch.setattr(train_module.Trainer, "train_vlm", lambda *a: pytest.fail("stage 1 ran again"))
+    monkeypatch.setattr(train_module.Trainer, "validate", original)
+    resumed = train_diffvla(data, out, config, threads=1, progress=False)
+    assert not (tmp_path / "resumed.pt.resume").exists()
+    a, b = checkpoint.read(whole, "diffvla"), checkpoint.read(resumed, "diffvla")
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    curves = [json.loads(p.with_suffix(".json").read_text())["guidance"]["curve"] for p in (whole, resumed)]
+    assert curves[0] == curves[1]

@@ -11,7 +11,9 @@ never enter training and give the reported validation numbers.
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -83,9 +85,42 @@ def _data_meta(dataset, train: np.ndarray, val: np.ndarray, path) -> dict:
     return meta
 
 
+class Resume:
+    """Training state saved beside the checkpoint being made (`<out>.resume/`): each finished stage, and the last
+    finished epoch of the running one, with the random generators, so that a run interrupted (a session ends and
+    ends what it runs) and started again with the same arguments goes on from there and ends with the same
+    weights. A state saved by other arguments (`key`) is ignored; the folder goes once the checkpoint is saved."""
+
+    def __init__(self, out, key: dict):
+        self.folder = Path(out).with_name(Path(out).name + ".resume")
+        self.key = json.dumps(key, sort_keys=True, default=str)
+
+    def load(self, name: str) -> dict | None:
+        path = self.folder / f"{name}.pt"
+        if not path.is_file():
+            return None
+        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file, written below
+        return state if state.get("key") == self.key else None
+
+    def save(self, name: str, state: dict) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        partial = self.folder / f"{name}.pt.partial"
+        torch.save({**state, "key": self.key}, partial)
+        os.replace(partial, self.folder / f"{name}.pt")
+
+    def finish(self) -> None:
+        if self.folder.is_dir():
+            for path in self.folder.iterdir():
+                path.unlink()
+            self.folder.rmdir()
+
+
 class Trainer:
-    def __init__(self, data_dir, config: DiffVLAConfig, threads: int = 2, progress: bool = True, dagger=()):
-        """`dagger`: the folders of DAgger rounds (`dagger.collect_round`) to aggregate with `data_dir`."""
+    def __init__(self, data_dir, config: DiffVLAConfig, threads: int = 2, progress: bool = True, dagger=(),
+                 resume: Resume | None = None):
+        """`dagger`: the folders of DAgger rounds (`dagger.collect_round`) to aggregate with `data_dir`;
+        `resume`: where to keep the state an interrupted run goes on from (none: not kept)."""
+        self.resume, self.seconds = resume, {}
         self.dataset = DiffVLADataset(data_dir)
         if dagger:
             self.dataset = DatasetUnion(self.dataset, [DiffVLADataset(path) for path in dagger])
@@ -101,6 +136,33 @@ class Trainer:
     def reseed(self) -> None:
         self.rng = np.random.default_rng(self.config.seed)
         torch.manual_seed(self.config.seed)
+
+    def _generators(self) -> dict:
+        return {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}
+
+    def _restore_generators(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["numpy"]
+        torch.set_rng_state(state["torch"])
+
+    def stage(self, name: str, model: DiffVLA, run):
+        """`run()`'s result, or a finished stage's saved result (`resume`) with the model's weights and the
+        generators as they were after it; `seconds[name]`: how long the stage took."""
+        saved = self.resume.load(name) if self.resume else None
+        if saved is not None:
+            model.load_state_dict(saved["model"])
+            self._restore_generators(saved["generators"])
+            self.seconds[name] = saved["seconds"]
+            if self.progress:
+                tqdm.write(f"{name}: finished before, resumed from {self.resume.folder}")
+            return saved["result"]
+        started = time.time()
+        result = run()
+        self.seconds[name] = round(time.time() - started, 1)
+        if self.resume:
+            self.resume.save(name, {"model": model.state_dict(), "generators": self._generators(), "result": result,
+                                    "seconds": self.seconds[name]})
+            (self.resume.folder / f"{name}-epoch.pt").unlink(missing_ok=True)  # the stage's epochs: in it now
+        return result
 
     def _bar(self, total: int, desc: str):
         return tqdm(total=total, desc=desc, unit="sample", dynamic_ncols=True, disable=not self.progress)
@@ -136,9 +198,7 @@ class Trainer:
                     bar.update(len(indices))
                     bar.set_postfix(loss=f"{total / count:.4f}")
             curve.append({"epoch": epoch + 1, "train_loss": total / count})
-        for parameter in vlm.parameters():
-            parameter.requires_grad_(False)
-        vlm.eval()
+        _freeze(vlm)
         return {"curve": curve, "val_f1": self.vlm_f1(model)}
 
     def decisions(self, model: DiffVLA, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -210,8 +270,19 @@ class Trainer:
         parameters = [p for name, p in model.named_parameters() if not name.startswith("vlm.")]
         optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=config.weight_decay)
         scheduler = _cosine(optimizer, sum(math.ceil(len(order) / config.planner_batch) for order in epochs))
-        curve = []
+        curve, first = [], 0
+        saved = self.resume.load(f"{stage}-epoch") if self.resume else None
+        if saved is not None:  # the epochs before this one finished in an interrupted run
+            model.load_state_dict(saved["model"])
+            optimizer.load_state_dict(saved["optimizer"])
+            scheduler.load_state_dict(saved["scheduler"])
+            self._restore_generators(saved["generators"])
+            curve, first = saved["curve"], saved["epoch"]
+            if self.progress:
+                tqdm.write(f"{stage}: epochs 1-{first} finished before, resumed from {self.resume.folder}")
         for epoch, order in enumerate(epochs):
+            if epoch < first:
+                continue
             model.train()
             model.vlm.eval()
             sums, count = {}, 0
@@ -239,6 +310,10 @@ class Trainer:
             curve.append(row)
             if self.progress:
                 tqdm.write(" ".join(f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+            if self.resume and epoch + 1 < len(epochs):
+                self.resume.save(f"{stage}-epoch", {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                                                    "scheduler": scheduler.state_dict(), "epoch": epoch + 1,
+                                                    "curve": curve, "generators": self._generators()})
         return {"curve": curve}
 
     def validate(self, model: DiffVLA, decided: np.ndarray) -> dict:
@@ -348,17 +423,19 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
             parameter.requires_grad_(False)
         base = checkpoint.read(init, "diffvla")["metadata"]
         anchors, normaliser = model.anchors.numpy(), model.normaliser
-    trainer = Trainer(data_dir, config, threads, progress, dagger)
-    started = time.time()
+    resume = Resume(out, {"data": str(data_dir), "dagger": [str(path) for path in dagger], "config": config.to_dict(),
+                          "init": None if init is None else [str(init), Path(init).stat().st_size],
+                          "relabel": relabel})
+    trainer = Trainer(data_dir, config, threads, progress, dagger, resume)
     if init is None:
         targets = trainer._labels("target", trainer.train_idx)
         anchors = fit_anchors(targets, k=config.anchors, seed=config.seed)
         normaliser = TrajectoryNormaliser.fit(targets)
         model = build_model(config, anchors, normaliser)
-        vlm = trainer.train_vlm(model)
-        vlm_seconds = time.time() - started
-        planner = trainer.train_planner(model)
-        seconds = {"vlm": round(vlm_seconds, 1), "planner": round(time.time() - started - vlm_seconds, 1)}
+        vlm = trainer.stage("vlm", model, lambda: trainer.train_vlm(model))
+        _freeze(model.vlm)
+        planner = trainer.stage("planner", model, lambda: trainer.train_planner(model))
+        seconds = {"vlm": trainer.seconds["vlm"], "planner": trainer.seconds["planner"]}
         earlier = {}
     else:
         held = len(DiffVLADataset(data_dir)) if dagger else len(trainer.dataset)
@@ -370,14 +447,14 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
                             "relabel": relabel, "grown": grown}}
         if relabel:
             fresh = build_model(config, anchors, normaliser)  # the VLM a run from scratch starts from
-            vlm = trainer.train_vlm(fresh)
+            vlm = trainer.stage("vlm", fresh, lambda: trainer.train_vlm(fresh))
+            _freeze(fresh.vlm)
             model.vlm.load_state_dict(fresh.vlm.state_dict())
-            seconds["vlm"] = round(time.time() - started, 1)
-    stage_two_done = time.time()
+            seconds["vlm"] = trainer.seconds["vlm"]
     trainer.reseed()  # stage 3 draws the same from here as on top of a saved checkpoint (`init`)
     if adds_guidance:
-        guidance = trainer.train_guidance(model)
-        seconds["guidance"] = round(time.time() - stage_two_done, 1)
+        guidance = trainer.stage("guidance", model, lambda: trainer.train_guidance(model))
+        seconds["guidance"] = trainer.seconds["guidance"]
     else:  # a run on top of a checkpoint that adds no stage 3 (a VLM-only relabel) keeps the parent's
         guidance = None if init is None else base.get("guidance")
         seconds.setdefault("guidance", 0.0)
@@ -392,8 +469,15 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
     extra = {"anchors": torch.as_tensor(anchors, dtype=torch.float32), "normaliser": normaliser.to_dict(),
              "prompt_vocab": list(PROMPT_VOCAB)}
     path = checkpoint.save(out, "diffvla", config.to_dict(), model, extra, metadata)
+    resume.finish()
     plot_training(path.with_suffix(".json"))
     return path
+
+
+def _freeze(vlm) -> None:
+    for parameter in vlm.parameters():
+        parameter.requires_grad_(False)
+    vlm.eval()
 
 
 def _grown(model: DiffVLA, config: DiffVLAConfig) -> DiffVLA:
