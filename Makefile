@@ -37,29 +37,46 @@ bench: setup
 
 BASELINE_AGENTS := constant_velocity human pdm_closed ego_mlp diffvla
 
-# After an intended change of scores: re-evaluate navtest-mini and rewrite the committed baselines.
+# After an intended change of scores: re-evaluate navtest-mini under both protocols and rewrite the committed
+# baselines (a two-stage and a closed-loop-long row per agent).
 baselines: setup
 	for agent in $(BASELINE_AGENTS); do \
 		$(VENV)/bin/simdrive eval --agent $$agent --split navtest-mini --workers 2 --out runs/baselines/$$agent || exit 1; \
+		$(VENV)/bin/simdrive eval --agent $$agent --split navtest-mini --workers 2 --protocol closed-loop-long \
+			--out runs/baselines/$$agent-closed-loop || exit 1; \
 	done
-	$(VENV)/bin/simdrive leaderboard $(addprefix runs/baselines/,$(BASELINE_AGENTS)) --out tests/baselines/navtest-mini
+	$(VENV)/bin/simdrive leaderboard $(foreach a,$(BASELINE_AGENTS),runs/baselines/$(a) runs/baselines/$(a)-closed-loop) \
+		--allow-mixed --out tests/baselines/navtest-mini
 
 # The curated test splits (docs/scenarios.md, "Curation"): screen the recipes' pools with the stage-one protocol
-# and rewrite the split files; navtest-mini is a subset of navtest. About 45 min on 2 cores.
+# (navlong: closed-loop-long) and rewrite the split files; navtest-mini is a subset of navtest. About an hour on 2 cores.
 splits: setup
-	for split in navtest navhard navtest-mini navholdout; do \
+	for split in navtest navhard navtest-mini navholdout navlong navfresh; do \
 		$(VENV)/bin/simdrive curate $$split --workers 2 --out scenarios/splits/$$split.toml || exit 1; \
 	done
 
 RESULT_AGENTS := $(BASELINE_AGENTS) diffvla_no_vlm diffvla_dense_only diffvla_sparse_only diffvla_no_decel diffvla_oracle
+# navtest, navhard: test splits; navlong: the closed-loop one; navfresh: fresh seeds for reporting a final model
+# once (never for choosing anything). navholdout chose between DAgger rounds: a validation split, not reported here.
+RESULT_SPLITS := navtest navhard navlong navfresh
 
-# docs/results.md's runs: every agent on navtest and navhard (runs/<split>/<agent>), then the leaderboards.
+# docs/results.md's runs: every agent on every result split under both protocols (runs/<split>/<agent> and
+# runs/<split>-closed-loop/<agent>, resumable), the leaderboards (runs/leaderboard-<split>) and diffvla against
+# pdm_closed scene by scene under each protocol (runs/compare-<split>[-closed-loop]).
 results: setup
-	for split in navtest navhard; do \
+	for split in $(RESULT_SPLITS); do \
 		for agent in $(RESULT_AGENTS); do \
-			$(VENV)/bin/simdrive eval --agent $$agent --split $$split --workers 2 --resume || exit 1; \
+			$(VENV)/bin/simdrive eval --agent $$agent --split $$split --workers 2 --resume --out runs/$$split/$$agent \
+				|| exit 1; \
+			$(VENV)/bin/simdrive eval --agent $$agent --split $$split --workers 2 --resume --protocol closed-loop-long \
+				--out runs/$$split-closed-loop/$$agent || exit 1; \
 		done; \
-		$(VENV)/bin/simdrive leaderboard $(addprefix runs/$$split/,$(RESULT_AGENTS)) --out runs/leaderboard-$$split; \
+		$(VENV)/bin/simdrive leaderboard $(foreach a,$(RESULT_AGENTS),runs/$$split/$(a) runs/$$split-closed-loop/$(a)) \
+			--allow-mixed --out runs/leaderboard-$$split || exit 1; \
+		$(VENV)/bin/simdrive leaderboard --compare runs/$$split/diffvla runs/$$split/pdm_closed \
+			--out runs/compare-$$split || exit 1; \
+		$(VENV)/bin/simdrive leaderboard --compare runs/$$split-closed-loop/diffvla runs/$$split-closed-loop/pdm_closed \
+			--out runs/compare-$$split-closed-loop || exit 1; \
 	done
 
 # Pseudo-simulation against the closed loop (docs/evaluation.md, "The pseudo-vs-closed study"): every study agent
@@ -74,11 +91,19 @@ collect: $(DATA)/meta.json
 $(DATA)/meta.json: | setup
 	$(VENV)/bin/simdrive collect --split navtrain --out $(DATA) --workers 2
 
-# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: about 110 min
-# on 2 cores (the shipped DiffVLA was made in steps, docs/diffvla.md, "Training").
-train: setup collect
+# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: ego_mlp, DiffVLA's
+# three stages (runs/train/diffvla-base.pt), then DAgger rounds on top (runs/train/dagger/: the model drives navtrain
+# closed-loop-long, PDM-Closed labels the states it reaches, stage 3 on the aggregate; the round with the best
+# closed-loop EPDMS on navholdout is shipped). About 110 min + 35 min a round on 2 cores; an interrupted `make train`
+# goes on from its last finished epoch or round (docs/diffvla.md, "Training"; the shipped DiffVLA was made in steps).
+TRAIN := runs/train
+train: setup collect $(TRAIN)/diffvla-base.pt
 	$(VENV)/bin/simdrive train ego_mlp --data $(DATA) --threads 2
-	$(VENV)/bin/simdrive train diffvla --data $(DATA) --threads 2
+	$(VENV)/bin/simdrive dagger --data $(DATA) --init $(TRAIN)/diffvla-base.pt --root $(TRAIN)/dagger --rounds 3 \
+		--scenes 600 --extra-split navtrain-long --extra-scenes 150 --epochs 1 --out agents/diffvla/weights/diffvla.pt
+
+$(TRAIN)/diffvla-base.pt: $(DATA)/meta.json | setup
+	$(VENV)/bin/simdrive train diffvla --data $(DATA) --threads 2 --out $@
 
 lint: setup
 	$(VENV)/bin/ruff check simdrive agents metrics scenarios tests benchmarks

@@ -316,10 +316,17 @@ class SplitSpec(_Strict):
         return self
 
 
-class CurationFilter(_Strict):
-    """Which screened scenes a curated split keeps, from stage-one EPDMS (NAVSIM's filter: drop the scenes a
-    constant-velocity agent already drives well, and those its human reference fails)."""
+# the protocols a recipe may screen with (simdrive.eval.settings.PROTOCOLS): stage one's two 4 s frames, as NAVSIM
+# curated navtest, or the long closed loop (the agent drives the scene itself, 16 s), for manoeuvres after 4 s
+ScreeningProtocol = Literal["stage-one", "closed-loop-long"]
 
+
+class CurationFilter(_Strict):
+    """Which screened scenes a curated split keeps, from the EPDMS of the screening protocol (`protocol`: stage one,
+    NAVSIM's filter, by default): drop the scenes a constant-velocity agent already drives well, and those its
+    human reference fails."""
+
+    protocol: ScreeningProtocol = "stage-one"
     trivial_agent: str = "constant_velocity"
     trivial_max: Annotated[float, Field(ge=0.0, le=1.0)] = 0.8  # keep only where the trivial agent scores <= this
     human_min: Annotated[float, Field(ge=0.0, le=1.0)] = 0.8  # keep only where the human scores >= this
@@ -354,8 +361,9 @@ class PoolEntry(_Strict):
 
 
 class CurationRecipe(_Strict):
-    """How `simdrive curate` makes a split (scenarios/curation/<name>.toml): screen `pool` with the stage-one
-    protocol and keep what passes `filter`, or (`subset_of`) take the first seeds of another split."""
+    """How `simdrive curate` makes a split (scenarios/curation/<name>.toml): screen `pool` with the filter's
+    protocol (stage one unless `filter.protocol` says otherwise) and keep what passes `filter`, or (`subset_of`)
+    take the first seeds of another split."""
 
     name: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_-]*$")]
     description: str

@@ -327,7 +327,8 @@ def _cmd_dagger(args) -> int:
     from simdrive.agents.diffvla.dagger import run_rounds
 
     record = run_rounds(args.data, args.init, args.root, rounds=args.rounds, scenes=args.scenes, epochs=args.epochs,
-                        workers=args.workers, threads=args.threads, validation=args.validation)
+                        workers=args.workers, threads=args.threads, validation=args.validation,
+                        extra_split=args.extra_split or "", extra_scenes=args.extra_scenes if args.extra_split else 0)
     start = record["init_validation"]
     print(f"round 0 ({args.init}): closed-loop-long EPDMS {start['epdms']:.4f}, episode {start['episode_score']:.4f}"
           f" on {args.validation}")
@@ -535,6 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
     dagger.add_argument("--rounds", type=_positive_int, default=3, help="at most this many rounds (default 3)")
     dagger.add_argument("--scenes", type=_positive_int, default=600, help="training scenes driven per round")
     dagger.add_argument("--epochs", type=_positive_int, default=2, help="stage-3 epochs per round (default 2)")
+    dagger.add_argument("--extra-split", default=None, help="training scenes of families the base lacks, driven "
+                        "beside it each round (e.g. navtrain-long)")
+    dagger.add_argument("--extra-scenes", type=_positive_int, default=150, help="of --extra-split per round")
     dagger.add_argument("--validation", default="navholdout", help="the split that chooses between rounds")
     dagger.add_argument("--workers", type=_positive_int, default=2)
     dagger.add_argument("--threads", type=_positive_int, default=2, help="torch threads of training")

@@ -1,5 +1,6 @@
-"""CI's score regression: re-evaluate navtest-mini with the baseline agents and compare with the committed
-leaderboard (`make baselines` regenerates it after an intended change of scores)."""
+"""CI's score regression: re-evaluate navtest-mini with the baseline agents under both protocols (two-stage and
+closed-loop-long) and compare with the committed leaderboard (`make baselines` regenerates it after an intended
+change of scores)."""
 
 import dataclasses
 import json
@@ -20,12 +21,13 @@ def test_navtest_mini_scores_match_the_committed_baselines(tmp_path, capsys):
     settings = EvalSettings()
     build_cache("navtest-mini", settings, cache_root=str(tmp_path / "cache"), workers=2)
     runs = []
-    for agent in AGENTS:
-        summary = run_eval(agent, "navtest-mini", settings, out=tmp_path / agent, workers=2,
-                           cache_root=str(tmp_path / "cache"))
-        assert summary.invalid == 0
-        runs.append(summary.out)
-    write_leaderboard(runs, str(tmp_path / "leaderboard"))
+    closed_loop = dataclasses.replace(settings, protocol="closed-loop-long")
+    for agent in AGENTS:  # a two-stage and a closed-loop-long row each, as `make baselines`
+        for protocol, out in ((settings, tmp_path / agent), (closed_loop, tmp_path / f"{agent}-closed-loop")):
+            summary = run_eval(agent, "navtest-mini", protocol, out=out, workers=2, cache_root=str(tmp_path / "cache"))
+            assert summary.invalid == 0
+            runs.append(summary.out)
+    write_leaderboard(runs, str(tmp_path / "leaderboard"), allow_mixed=True)
     code = regress_main(["--baseline", BASELINE, "--candidate", str(tmp_path / "leaderboard.csv"),
                          "--tolerance", TOLERANCE])
     assert code == 0, capsys.readouterr().out

@@ -1,12 +1,16 @@
 """`simdrive curate`: the filter on hand-made scores, and a small pool screened end to end."""
 
 import csv
+import json
+from pathlib import Path
 
 import pytest
 from simdrive.scenarios import load_recipe, load_split, split_scenes
 from simdrive.scenarios.schema import CurationRecipe
 
-from simdrive.eval.curate import curate, select, split_text, verdict
+from simdrive.eval.curate import Candidate, _screening_scores, curate, select, split_text, verdict
+
+ROOT = Path(__file__).resolve().parents[1]
 
 RECIPE = CurationRecipe.model_validate({
     "name": "r", "description": "d", "filter": {"trivial_max": 0.8, "human_min": 0.8},
@@ -83,3 +87,83 @@ def test_a_subset_recipe_takes_the_first_seeds_of_its_parent(tmp_path):
     assert [s.seed for s in split_scenes(str(out))] == [7, 3]
     assert load_split(str(out)).curation.subset_of == str(parent)
     assert load_recipe(str(recipe)).subset_of == str(parent)
+
+
+def test_a_recipe_screens_with_stage_one_unless_its_filter_names_the_long_closed_loop(tmp_path):
+    assert RECIPE.filter.protocol == "stage-one"  # the default: the shipped stage-one recipes do not say it
+    assert all(load_recipe(name).filter.protocol == "stage-one" for name in ("navtest", "navhard", "navholdout"))
+    assert load_recipe("navlong").filter.protocol == "closed-loop-long"
+    path = tmp_path / "long.toml"
+    path.write_text('name = "long"\ndescription = ""\n[filter]\nprotocol = "closed-loop-long"\n'
+                    '[[pool]]\nfamily = "exit"\nfirst_seed = 10\ncount = 2\nkeep = 1\n')
+    assert load_recipe(str(path)).filter.protocol == "closed-loop-long"
+
+
+def _fake_run(run, scores: dict[str, tuple[float, float, bool]], dropped=()):
+    """A hand-made run folder as run_eval writes it: token -> (stage_one_score, score, valid)."""
+    (run / "scenes").mkdir(parents=True)
+    for token, (stage_one, score, valid) in scores.items():
+        (run / "scenes" / f"{token}.json").write_text(json.dumps(
+            {"token": token, "valid": valid, "stage_one_score": stage_one, "score": score}))
+    for token in dropped:
+        (run / "scenes" / f"{token}.json").write_text(json.dumps({"token": token, "dropped": "too few"}))
+    (run / "metadata.json").write_text(json.dumps(
+        {"dropped_scenes": [{"token": token, "reason": "too few"} for token in dropped]}))
+
+
+def test_the_long_closed_loop_screens_with_the_drives_score(tmp_path):
+    _fake_run(tmp_path, {"exit-000010": (0.9, 0.3, True), "exit-000011": (0.9, 0.7, False)}, ["exit-000012"])
+    scores, dropped = _screening_scores(tmp_path, "closed-loop-long")
+    assert scores == {"exit-000010": 0.3, "exit-000011": 0.0}  # the drive's EPDMS; 0 where invalid
+    assert dropped == {"exit-000012": "too few"}
+    assert _screening_scores(tmp_path, "stage-one")[0] == {"exit-000010": 0.9, "exit-000011": 0.0}
+
+
+def test_a_closed_loop_recipe_is_screened_and_written_with_its_protocol(tmp_path, monkeypatch):
+    """curate() end to end over hand-made screening runs: the runs are asked for the long closed loop, the
+    verdicts follow the drives' scores (not stage one's), and the split file and screen.csv say so."""
+    import simdrive.eval.runner as runner
+
+    recipe = tmp_path / "long.toml"
+    recipe.write_text('name = "long"\ndescription = "d"\n[filter]\nprotocol = "closed-loop-long"\ntrivial_max = 0.6\n'
+                      'human_min = 0.8\n[[pool]]\nfamily = "exit"\nfirst_seed = 10\ncount = 3\nkeep = 2\n')
+    # stage one would call every scene trivial for constant velocity; the 16 s drive does not
+    runs = {"constant_velocity": {"exit-000010": (0.95, 0.5, True), "exit-000011": (0.95, 0.9, True),
+                                  "exit-000012": (0.95, 0.25, True)},
+            "human": {"exit-000010": (0.9, 0.85, True), "exit-000011": (0.9, 0.95, True),
+                      "exit-000012": (0.9, 0.6, True)}}
+    asked = []
+
+    def fake_run_eval(agent, split, settings, out, **kwargs):
+        asked.append((agent, settings.protocol))
+        _fake_run(Path(out), runs[agent])
+
+    monkeypatch.setattr(runner, "run_eval", fake_run_eval)
+    monkeypatch.setattr(runner, "_git_commit", lambda: "abc")
+    out, chosen = curate(str(recipe), work=tmp_path / "work")
+    assert asked == [("constant_velocity", "closed-loop-long"), ("human", "closed-loop-long")]
+    assert [c.verdict.split(":")[0] for c in chosen] == ["kept", "trivial", "the human fails"]
+    split = load_split(str(out))
+    assert [s.seed for s in split_scenes(str(out))] == [10]
+    assert split.curation.filter.startswith("closed-loop-long EPDMS (protocol closed-loop-long: each agent drives "
+                                            "the scene itself for 16 s")
+    assert split.curation.thresholds == {"trivial_max": 0.6, "human_min": 0.8}
+    with (tmp_path / "work" / "screen.csv").open() as stream:
+        header = next(csv.reader(stream))
+    assert header == ["token", "family", "seed", "closed_loop_long_constant_velocity", "closed_loop_long_human",
+                      "verdict"]
+
+
+@pytest.mark.parametrize("name", ["navtest", "navhard", "navholdout", "navtest-mini", "navlong", "navfresh"])
+def test_the_shipped_split_files_are_what_their_recipe_writes(name, monkeypatch):
+    """split_text, fed the kept seeds a shipped split lists (and the code version and commit it records), writes
+    that file byte for byte: the stage-one recipes' files did not change with the protocol key, and the long
+    closed loop's file is what `simdrive curate navlong` writes."""
+    import simdrive.eval.curate as curate_module
+
+    path = ROOT / "scenarios" / "splits" / f"{name}.toml"
+    split, recipe = load_split(name), load_recipe(name)
+    monkeypatch.setattr(curate_module, "code_version", lambda: split.curation.code_version)
+    chosen = [Candidate(s.token, s.family, s.seed, {}, "kept") for s in split_scenes(name)]
+    text = split_text(recipe, name, chosen, split.curation.screened, split.curation.commit)
+    assert text == path.read_text()

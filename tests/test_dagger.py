@@ -1,12 +1,23 @@
 """DAgger for DiffVLA: the states a model reaches driving the closed loop itself, labelled by PDM-Closed, kept off
 the held-out scenes, aggregated with the base data for stage 3, and recorded per round in the checkpoint."""
 
+import functools
 import json
 
 import numpy as np
 import pytest
 from simdrive.agents.diffvla import checkpoint, dagger
-from simdrive.agents.diffvla.dataset import SOURCES, DatasetError, DatasetUnion, DiffVLADataset, collect, collect_scene
+from simdrive.agents.diffvla.dataset import (
+    SOURCE_LABELS,
+    SOURCES,
+    DatasetError,
+    DatasetUnion,
+    DiffVLADataset,
+    collect,
+    collect_scene,
+    held_out_scene,
+    write_dataset,
+)
 from simdrive.agents.diffvla.train import train_diffvla, with_share, with_shares
 from simdrive.scenarios import split_scenes
 
@@ -41,7 +52,7 @@ def test_a_round_drives_training_scenes_only_seeded_per_round(base):
 def test_the_first_sample_is_the_human_start_labelled_by_pdm_closed_later_ones_the_models_own(base, round_one):
     data = DiffVLADataset(round_one)
     assert set(data.sources.tolist()) == {SOURCES.index("dagger")}
-    assert data.meta["label_sources"]["dagger"]["samples"] == len(data)
+    assert data.meta["label_sources"] == {"dagger": {"samples": len(data), "labels": SOURCE_LABELS["dagger"]}}
     assert data.meta["dagger"]["driver_sha256"] == dagger.file_digest(SHIPPED)
     token = data.tokens[0]
     scene = next(s for s in split_scenes("navtest-mini") if s.token == token)
@@ -146,3 +157,31 @@ def test_stage_three_on_the_aggregate_records_each_rounds_labels(base, round_one
     drawn = meta["guidance"]["drawn"]["source"]["dagger"]
     assert drawn["samples"] < 0.5 and 0.35 < drawn["drawn"] < 0.65
     assert meta["init"]["path"] == str(first)
+
+
+def test_rounds_also_drive_families_the_base_lacks_and_hold_out_their_own_share(base, round_one, tmp_path):
+    spec = dagger.Round(1, scenes=2, every=20, extra_split="navtrain-long", extra_scenes=2)
+    chosen = dagger.extra_round_scenes(spec)
+    assert len(chosen) == 2 and not any(held_out_scene(scene.token) for scene in chosen)
+    assert [s.token for s in chosen] == [s.token for s in dagger.extra_round_scenes(spec)]
+    assert any(held_out_scene(s.token) for s in split_scenes("navtrain-long"))  # some are held out, never driven
+    extra = DiffVLADataset(dagger.collect_round(base, SHIPPED, tmp_path / "extra", spec, workers=1, extra=True))
+    assert extra.meta["split"] == "navtrain-long" and set(extra.meta["scenes"]) == {s.token for s in chosen}
+    data = DiffVLADataset(base)
+    union = DatasetUnion(data, [DiffVLADataset(round_one), extra])
+    scenes = len(data.meta["scenes"])
+    foreign = union.scene_index[union.offsets[2]:]
+    assert (foreign >= scenes).all() and len(set(foreign.tolist())) == 2  # indices of their own, after the base's
+    train, val = union.held_out(0.1, seed=0)
+    base_train, base_val = data.held_out(0.1, seed=0)
+    assert np.array_equal(val[val < len(data)], base_val)  # the base's held-out scenes are as before
+    assert set(range(union.offsets[2], len(union))) <= set(train.tolist())  # driven scenes are never held out
+    # a held-out scene of another split, had a round driven it, would be validation's
+    held = next(s for s in split_scenes("navtrain-long") if held_out_scene(s.token))
+    drive = functools.partial(dagger.drive_scene, checkpoint_path=SHIPPED, every=40)
+    stray = DiffVLADataset(write_dataset(tmp_path / "stray", [held], drive, "stray", 1,
+                                         {"split": "navtrain-long", "dagger": {}}, made=("dagger",)))
+    union = DatasetUnion(data, [extra, stray])
+    train, val = union.held_out(0.1, seed=0)
+    assert set(range(union.offsets[2], len(union))) <= set(val.tolist())
+    assert set(range(union.offsets[1], union.offsets[2])) <= set(train.tolist())

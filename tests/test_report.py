@@ -4,6 +4,7 @@ intervals), `leaderboard --compare` and `regress`."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import re
@@ -34,6 +35,7 @@ from simdrive.report import (
 )
 from simdrive.report.intervals import bootstrap_interval, paired_difference
 from simdrive.report.leaderboard import (
+    EPISODE_COLUMNS,
     INTERVAL_COLUMNS,
     leaderboard,
     paired_comparison,
@@ -339,7 +341,8 @@ def test_leaderboard_main_errors_on_missing_metadata(tmp_path, runs, capsys):
 
 def test_leaderboard_intervals_of_the_three_scores(runs):
     df = leaderboard(runs, allow_mixed=True)
-    assert list(df.columns[-len(INTERVAL_COLUMNS):]) == list(INTERVAL_COLUMNS)
+    start = list(df.columns).index(INTERVAL_COLUMNS[0])
+    assert list(df.columns[start:start + len(INTERVAL_COLUMNS)]) == list(INTERVAL_COLUMNS)
     human = df[df["agent"] == "human"].iloc[0]
     scenes = [scene("a", "highway", 0.8), scene("b", "merge", 0.9)]  # as the fixture's human run
     for token, per_scene in ((COMBINED_TOKEN, [s.score for s in scenes]),
@@ -693,3 +696,25 @@ def test_regress_only_candidate_checks_the_entries_the_candidate_has(tmp_path, c
     assert regress_main(["--baseline", str(tmp_path / "baseline.csv"), "--candidate", str(tmp_path / "unrelated.csv"),
                          "--only-candidate"]) == 2
     assert "none of its entries is in the baseline" in capsys.readouterr().err
+
+
+def test_closed_loop_rows_carry_the_episode_summary_and_two_stage_rows_leave_it_empty(tmp_path):
+    def driven(token, episode, completion, at_fault):
+        result = scene(token, "highway")
+        return dataclasses.replace(result, extra={**result.extra, "episode_score": episode,
+                                                  "route_completion": completion, "at_fault_collision_s": at_fault})
+
+    closed = write_run(tmp_path, "closed", [driven("a", 0.5, 0.8, ""), driven("b", 1.0, 1.0, 3.5),
+                                            bad("c", "merge")], protocol="closed-loop-long")
+    two_stage = write_run(tmp_path, "two", [scene("a", "highway"), scene("b", "highway")], agent="pdm")
+    df = leaderboard([closed, two_stage], allow_mixed=True)
+    row = df[df["protocol"] == "closed-loop-long"].iloc[0]
+    assert row["episode_score"] == pytest.approx(0.5)  # (0.5 + 1.0 + 0) / 3: the invalid scene counts 0
+    assert row["route_completion"] == pytest.approx(0.6)
+    assert row["at_fault_collision_rate"] == pytest.approx(2 / 3)  # b collided, c is invalid
+    assert row["episode_score_low"] <= row["episode_score"] <= row["episode_score_high"]
+    assert df[df["protocol"] == "two-stage"][list(EPISODE_COLUMNS)].isna().all().all()
+    text = to_markdown(df)
+    header = [cell.strip() for cell in text.splitlines()[0].strip("|").split("|")]
+    assert header[-3:] == ["Episode", "Route", "Collided"]
+    assert "Episode" not in to_markdown(leaderboard([two_stage]))  # no closed-loop row, no such columns

@@ -1,3 +1,4 @@
+import itertools
 import subprocess
 import sys
 import zipfile
@@ -34,26 +35,54 @@ def test_split_sizes_and_disjoint_seeds():
     tokens = {name: {s.token for s in split_scenes(name)} for name in split_names()}
     assert all(len(tokens[name]) == sizes[name] for name in split_names())  # no scene twice
     assert tokens["navtest-mini"] <= tokens["navtest"]
-    tests = ("navtest", "navhard", "navholdout")
-    for index, name in enumerate(tests):  # the test splits and the hold-out share no scene, nor with navtrain
-        assert not tokens[name] & tokens["navtrain"] and all(not tokens[name] & tokens[o] for o in tests[index + 1:])
-    train_seeds = {s.seed for s in split_scenes("navtrain")}
-    for name in tests:  # test seeds lie in their own ranges, not navtrain's
-        assert not {s.seed for s in split_scenes(name)} & train_seeds
+    assert sizes["navlong"] >= 160 and sizes["navfresh"] == 64
+    tests = ("navtest", "navhard", "navholdout", "navlong", "navfresh")
+    training = tokens["navtrain"] | tokens["navtrain-long"]
+    for index, name in enumerate(tests):  # the test splits and the hold-outs share no scene, nor with training's
+        assert not tokens[name] & training and all(not tokens[name] & tokens[o] for o in tests[index + 1:])
+    # nor a seed: every split (navtest-mini is navtest's) and DiffVLA's own hold-out has seeds of its own
+    seeds = {name: {s.seed for s in split_scenes(name)} for name in split_names() if name != "navtest-mini"}
+    seeds["base-holdout"] = {s.seed for s in split_scenes(str(ROOT / "examples" / "base-holdout.toml"))}
+    for name, other in itertools.combinations(seeds, 2):
+        assert not seeds[name] & seeds[other], (name, other, sorted(seeds[name] & seeds[other])[:5])
+    assert min(seeds["navlong"]) >= 4000 and max(seeds["navlong"]) < 5000  # the ranges docs/scenarios.md gives
+    assert min(seeds["navfresh"]) >= 6000 and max(seeds["navfresh"]) < 7000
     base = {"highway_sparse", "highway_dense", "merge", "exit", "roundabout", "intersection"}
-    tested = {s.family for name in tests for s in split_scenes(name)}
-    assert {s.family for s in split_scenes("navtrain")} == base | tested  # training covers what is tested
+    tested = {s.family for name in tests if name != "navlong" for s in split_scenes(name)}
+    train = {s.family for s in split_scenes("navtrain")}
+    assert train == base | tested  # training covers what the stage-one splits test
+    # navlong's closed-loop families go beyond navtrain: the three it lacks are navtrain-long's, which DiffVLA's
+    # DAgger rounds drive (docs/diffvla.md)
+    extra = {s.family for s in split_scenes("navtrain-long")}
+    assert {s.family for s in split_scenes("navlong")} - train == extra == {"exit_hard", "intersection_signalised",
+                                                                            "two_way"}
     assert {s.family for s in split_scenes("navtest-mini")} == {s.family for s in split_scenes("navtest")}
+    assert {s.family for s in split_scenes("navfresh")} == {s.family for s in split_scenes("navtest")}
     holdout = {s.token for s in split_scenes(str(ROOT / "examples" / "base-holdout.toml"))}  # DiffVLA's own
     assert len(holdout) == 48 and not holdout & set().union(*tokens.values())
 
 
+def test_recipes_screen_seed_ranges_of_their_own():
+    """No two recipes (nor navtrain) screen the same seed: a fresh split's seeds were never looked at."""
+    from simdrive.scenarios import load_recipe, recipe_names
+
+    ranges = {name: {seed for entry in load_recipe(name).pool for seed in entry.seeds()}
+              for name in recipe_names() if not load_recipe(name).subset_of}
+    ranges["navtrain"] = {s.seed for s in split_scenes("navtrain")}
+    ranges["navtrain-long"] = {s.seed for s in split_scenes("navtrain-long")}
+    for name, other in itertools.combinations(ranges, 2):
+        assert not ranges[name] & ranges[other], (name, other)
+
+
 def test_curated_splits_name_every_seed_and_how_they_were_chosen():
-    for name in ("navtest", "navhard", "navtest-mini", "navholdout"):
+    for name in ("navtest", "navhard", "navtest-mini", "navholdout", "navlong", "navfresh"):
         split = load_split(name)
         assert all(entry.seeds is not None for entry in split.scenes)  # listed, not a range
         curation = split.curation
         assert curation.kept == len(split_scenes(name)) <= curation.screened and curation.code_version
+        if name != "navtest-mini":  # the filter says which protocol screened
+            protocol = "closed-loop-long" if name == "navlong" else "stage-one"
+            assert curation.filter.startswith(f"{protocol} EPDMS (protocol {protocol}"), name
     assert load_split("navtest").curation.thresholds["trivial_max"] <= 0.8
     assert load_split("navtest-mini").curation.subset_of == "navtest"
 
@@ -303,7 +332,8 @@ def test_any_file_content_gives_a_scenario_error_or_a_family(tmp_path):
 
 def test_shipped_scenes_are_unchanged():
     assert {name: len(split_scenes(name)) for name in split_names()} == {
-        "navhard": 206, "navholdout": 64, "navtest": 320, "navtest-mini": 32, "navtrain": 2200}
+        "navhard": 206, "navholdout": 64, "navtest": 320, "navtest-mini": 32, "navtrain": 2200, "navlong": 180,
+        "navfresh": 64, "navtrain-long": 300}
 
 
 def test_a_broken_packaged_file_is_named(tmp_path, monkeypatch):
@@ -364,6 +394,8 @@ def _pool(family='"merge"', keep=2, first_seed=1000, count=5):
     ('subset_of = "navtest"\n' + _pool(), "pool.0.first_seed", "1000", "subset"),
     ('subset_of = "no_split"\n' + _pool(first_seed=None), "subset_of", "no_split", "unknown"),
     ("[filter]\ntrivial_max = 1.5\n" + _pool(), "filter.trivial_max", "1.5", "1"),
+    ('[filter]\nprotocol = "two-stage"\n' + _pool(), "filter.protocol", "two-stage", "'closed-loop-long'"),
+    ("[filter]\nprotocol = 3\n" + _pool(), "filter.protocol", "3", "stage-one"),
     ("pool = []\n", "pool", "[]", "at least one"),
 ])
 def test_bad_curation_recipes_give_one_clear_line(tmp_path, body, field, value, says):

@@ -33,7 +33,7 @@ from simdrive.world import World
 from simdrive.world.traffic import DEFAULT_ENGINE
 from simdrive.world.world import steps_of
 
-from .dataset import FIELDS, DiffVLADataset, _add_inputs, _add_labels, _teacher_plan, write_dataset
+from .dataset import FIELDS, DiffVLADataset, _add_inputs, _add_labels, _teacher_plan, held_out_scene, write_dataset
 from .features import FUTURE_STEPS, features_from_snapshot
 
 HELD_OUT = 0.1  # the trainer's held-out share of scenes (train.HELD_OUT), kept out of every round
@@ -41,13 +41,15 @@ HELD_OUT = 0.1  # the trainer's held-out share of scenes (train.HELD_OUT), kept 
 
 @dataclass(frozen=True)
 class Round:
-    """One DAgger round's collection: `scenes` training scenes (a draw seeded by `seed` and the round number),
-    a sample every `every` steps of each drive."""
+    """One DAgger round's collection: `scenes` training scenes of the base's split and `extra_scenes` of
+    `extra_split` (draws seeded by `seed` and the round number), a sample every `every` steps of each drive."""
 
     number: int
     scenes: int = 600
     every: int = 5  # [steps] every plan (0.5 s)
     seed: int = 0
+    extra_split: str = ""  # training scenes of families the base's split lacks (navtrain-long)
+    extra_scenes: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -61,6 +63,14 @@ def round_scenes(base: DiffVLADataset, spec: Round) -> list[int]:
     rng = np.random.default_rng([spec.seed, spec.number, zlib.crc32(b"dagger")])
     chosen = rng.choice(len(training), size=min(spec.scenes, len(training)), replace=False)
     return sorted(training[k] for k in chosen)
+
+
+def extra_round_scenes(spec: Round) -> list:
+    """The round's scenes of `spec.extra_split`, none of them held out (`dataset.held_out_scene`), split order."""
+    training = [scene for scene in split_scenes(spec.extra_split) if not held_out_scene(scene.token)]
+    rng = np.random.default_rng([spec.seed, spec.number, zlib.crc32(spec.extra_split.encode())])
+    chosen = rng.choice(len(training), size=min(spec.extra_scenes, len(training)), replace=False)
+    return [training[k] for k in sorted(chosen)]
 
 
 @functools.cache
@@ -114,18 +124,27 @@ def file_digest(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
-def collect_round(base_dir, checkpoint_path, out_dir, spec: Round, workers: int = 2) -> Path:
-    """Round `spec.number`'s samples, driven by `checkpoint_path`, into `out_dir` (a dataset beside the base)."""
+def _round_meta(spec: Round, base_dir, driver) -> dict:
+    """What a round's data records of how it was made (a rerun collects again when any of it differs)."""
+    return {**spec.to_dict(), "base": str(base_dir), "driver": str(driver), "driver_sha256": file_digest(driver),
+            "teacher": "pdm_closed", "protocol": "closed-loop-long"}
+
+
+def collect_round(base_dir, checkpoint_path, out_dir, spec: Round, workers: int = 2, extra: bool = False) -> Path:
+    """Round `spec.number`'s samples, driven by `checkpoint_path`, into `out_dir` (a dataset beside the base): of
+    the base's split, or (`extra`) of `spec.extra_split`."""
     base = DiffVLADataset(base_dir)
-    indices = round_scenes(base, spec)
-    by_token = {scene.token: scene for scene in split_scenes(base.meta["split"])}
-    scenes = [by_token[base.meta["scenes"][k]] for k in indices]
-    meta = {"split": base.meta["split"], "limit": None, "noise": base.meta.get("noise"), "recovery": None,
-            "dagger": {**spec.to_dict(), "base": str(base_dir), "driver": str(checkpoint_path),
-                       "driver_sha256": file_digest(checkpoint_path), "teacher": "pdm_closed",
-                       "protocol": "closed-loop-long"}}
+    if extra:
+        scenes, indices, split = extra_round_scenes(spec), None, spec.extra_split
+    else:
+        indices, split = round_scenes(base, spec), base.meta["split"]
+        by_token = {scene.token: scene for scene in split_scenes(split)}
+        scenes = [by_token[base.meta["scenes"][k]] for k in indices]
+    meta = {"split": split, "limit": None, "noise": base.meta.get("noise"), "recovery": None,
+            "dagger": _round_meta(spec, base_dir, checkpoint_path)}
     work = functools.partial(drive_scene, checkpoint_path=str(checkpoint_path), every=spec.every)
-    return write_dataset(out_dir, scenes, work, f"dagger round {spec.number}", workers, meta, scene_indices=indices)
+    return write_dataset(out_dir, scenes, work, f"dagger round {spec.number} ({split})", workers, meta,
+                         scene_indices=indices, made=("dagger",))
 
 
 def validate(checkpoint_path, split: str, out_dir, workers: int = 2) -> dict:
@@ -145,12 +164,15 @@ def validate(checkpoint_path, split: str, out_dir, workers: int = 2) -> dict:
 
 
 def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs: int = 2, workers: int = 2,
-               threads: int = 2, validation: str = "navholdout", config=None, progress: bool = True) -> dict:
+               threads: int = 2, validation: str = "navholdout", config=None, progress: bool = True,
+               extra_split: str = "", extra_scenes: int = 0) -> dict:
     """DAgger from `init`: round k collects the states the round k-1 model (round 0: `init`) reaches driving
-    `scenes` training scenes, aggregates every round so far with the base data and trains stage 3 for `epochs`
+    `scenes` training scenes (and `extra_scenes` of `extra_split`: families the base lacks), aggregates every
+    round so far with the base data and trains stage 3 for `epochs`
     on top of the round k-1 model; then scores the new model closed-loop-long on `validation`. It stops after
     `rounds`, or earlier at the first round whose validation EPDMS does not rise. Everything lands in `root`
-    (round k: `round{k}/` data, `round{k}.pt`, `eval-round{k}/`) and `root/rounds.json` records it; a rerun
+    (round k: `round{k}/` and `round{k}-<extra_split>/` data, `round{k}.pt`, `eval-round{k}/`) and
+    `root/rounds.json` records it; a rerun
     skips what is finished (a round's data is redone when its driver's bytes changed). Returns the record, whose
     `best` names the checkpoint with the highest validation EPDMS."""
     from .config import DiffVLAConfig
@@ -162,19 +184,23 @@ def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs:
     record = {"init": str(init), "base": str(base_dir), "validation": validation, "rounds": []}
     record["init_validation"] = validate(init, validation, root / "eval-round0", workers)
     driver, best = Path(init), (record["init_validation"]["epdms"], str(init))
+    folders = []
     for number in range(1, rounds + 1):
-        data = root / f"round{number}"
-        meta = data / "meta.json"
-        spec = Round(number, scenes=scenes, seed=config.seed)
-        if not meta.is_file() or json.loads(meta.read_text())["dagger"]["driver_sha256"] != file_digest(driver):
-            collect_round(base_dir, driver, data, spec, workers)
+        spec = Round(number, scenes=scenes, seed=config.seed, extra_split=extra_split, extra_scenes=extra_scenes)
+        parts = [(root / f"round{number}", False)] + ([(root / f"round{number}-{extra_split}", True)]
+                                                       if extra_scenes else [])
+        for data, extra in parts:
+            meta = data / "meta.json"
+            if not meta.is_file() or json.loads(meta.read_text())["dagger"] != _round_meta(spec, base_dir, driver):
+                collect_round(base_dir, driver, data, spec, workers, extra=extra)
+            folders.append(data)
         model = root / f"round{number}.pt"
         if not model.is_file():
-            train_diffvla(base_dir, model, config, threads=threads, progress=progress, init=driver,
-                          dagger=[root / f"round{k}" for k in range(1, number + 1)])
+            train_diffvla(base_dir, model, config, threads=threads, progress=progress, init=driver, dagger=folders)
         scores = validate(model, validation, root / f"eval-round{number}", workers)
-        record["rounds"].append({"round": number, "data": str(data), "checkpoint": str(model),
-                                 "samples": int(json.loads(meta.read_text())["count"]), "validation": scores})
+        samples = sum(int(json.loads((data / "meta.json").read_text())["count"]) for data, _ in parts)
+        record["rounds"].append({"round": number, "data": [str(data) for data, _ in parts],
+                                 "checkpoint": str(model), "samples": samples, "validation": scores})
         (root / "rounds.json").write_text(json.dumps(record, indent=1))
         if scores["epdms"] <= best[0]:
             break  # the closed-loop score stopped rising
@@ -184,4 +210,4 @@ def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs:
     return record
 
 
-__all__ = ["Round", "collect_round", "drive_scene", "round_scenes", "run_rounds", "validate"]
+__all__ = ["Round", "collect_round", "drive_scene", "extra_round_scenes", "round_scenes", "run_rounds", "validate"]

@@ -251,10 +251,11 @@ def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
 
 
 def write_dataset(out_dir, scenes: list[SceneRef], collect_one, desc: str, workers: int, meta: dict,
-                  scene_indices: list[int] | None = None) -> Path:
+                  scene_indices: list[int] | None = None, made: tuple[str, ...] = ("human", "pdm_closed")) -> Path:
     """Run `collect_one(scene) -> arrays` (a picklable function) over `scenes` in `workers` processes and write
-    the samples in scene order to `out_dir` (`FIELDS`, then `meta.json` last with `meta` in it). Each scene's
-    samples get `scene_indices[k]` (default k) as their `scene_index`."""
+    the samples in scene order to `out_dir` (`FIELDS`, then `meta.json` last with `meta` in it and the sample
+    counts of the `made` sources). Each scene's samples get `scene_indices[k]` (default k) as their
+    `scene_index`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "meta.json").unlink(missing_ok=True)  # the directory is incomplete until meta.json is back
@@ -300,7 +301,7 @@ def write_dataset(out_dir, scenes: list[SceneRef], collect_one, desc: str, worke
         "packed": {"bev": BEV_SIZE, "seg_future": SEG_SIZE},
         "label_sources": {  # where the labels of how many samples come from
             name: {"samples": int(count), "labels": SOURCE_LABELS[name]}
-            for name, count in zip(SOURCES, sources, strict=True) if count or name != "dagger"},
+            for name, count in zip(SOURCES, sources, strict=True) if name in made},
         "tokens": tokens,
         "steps": steps,
     }
@@ -387,10 +388,17 @@ class DiffVLADataset:
         return np.flatnonzero(~val), np.flatnonzero(val)
 
 
+def held_out_scene(token: str) -> bool:
+    """Whether a scene outside the base dataset (a DAgger round's extra split) is held out: about one in ten, by
+    its token alone, so that the choice never changes with what else was collected."""
+    return zlib.crc32(token.encode()) % 10 == 0
+
+
 class DatasetUnion:
     """A base dataset and the DAgger rounds aggregated with it, read as one (the `DiffVLADataset` interface the
-    trainer uses). The rounds drove scenes of the base's split: each of their samples takes the base's index of
-    its scene, so `held_out` holds out the same scenes of every part as the base alone would."""
+    trainer uses). A round's scenes of the base's split take the base's index of their scene, so `held_out` holds
+    out the same scenes of them as the base alone would; scenes of other splits (`held_out_scene`) take indices
+    after the base's, in token order."""
 
     def __init__(self, base: DiffVLADataset, parts: list[DiffVLADataset]):
         self.base, self.parts = base, [base, *parts]
@@ -398,11 +406,14 @@ class DatasetUnion:
         self.offsets = np.cumsum([0] + [len(part) for part in self.parts])
         self.count = int(self.offsets[-1])
         index_of = {token: k for k, token in enumerate(base.meta["scenes"])}
+        self.foreign = sorted({token for part in parts for token in part.meta["scenes"]} - set(index_of))
+        index_of.update({token: len(base.meta["scenes"]) + k for k, token in enumerate(self.foreign)})
         mapped = [base.scene_index]
         for part in parts:
-            unknown = sorted(set(part.meta["scenes"]) - set(index_of))
-            if unknown:
-                raise DatasetError(f"{part.path}: scene {unknown[0]!r} is not in the base dataset {base.path}")
+            if part.meta["split"] == base.meta["split"] and not set(part.meta["scenes"]) <= set(base.meta["scenes"]):
+                missing = sorted(set(part.meta["scenes"]) - set(base.meta["scenes"]))[0]
+                raise DatasetError(f"{part.path}: scene {missing!r} of split {base.meta['split']!r} is not in the "
+                                   f"base dataset {base.path}")
             mapped.append(np.asarray([index_of[token] for token in part.tokens], dtype=np.int64))
         self.scene_index = np.concatenate(mapped)
         self.sources = np.concatenate([part.sources for part in self.parts])
@@ -420,9 +431,17 @@ class DatasetUnion:
         return tuple({key: np.concatenate([r[side][key] for r in results])[order] for key in results[0][side]}
                      for side in (0, 1))
 
-    held_out = DiffVLADataset.held_out
+    def held_out(self, fraction: float = 0.1, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The base's held-out scenes (`DiffVLADataset.held_out`) and the other splits' `held_out_scene` ones."""
+        base_scenes = len(self.base.meta["scenes"])
+        _, base_val = self.base.held_out(fraction, seed)
+        chosen = set(np.unique(self.base.scene_index[base_val]).tolist())
+        chosen |= {base_scenes + k for k, token in enumerate(self.foreign) if held_out_scene(token)}
+        val = np.isin(self.scene_index, sorted(chosen))
+        return np.flatnonzero(~val), np.flatnonzero(val)
 
 
-__all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "DatasetUnion", "write_dataset",
+__all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "DatasetUnion", "held_out_scene",
+           "write_dataset",
            "SOURCE_LABELS", "FIELDS", "FORMAT_VERSION", "Recovery",
            "SOURCES"]

@@ -4,8 +4,12 @@ names every kept seed, the filter, its thresholds and the code that chose them.
 
     simdrive curate navtest --out scenarios/splits/navtest.toml      # recipe: scenarios/curation/navtest.toml
 
-The screening runs are ordinary evaluations (`<work>/<agent>/`, resumable; the scene cache is the stage-one
-one, shared with every other split), and `<work>/screen.csv` gives each candidate's scores and verdict.
+A recipe may screen with the long closed loop instead (`protocol = "closed-loop-long"` in its `[filter]`): each
+agent drives the scene itself for 16 s and a scene's score is that drive's EPDMS, for families whose manoeuvre
+comes after stage one's 4 s (navlong).
+
+The screening runs are ordinary evaluations (`<work>/<agent>/`, resumable; the scene cache is the protocol's,
+shared with every other split), and `<work>/screen.csv` gives each candidate's scores and verdict.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ class Candidate:
     token: str
     family: str
     seed: int
-    scores: dict[str, float]  # agent -> stage-one EPDMS (absent: the scene was dropped by the cache)
+    scores: dict[str, float]  # agent -> the screening protocol's EPDMS (absent: the scene was dropped by the cache)
     verdict: str  # "kept", "passed" (beyond the family's quota), or why it was left out
 
 
@@ -75,13 +79,15 @@ def _pool_split(recipe: CurationRecipe, path: Path) -> None:
     path.write_text("\n".join(lines))
 
 
-def _stage_one_scores(run: Path) -> tuple[dict[str, float], dict[str, str]]:
-    """token -> stage-one EPDMS (0 for an invalid scene), token -> why the cache dropped it."""
+def _screening_scores(run: Path, protocol: str = "stage-one") -> tuple[dict[str, float], dict[str, str]]:
+    """token -> the screening protocol's EPDMS (0 for an invalid scene), token -> why the cache dropped it. Stage
+    one: the scene's stage-one score; the long closed loop: its score (the drive's windows, length-weighted)."""
+    key = "stage_one_score" if protocol == "stage-one" else "score"
     scores = {}
     for path in sorted((run / "scenes").glob("*.json")):
         payload = json.loads(path.read_text())
         if "dropped" not in payload:
-            scores[payload["token"]] = float(payload["stage_one_score"]) if payload["valid"] else 0.0
+            scores[payload["token"]] = float(payload[key]) if payload["valid"] else 0.0
     dropped = {entry["token"]: entry["reason"] for entry in json.loads((run / "metadata.json").read_text())
                ["dropped_scenes"]}
     return scores, dropped
@@ -91,16 +97,26 @@ def _quote(text: str) -> str:
     return json.dumps(text)  # a TOML basic string is a JSON string for the text we write
 
 
-def split_text(recipe: CurationRecipe, recipe_label: str, chosen: list[Candidate], screened: int, commit: str
-               ) -> str:
-    """The split file: every kept seed listed, then how they were chosen."""
+def _screened_by(rule, settings: EvalSettings) -> str:
+    """The filter text's opening: which protocol screened, and how."""
+    if rule.protocol == "stage-one":
+        return "stage-one EPDMS (protocol stage-one, human filter on)"
+    return (f"closed-loop-long EPDMS (protocol closed-loop-long: each agent drives the scene itself for "
+            f"{settings.drive_seconds:g} s from the human's state at t = 0, replanning every "
+            f"{settings.replan_interval:g} s, the human its own log tracked; scored in 4 s windows, 0 if invalid)")
+
+
+def split_text(recipe: CurationRecipe, recipe_label: str, chosen: list[Candidate], screened: int, commit: str,
+               settings: EvalSettings | None = None) -> str:
+    """The split file: every kept seed listed, then how they were chosen (`settings`: the screening's, for the
+    long closed loop's drive length; default EvalSettings())."""
     rule = recipe.filter
     kept = [c for c in chosen if c.verdict == "kept"]
     if recipe.subset_of:
         words = f"the first seeds of each family in split {recipe.subset_of!r} (already curated)"
         thresholds = {}
     else:
-        words = (f"stage-one EPDMS (protocol stage-one, human filter on): keep a scene if {rule.trivial_agent} "
+        words = (f"{_screened_by(rule, settings or EvalSettings())}: keep a scene if {rule.trivial_agent} "
                  f"scores at most trivial_max (not trivial) and the human at least human_min (solvable)"
                  + (f" and {REFERENCE_AGENT} at least reference_min" if rule.reference_min > 0 else "")
                  + "; per family, the first `keep` seeds in seed order that pass")
@@ -123,10 +139,12 @@ def split_text(recipe: CurationRecipe, recipe_label: str, chosen: list[Candidate
     return "\n".join(lines) + "\n"
 
 
-def write_screen(path: Path, chosen: list[Candidate], agents: list[str]) -> None:
+def write_screen(path: Path, chosen: list[Candidate], agents: list[str], protocol: str = "stage-one") -> None:
+    """Each candidate's scores (columns `<protocol>_<agent>`, e.g. stage_one_human) and its verdict."""
+    prefix = protocol.replace("-", "_")
     with path.open("w", newline="") as stream:
         writer = csv.writer(stream, lineterminator="\n")
-        writer.writerow(["token", "family", "seed", *(f"stage_one_{agent}" for agent in agents), "verdict"])
+        writer.writerow(["token", "family", "seed", *(f"{prefix}_{agent}" for agent in agents), "verdict"])
         for c in chosen:
             scores = (f"{c.scores[agent]:.6f}" if agent in c.scores else "" for agent in agents)
             writer.writerow([c.token, c.family, c.seed, *scores, c.verdict])
@@ -152,7 +170,7 @@ def curate(recipe_name: str, out: str | Path | None = None, work: str | Path | N
                                  "kept" if index < entry.keep else "passed") for index, seed in enumerate(seeds)]
         screened = len(chosen)
     else:
-        settings = dataclasses.replace(settings or EvalSettings(), protocol="stage-one", human_filter=True)
+        settings = dataclasses.replace(settings or EvalSettings(), protocol=recipe.filter.protocol, human_filter=True)
         pool = work / "pool.toml"
         _pool_split(recipe, pool)
         agents = screening_agents(recipe)
@@ -162,7 +180,7 @@ def curate(recipe_name: str, out: str | Path | None = None, work: str | Path | N
             run = work / agent
             run_eval(agent, str(pool), settings, out=run, workers=workers, backend=backend, resume=True,
                      cache_root=cache_root, ray_address=ray_address)
-            found, gone = _stage_one_scores(run)
+            found, gone = _screening_scores(run, recipe.filter.protocol)
             for token, value in found.items():
                 scores.setdefault(token, {})[agent] = value
             dropped.update(gone)
@@ -171,12 +189,12 @@ def curate(recipe_name: str, out: str | Path | None = None, work: str | Path | N
                                      for seed in entry.seeds()] for entry in recipe.pool}
         chosen = select(candidates, recipe)
         screened = sum(entry.count for entry in recipe.pool)
-    write_screen(work / "screen.csv", chosen, agents)
+    write_screen(work / "screen.csv", chosen, agents, recipe.filter.protocol)
     for entry in recipe.pool:
         kept = sum(c.family == entry.family and c.verdict == "kept" for c in chosen)
         if kept < entry.keep:
             log.warning("%s: %s keeps %d of the %d scenes asked for: its pool ran dry", recipe.name, entry.family,
                         kept, entry.keep)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(split_text(recipe, label, chosen, screened, _git_commit()))
+    out.write_text(split_text(recipe, label, chosen, screened, _git_commit(), settings))
     return out, chosen

@@ -50,8 +50,13 @@ VALUE_COLUMNS = (*SCORE_COLUMNS, *SUB_METRIC_COLUMNS)  # all in [0, 1] (or NaN)
 COUNT_COLUMNS = ("valid_scenes", "scenes")
 # appended after the columns `regress` compares, which it reads by name and keeps reading without these
 INTERVAL_COLUMNS = tuple(f"{column}_{end}" for column in SCORE_COLUMNS for end in ("low", "high"))
+# closed-loop-long runs only (empty for the others): the episode summary's means over the scenes (an invalid
+# scene counts 0 in the episode score and route completion, and as collided), each with its interval
+EPISODE_VALUES = ("episode_score", "route_completion", "at_fault_collision_rate")
+EPISODE_COLUMNS = tuple(f"{column}{end}" for column in EPISODE_VALUES for end in ("", "_low", "_high"))
 LEADERBOARD_COLUMNS = ("rank", "split", "agent", "protocol", "human_filter", *VALUE_COLUMNS, *COUNT_COLUMNS,
-                       *INTERVAL_COLUMNS)
+                       *INTERVAL_COLUMNS, *EPISODE_COLUMNS)
+EPISODE_HEADERS = {"episode_score": "Episode", "route_completion": "Route", "at_fault_collision_rate": "Collided"}
 COMPARISON_COLUMNS = ("metric", "a", "b", "difference", "difference_low", "difference_high", "scenes", "verdict")
 FLOAT_FORMAT = "%.6f"
 DECIMALS = 6
@@ -112,7 +117,21 @@ def run_row(run: PathLike | Run) -> dict[str, object]:
     row["scenes"] = len(run.scenes)
     for token in SCORE_COLUMNS:
         _, row[f"{token}_low"], row[f"{token}_high"] = mean_interval(run.per_scene[token])
+    for column, values in episode_values(run).items():
+        row[column], row[f"{column}_low"], row[f"{column}_high"] = mean_interval(values)
     return row
+
+
+def episode_values(run: Run) -> dict[str, pd.Series]:
+    """Per scene of a closed-loop-long run: the episode score, the route completion and whether the ego had an
+    at-fault collision (1.0) or not; an invalid scene 0, 0 and 1. Empty for other protocols."""
+    if run.key["protocol"] != "closed-loop-long" or "episode_score" not in run.scenes:
+        return {}
+    valid = run.scenes["valid"].astype(bool)
+    number = {key: pd.to_numeric(run.scenes[key], errors="coerce").where(valid, 0.0)
+              for key in ("episode_score", "route_completion")}
+    collided = run.scenes["at_fault_collision_s"].astype(str).str.strip().ne("") | ~valid
+    return {**number, "at_fault_collision_rate": collided.astype(float)}
 
 
 def rank_rows(rows: Iterable[dict[str, object]], source: Sequence[object] | None = None) -> pd.DataFrame:
@@ -191,6 +210,9 @@ def to_markdown(df: pd.DataFrame) -> str:
     headers = ["Rank", "Split", "Agent", "Protocol", "EPDMS", "Stage 1", "Stage 2"]
     headers += [f"{SHORT_NAMES[n]}-1" for n in METRIC_NAMES] + [f"{SHORT_NAMES[n]}-2" for n in METRIC_NAMES]
     headers.append("Valid")
+    episodes = [c for c in EPISODE_VALUES  # only where closed-loop-long rows are present
+                if c in df and pd.to_numeric(df[c], errors="coerce").notna().any()]
+    headers += [EPISODE_HEADERS[c] for c in episodes]
 
     def interval(r, column) -> str:  # a leaderboard CSV of before the intervals has no such columns
         low, high = (float(r.get(f"{column}_{end}", math.nan)) for end in ("low", "high"))
@@ -204,6 +226,7 @@ def to_markdown(df: pd.DataFrame) -> str:
             + [interval(r, c) for c in SCORE_COLUMNS]
             + [percent(float(r[c])) for c in SUB_METRIC_COLUMNS]
             + [f"{int(r['valid_scenes'])}/{int(r['scenes'])}"]
+            + [interval(r, c) if pd.notna(pd.to_numeric(r[c], errors="coerce")) else "" for c in episodes]
         )
     table = markdown_table(headers, rows, align=["r", "l", "l", "l"] + ["r"] * (len(headers) - 4))
     return table + f"\nIn brackets: the {NOTE}.\n"
