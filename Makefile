@@ -85,7 +85,7 @@ study: setup
 	$(VENV)/bin/simdrive study pseudo-vs-closed --split navtest --workers 2
 
 # DiffVLA's training data: the human driver on navtrain every 0.5 s, and every 1.5 s a perturbed state labelled
-# by PDM-Closed (git-ignored, 2.2 GB, ~24 min on 2 cores).
+# by PDM-Closed (git-ignored, 2.2 GB, ~13 min on 2 cores, 2026-12-24; 24 min on 2026-12-19).
 DATA := data/navtrain
 collect: $(DATA)/meta.json
 $(DATA)/meta.json: | setup
