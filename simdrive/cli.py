@@ -315,6 +315,8 @@ def _cmd_train(args) -> int:
             overrides["vlm_epochs"] = args.vlm_epochs
         if args.guidance_epochs is not None:
             overrides["guidance_epochs"] = args.guidance_epochs
+        if args.dagger_share is not None:
+            overrides["guidance_dagger_share"] = args.dagger_share
         if args.without:  # a separately trained ablation: the component is off in training too
             overrides.update({f"use_{name}": False for name in args.without})
         path = train_diffvla(args.data, out, DiffVLAConfig().replace(**overrides), threads=args.threads,
@@ -526,6 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="train an ablation without these components")
     train.add_argument("--dagger", nargs="+", default=(), metavar="DIR",
                        help="DAgger rounds' data (simdrive dagger) to aggregate with --data (stage 3, with --init)")
+    train.add_argument("--dagger-share", type=float, default=None, help="the DAgger samples' share of stage 3's "
+                       "draws (default 0.3)")
     train.set_defaults(func=_cmd_train)
 
     dagger = commands.add_parser("dagger", help="closed-loop training of DiffVLA: rounds of driving closed-loop-long "
