@@ -3,6 +3,7 @@ the held-out scenes, aggregated with the base data for stage 3, and recorded per
 
 import functools
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -185,3 +186,41 @@ def test_rounds_also_drive_families_the_base_lacks_and_hold_out_their_own_share(
     train, val = union.held_out(0.1, seed=0)
     assert set(range(union.offsets[2], len(union))) <= set(val.tolist())
     assert set(range(union.offsets[1], union.offsets[2])) <= set(train.tolist())
+
+
+def test_rounds_stop_when_the_validation_score_stops_rising_and_a_rerun_redoes_nothing(tmp_path, monkeypatch):
+    """run_rounds with its three steps replaced by records: round k drives with round k-1's model, trains on
+    every round so far, stops at the first round that does not raise the validation EPDMS; a rerun skips it all."""
+    calls = []
+    scores = {"init.pt": 0.70, "round1.pt": 0.80, "round2.pt": 0.78, "round3.pt": 0.90}
+    init = tmp_path / "init.pt"
+    init.write_bytes(b"the release")
+
+    def collect(base_dir, driver, out_dir, spec, workers=2, extra=False):
+        calls.append(("collect", Path(out_dir).name, Path(driver).name))
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "meta.json").write_text(json.dumps(
+            {"count": 10, "dagger": dagger._round_meta(spec, base_dir, driver)}))
+
+    def train(base_dir, out, config, threads, progress, init, dagger):
+        calls.append(("train", Path(out).name, Path(init).name, [Path(d).name for d in dagger]))
+        Path(out).write_bytes(Path(out).name.encode())
+
+    monkeypatch.setattr(dagger, "collect_round", collect)
+    monkeypatch.setattr("simdrive.agents.diffvla.train.train_diffvla", train)
+    monkeypatch.setattr(dagger, "validate", lambda path, split, out, workers: {"epdms": scores[Path(path).name]})
+    record = dagger.run_rounds("data/base", init, tmp_path, rounds=3, extra_split="navtrain-long", extra_scenes=5)
+    assert calls == [("collect", "round1", "init.pt"), ("collect", "round1-navtrain-long", "init.pt"),
+                     ("train", "round1.pt", "init.pt", ["round1", "round1-navtrain-long"]),
+                     ("collect", "round2", "round1.pt"), ("collect", "round2-navtrain-long", "round1.pt"),
+                     ("train", "round2.pt", "round1.pt", ["round1", "round1-navtrain-long", "round2",
+                                                          "round2-navtrain-long"])]
+    assert record["best"] == {"checkpoint": str(tmp_path / "round1.pt"), "validation_epdms": 0.80}
+    assert [r["round"] for r in json.loads((tmp_path / "rounds.json").read_text())["rounds"]] == [1, 2]
+    calls.clear()
+    dagger.run_rounds("data/base", init, tmp_path, rounds=3, extra_split="navtrain-long", extra_scenes=5)
+    assert calls == []  # everything finished is kept
+    init.write_bytes(b"another release")  # round 1's driver changed: its data and model are redone
+    dagger.run_rounds("data/base", init, tmp_path, rounds=1, extra_split="navtrain-long", extra_scenes=5)
+    assert [c[:2] for c in calls] == [("collect", "round1"), ("collect", "round1-navtrain-long"),
+                                      ("train", "round1.pt")]

@@ -151,11 +151,10 @@ def validate(checkpoint_path, split: str, out_dir, workers: int = 2) -> dict:
     """The checkpoint's closed-loop-long scores on `split` (a validation split: it chooses between rounds)."""
     from simdrive.eval.runner import run_eval
     from simdrive.eval.settings import EvalSettings
+    from simdrive.report.tables import read_report, split_report
 
     summary = run_eval("diffvla", split, EvalSettings(protocol="closed-loop-long"), out=out_dir, workers=workers,
                        resume=True, agent_args={"checkpoint_path": str(checkpoint_path)})
-    from simdrive.report.tables import read_report, split_report
-
     scenes, _ = split_report(read_report(Path(summary.out) / "report.csv"))
     episode = pd.to_numeric(scenes["episode_score"], errors="coerce").where(scenes["valid"].astype(bool), 0.0)
     return {"split": split, "epdms": round(float(summary.combined), 4),
@@ -168,13 +167,12 @@ def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs:
                extra_split: str = "", extra_scenes: int = 0) -> dict:
     """DAgger from `init`: round k collects the states the round k-1 model (round 0: `init`) reaches driving
     `scenes` training scenes (and `extra_scenes` of `extra_split`: families the base lacks), aggregates every
-    round so far with the base data and trains stage 3 for `epochs`
-    on top of the round k-1 model; then scores the new model closed-loop-long on `validation`. It stops after
-    `rounds`, or earlier at the first round whose validation EPDMS does not rise. Everything lands in `root`
-    (round k: `round{k}/` and `round{k}-<extra_split>/` data, `round{k}.pt`, `eval-round{k}/`) and
-    `root/rounds.json` records it; a rerun
-    skips what is finished (a round's data is redone when its driver's bytes changed). Returns the record, whose
-    `best` names the checkpoint with the highest validation EPDMS."""
+    round so far with the base data and trains stage 3 for `epochs` on top of the round k-1 model; then scores
+    the new model closed-loop-long on `validation`. It stops after `rounds`, or earlier at the first round whose
+    validation EPDMS does not rise. Everything lands in `root` (round k: `round{k}/` and
+    `round{k}-<extra_split>/` data, `round{k}.pt`, `eval-round{k}/`) and `root/rounds.json` records it. A rerun
+    skips what is finished; a round whose data had to be collected again (another driver, other settings) is
+    trained again. Returns the record, whose `best` names the checkpoint with the highest validation EPDMS."""
     from .config import DiffVLAConfig
     from .train import train_diffvla
 
@@ -189,12 +187,13 @@ def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs:
         spec = Round(number, scenes=scenes, seed=config.seed, extra_split=extra_split, extra_scenes=extra_scenes)
         parts = [(root / f"round{number}", False)] + ([(root / f"round{number}-{extra_split}", True)]
                                                        if extra_scenes else [])
+        model = root / f"round{number}.pt"
         for data, extra in parts:
             meta = data / "meta.json"
             if not meta.is_file() or json.loads(meta.read_text())["dagger"] != _round_meta(spec, base_dir, driver):
+                model.unlink(missing_ok=True)  # trained on other data
                 collect_round(base_dir, driver, data, spec, workers, extra=extra)
             folders.append(data)
-        model = root / f"round{number}.pt"
         if not model.is_file():
             train_diffvla(base_dir, model, config, threads=threads, progress=progress, init=driver, dagger=folders)
         scores = validate(model, validation, root / f"eval-round{number}", workers)
