@@ -342,8 +342,8 @@ def _cmd_dagger(args) -> int:
     if args.out:
         import shutil
 
-        for suffix in (".pt", ".json", "_training.png"):
-            source = Path(best).with_name(Path(best).stem + suffix) if suffix != ".pt" else Path(best)
+        for suffix in (".pt", ".json", "_training.png"):  # the checkpoint, its metadata, its training plot
+            source = Path(best).with_name(Path(best).stem + suffix)
             if source.is_file():
                 shutil.copyfile(source, Path(args.out).with_name(Path(args.out).stem + suffix))
         print(f"best: {best} -> {args.out}")

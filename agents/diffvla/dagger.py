@@ -23,7 +23,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import shapely
 from simdrive.scenarios import split_scenes
 
@@ -33,10 +32,17 @@ from simdrive.world import World
 from simdrive.world.traffic import DEFAULT_ENGINE
 from simdrive.world.world import steps_of
 
-from .dataset import FIELDS, DiffVLADataset, _add_inputs, _add_labels, _teacher_plan, held_out_scene, write_dataset
+from .dataset import (
+    FIELDS,
+    HELD_OUT,
+    DiffVLADataset,
+    _add_inputs,
+    _add_labels,
+    _teacher_plan,
+    held_out_scene,
+    write_dataset,
+)
 from .features import FUTURE_STEPS, features_from_snapshot
-
-HELD_OUT = 0.1  # the trainer's held-out share of scenes (train.HELD_OUT), kept out of every round
 
 
 @dataclass(frozen=True)
@@ -99,11 +105,13 @@ def drive_scene(scene, checkpoint_path: str, every: int = 5) -> dict[str, np.nda
     learner = _learner(str(checkpoint_path))
     world = World.from_scene(scene, traffic=settings.traffic or DEFAULT_ENGINE, radius=settings.traffic_radius)
     last = steps_of(settings.drive_seconds)
+    needed = {step + offset for step in range(0, last, every) for offset in FUTURE_STEPS}  # the seg futures' steps
     objects, rows, samples = {}, {name: [] for name in FIELDS}, []
     sampling = True
     while world.step_count < last + FUTURE_STEPS[-1]:
         step = world.step_count
-        objects[step] = world.objects()
+        if step in needed:
+            objects[step] = world.objects()
         if step < last and step % replan == 0:
             snapshot = world.snapshot()
             features = features_from_snapshot(snapshot)
@@ -150,13 +158,11 @@ def collect_round(base_dir, checkpoint_path, out_dir, spec: Round, workers: int 
 def validate(checkpoint_path, split: str, out_dir, workers: int = 2) -> dict:
     """The checkpoint's closed-loop-long scores on `split` (a validation split: it chooses between rounds)."""
     from simdrive.eval.runner import run_eval
-    from simdrive.eval.settings import EvalSettings
-    from simdrive.report.tables import read_report, split_report
+    from simdrive.report.leaderboard import episode_values, read_run
 
     summary = run_eval("diffvla", split, EvalSettings(protocol="closed-loop-long"), out=out_dir, workers=workers,
                        resume=True, agent_args={"checkpoint_path": str(checkpoint_path)})
-    scenes, _ = split_report(read_report(Path(summary.out) / "report.csv"))
-    episode = pd.to_numeric(scenes["episode_score"], errors="coerce").where(scenes["valid"].astype(bool), 0.0)
+    episode = episode_values(read_run(summary.out))["episode_score"]  # an invalid scene counts 0
     return {"split": split, "epdms": round(float(summary.combined), 4),
             "episode_score": round(float(episode.mean()), 4), "scenes": int(summary.evaluated),
             "out": str(summary.out)}

@@ -58,6 +58,7 @@ SOURCE_LABELS = {
               "collection only; agents/diffvla/dagger.py)",
 }
 SAMPLE_EVERY = STEPS_PER_PLAN_POSE  # a sample every 0.5 s
+HELD_OUT = 0.1  # the share of a dataset's scenes training holds out (and DAgger rounds never drive)
 HORIZON = PLAN_POSES * STEPS_PER_PLAN_POSE  # 40 steps of future labels
 
 # Stored fields: name -> (per-sample shape, dtype). bev and seg_future are bit-packed along the last axis.
@@ -376,7 +377,7 @@ class DiffVLADataset:
         labels = {key: a[key].astype(LABEL_SPEC[key][1], copy=False) for key in label_keys}
         return inputs, labels
 
-    def held_out(self, fraction: float = 0.1, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def held_out(self, fraction: float = HELD_OUT, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(train indices, validation indices), split by scene: about `fraction` of the scenes (at least one
         when there are two or more) go to validation, none of them in both."""
         scenes = np.unique(self.scene_index)
@@ -406,14 +407,15 @@ class DatasetUnion:
         self.offsets = np.cumsum([0] + [len(part) for part in self.parts])
         self.count = int(self.offsets[-1])
         index_of = {token: k for k, token in enumerate(base.meta["scenes"])}
+        for part in parts:
+            missing = sorted(set(part.meta["scenes"]) - set(index_of))
+            if part.meta["split"] == base.meta["split"] and missing:
+                raise DatasetError(f"{part.path}: scene {missing[0]!r} of split {base.meta['split']!r} is not in the "
+                                   f"base dataset {base.path}")
         self.foreign = sorted({token for part in parts for token in part.meta["scenes"]} - set(index_of))
         index_of.update({token: len(base.meta["scenes"]) + k for k, token in enumerate(self.foreign)})
         mapped = [base.scene_index]
         for part in parts:
-            if part.meta["split"] == base.meta["split"] and not set(part.meta["scenes"]) <= set(base.meta["scenes"]):
-                missing = sorted(set(part.meta["scenes"]) - set(base.meta["scenes"]))[0]
-                raise DatasetError(f"{part.path}: scene {missing!r} of split {base.meta['split']!r} is not in the "
-                                   f"base dataset {base.path}")
             mapped.append(np.asarray([index_of[token] for token in part.tokens], dtype=np.int64))
         self.scene_index = np.concatenate(mapped)
         self.sources = np.concatenate([part.sources for part in self.parts])
@@ -431,7 +433,7 @@ class DatasetUnion:
         return tuple({key: np.concatenate([r[side][key] for r in results])[order] for key in results[0][side]}
                      for side in (0, 1))
 
-    def held_out(self, fraction: float = 0.1, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def held_out(self, fraction: float = HELD_OUT, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The base's held-out scenes (`DiffVLADataset.held_out`) and the other splits' `held_out_scene` ones."""
         base_scenes = len(self.base.meta["scenes"])
         _, base_val = self.base.held_out(fraction, seed)
@@ -443,5 +445,5 @@ class DatasetUnion:
 
 __all__ = ["collect", "collect_scene", "DiffVLADataset", "DatasetError", "DatasetUnion", "held_out_scene",
            "write_dataset",
-           "SOURCE_LABELS", "FIELDS", "FORMAT_VERSION", "Recovery",
+           "SOURCE_LABELS", "FIELDS", "FORMAT_VERSION", "HELD_OUT", "Recovery",
            "SOURCES"]

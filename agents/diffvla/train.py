@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from simdrive.agents.diffvla import checkpoint
 from simdrive.agents.diffvla.config import LATERAL, LONGITUDINAL, DiffVLAConfig
-from simdrive.agents.diffvla.dataset import SOURCES, DatasetUnion, DiffVLADataset
+from simdrive.agents.diffvla.dataset import HELD_OUT, SOURCES, DatasetUnion, DiffVLADataset
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import PROMPT_VOCAB
 from simdrive.agents.diffvla.model import DiffVLA
@@ -32,7 +32,6 @@ from simdrive.agents.diffvla.vocab import TrajectoryNormaliser, fit_anchors
 from sklearn.metrics import f1_score
 from tqdm import tqdm
 
-HELD_OUT = 0.1
 VAL_SAMPLES = 2048  # validation after each epoch on (at most) this many held-out samples
 VLM_KEYS = ("camera", "prompt")
 
@@ -121,9 +120,8 @@ class Trainer:
         """`dagger`: the folders of DAgger rounds (`dagger.collect_round`) to aggregate with `data_dir`;
         `resume`: where to keep the state an interrupted run goes on from (none: not kept)."""
         self.resume, self.seconds = resume, {}
-        self.dataset = DiffVLADataset(data_dir)
-        if dagger:
-            self.dataset = DatasetUnion(self.dataset, [DiffVLADataset(path) for path in dagger])
+        self.base = DiffVLADataset(data_dir)  # the collected data, without the DAgger rounds
+        self.dataset = DatasetUnion(self.base, [DiffVLADataset(path) for path in dagger]) if dagger else self.base
         self.data_dir = data_dir
         self.config = config
         self.progress = progress
@@ -419,8 +417,7 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
         config = stored.replace(**{name: getattr(config, name) for name in asked})
         model = _grown(model, config) if grown else model
         model.config = config
-        for parameter in model.vlm.parameters():
-            parameter.requires_grad_(False)
+        _freeze(model.vlm)
         base = checkpoint.read(init, "diffvla")["metadata"]
         anchors, normaliser = model.anchors.numpy(), model.normaliser
     resume = Resume(out, {"data": str(data_dir), "dagger": [str(path) for path in dagger], "config": config.to_dict(),
@@ -438,10 +435,9 @@ def train_diffvla(data_dir, out, config: DiffVLAConfig | None = None, threads: i
         seconds = {"vlm": trainer.seconds["vlm"], "planner": trainer.seconds["planner"]}
         earlier = {}
     else:
-        held = len(DiffVLADataset(data_dir)) if dagger else len(trainer.dataset)
-        if base["data"]["samples"] != held:
+        if base["data"]["samples"] != len(trainer.base):
             raise checkpoint.CheckpointError(f"{init}: trained on {base['data']['samples']} samples, but {data_dir} "
-                                             f"holds {held}: not the same data")
+                                             f"holds {len(trainer.base)}: not the same data")
         vlm, planner, seconds = base["vlm"], base["planner"], dict(base["seconds"])
         earlier = {"init": {"path": str(init), "commit": base.get("commit"), "final": base.get("final"),
                             "relabel": relabel, "grown": grown}}
