@@ -51,7 +51,7 @@ baselines: setup
 # The curated test splits (docs/scenarios.md, "Curation"): screen the recipes' pools with the stage-one protocol
 # (navlong: closed-loop-long) and rewrite the split files; navtest-mini is a subset of navtest. About an hour on 2 cores.
 splits: setup
-	for split in navtest navhard navtest-mini navholdout navlong navfresh; do \
+	for split in navtest navhard navtest-mini navholdout navlong navfresh navholdout-long; do \
 		$(VENV)/bin/simdrive curate $$split --workers 2 --out scenarios/splits/$$split.toml || exit 1; \
 	done
 
@@ -94,13 +94,21 @@ $(DATA)/meta.json: | setup
 # Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: ego_mlp, DiffVLA's
 # three stages (runs/train/diffvla-base.pt), then DAgger rounds on top (runs/train/dagger/: the model drives navtrain
 # closed-loop-long, PDM-Closed labels the states it reaches, stage 3 on the aggregate; the round with the best
-# closed-loop EPDMS on navholdout is shipped). About 110 min + 35 min a round on 2 cores; an interrupted `make train`
+# closed-loop EPDMS on navholdout goes on), then rounds aimed at the families it fails (the best on navholdout and
+# navholdout-long is shipped). About 110 min + 35 min a round on 2 cores; an interrupted `make train`
 # goes on from its last finished epoch or round (docs/diffvla.md, "Training"; the shipped DiffVLA was made in steps).
 TRAIN := runs/train
+# the families where the first rounds' model scored below 0.9x PDM-Closed in the long loop on the validation splits
+# navholdout and navholdout-long (docs/diffvla.md, "Aimed rounds")
+AIMED_FAMILIES := exit exit_hard intersection_signalised_hard highway_slow_leader roundabout_entry roundabout \
+	highway_stop_and_go intersection_unprotected
 train: setup collect $(TRAIN)/diffvla-base.pt
 	$(VENV)/bin/simdrive train ego_mlp --data $(DATA) --threads 2
 	$(VENV)/bin/simdrive dagger --data $(DATA) --init $(TRAIN)/diffvla-base.pt --root $(TRAIN)/dagger --rounds 3 \
-		--scenes 600 --extra-split navtrain-long --extra-scenes 150 --epochs 1 --out agents/diffvla/weights/diffvla.pt
+		--scenes 600 --extra-split navtrain-long --extra-scenes 150 --epochs 1 --out $(TRAIN)/dagger-best.pt
+	$(VENV)/bin/simdrive dagger --data $(DATA) --init $(TRAIN)/dagger-best.pt --root $(TRAIN)/dagger-aimed --rounds 2 \
+		--scenes 600 --extra-split navtrain-long --extra-scenes 150 --epochs 1 --validation navholdout navholdout-long \
+		--families $(AIMED_FAMILIES) --prior $(TRAIN)/dagger/round[0-9]/ $(TRAIN)/dagger/round[0-9]-*/ --out agents/diffvla/weights/diffvla.pt
 
 $(TRAIN)/diffvla-base.pt: $(DATA)/meta.json | setup
 	$(VENV)/bin/simdrive train diffvla --data $(DATA) --threads 2 --out $@

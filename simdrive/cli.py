@@ -330,10 +330,11 @@ def _cmd_dagger(args) -> int:
 
     record = run_rounds(args.data, args.init, args.root, rounds=args.rounds, scenes=args.scenes, epochs=args.epochs,
                         workers=args.workers, threads=args.threads, validation=args.validation,
-                        extra_split=args.extra_split or "", extra_scenes=args.extra_scenes if args.extra_split else 0)
+                        extra_split=args.extra_split or "", extra_scenes=args.extra_scenes if args.extra_split else 0,
+                        families=args.families, prior=args.prior)
     start = record["init_validation"]
     print(f"round 0 ({args.init}): closed-loop-long EPDMS {start['epdms']:.4f}, episode {start['episode_score']:.4f}"
-          f" on {args.validation}")
+          f" on {' + '.join(args.validation)}")
     for entry in record["rounds"]:
         scores = entry["validation"]
         print(f"round {entry['round']} ({entry['samples']} samples): EPDMS {scores['epdms']:.4f}, episode "
@@ -543,7 +544,12 @@ def build_parser() -> argparse.ArgumentParser:
     dagger.add_argument("--extra-split", default=None, help="training scenes of families the base lacks, driven "
                         "beside it each round (e.g. navtrain-long)")
     dagger.add_argument("--extra-scenes", type=_positive_int, default=150, help="of --extra-split per round")
-    dagger.add_argument("--validation", default="navholdout", help="the split that chooses between rounds")
+    dagger.add_argument("--validation", nargs="+", default=["navholdout"], metavar="SPLIT",
+                        help="the validation split(s) that choose between rounds (over all their scenes)")
+    dagger.add_argument("--families", nargs="+", default=(), metavar="FAMILY",
+                        help="aim the rounds at these families: draw their scenes only")
+    dagger.add_argument("--prior", nargs="+", default=(), metavar="DIR",
+                        help="earlier rounds' data (another --root's round folders) to aggregate as well")
     dagger.add_argument("--workers", type=_positive_int, default=2)
     dagger.add_argument("--threads", type=_positive_int, default=2, help="torch threads of training")
     dagger.add_argument("--out", default=None, help="copy the best round's checkpoint (and metadata) here")

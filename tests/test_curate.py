@@ -154,7 +154,8 @@ def test_a_closed_loop_recipe_is_screened_and_written_with_its_protocol(tmp_path
                       "verdict"]
 
 
-@pytest.mark.parametrize("name", ["navtest", "navhard", "navholdout", "navtest-mini", "navlong", "navfresh"])
+@pytest.mark.parametrize("name", ["navtest", "navhard", "navholdout", "navtest-mini", "navlong", "navfresh",
+                                  "navholdout-long"])
 def test_the_shipped_split_files_are_what_their_recipe_writes(name, monkeypatch):
     """split_text, fed the kept seeds a shipped split lists (and the code version and commit it records), writes
     that file byte for byte: the stage-one recipes' files did not change with the protocol key, and the long

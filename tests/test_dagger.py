@@ -224,3 +224,56 @@ def test_rounds_stop_when_the_validation_score_stops_rising_and_a_rerun_redoes_n
     dagger.run_rounds("data/base", init, tmp_path, rounds=1, extra_split="navtrain-long", extra_scenes=5)
     assert [c[:2] for c in calls] == [("collect", "round1"), ("collect", "round1-navtrain-long"),
                                       ("train", "round1.pt")]
+
+
+def test_an_aimed_round_draws_only_its_families_and_unaimed_rounds_are_recorded_as_before(base):
+    data = DiffVLADataset(base)
+    families = {token.rpartition("-")[0] for token in data.meta["scenes"]}
+    family = sorted(families)[0]
+    aimed = dagger.Round(1, scenes=50, families=(family,))
+    chosen = dagger.round_scenes(data, aimed)
+    assert chosen and {data.meta["scenes"][k].rpartition("-")[0] for k in chosen} == {family}
+    extra = dagger.extra_round_scenes(dagger.Round(1, scenes=1, extra_split="navtrain-long", extra_scenes=500,
+                                                   families=("two_way",)))
+    assert extra and {s.token.rpartition("-")[0] for s in extra} == {"two_way"}
+    assert "families" not in dagger.Round(1).to_dict()  # the rounds of earlier roots still compare equal
+    assert aimed.to_dict()["families"] == [family]
+    assert aimed.draw_seed("dagger") != dagger.Round(1).draw_seed("dagger")
+    with pytest.raises(ValueError, match="Round.families: unknown family 'exits'"):
+        dagger.Round(1, families=("exits",))
+
+
+def test_aimed_rounds_aggregate_prior_rounds_and_validate_over_several_splits(tmp_path, monkeypatch):
+    calls = []
+    init = tmp_path / "init.pt"
+    init.write_bytes(b"round 1 of another root")
+
+    def collect(base_dir, driver, out_dir, spec, workers=2, extra=False):
+        calls.append(("collect", Path(out_dir).name, spec.families))
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "meta.json").write_text(json.dumps(
+            {"count": 10, "dagger": dagger._round_meta(spec, base_dir, driver)}))
+
+    def train(base_dir, out, config, threads, progress, init, dagger):
+        calls.append(("train", [Path(d).name for d in dagger]))
+        Path(out).write_bytes(b"model")
+
+    def run_eval(agent, split, settings, out, workers, resume, agent_args):
+        calls.append(("eval", split, Path(out).name))
+        return type("Summary", (), {"combined": {"a": 0.9, "b": 0.6}[split], "evaluated": {"a": 30, "b": 10}[split],
+                                    "out": split})()
+
+    monkeypatch.setattr(dagger, "collect_round", collect)
+    monkeypatch.setattr("simdrive.agents.diffvla.train.train_diffvla", train)
+    monkeypatch.setattr("simdrive.eval.runner.run_eval", run_eval)
+    monkeypatch.setattr("simdrive.report.leaderboard.read_run", lambda out: out)
+    monkeypatch.setattr("simdrive.report.leaderboard.episode_values",
+                        lambda run: {"episode_score": np.full(4, {"a": 0.8, "b": 0.4}[run])})
+    record = dagger.run_rounds("data/base", init, tmp_path / "aimed", rounds=1, validation=["a", "b"],
+                               families=("exit", "exit_hard"), prior=[tmp_path / "old" / "round1"])
+    assert calls[:2] == [("eval", "a", "eval-round0"), ("eval", "b", "eval-round0-b")]
+    assert calls[2:4] == [("collect", "round1", ("exit", "exit_hard")), ("train", ["round1", "round1"])]
+    scores = record["rounds"][0]["validation"]
+    assert scores["epdms"] == 0.825 and scores["episode_score"] == 0.7 and scores["scenes"] == 40  # over 40 scenes
+    assert [part["split"] for part in scores["splits"]] == ["a", "b"]
+    assert record["families"] == ["exit", "exit_hard"] and record["prior"] == [str(tmp_path / "old" / "round1")]

@@ -36,7 +36,7 @@ def test_split_sizes_and_disjoint_seeds():
     assert all(len(tokens[name]) == sizes[name] for name in split_names())  # no scene twice
     assert tokens["navtest-mini"] <= tokens["navtest"]
     assert sizes["navlong"] >= 160 and sizes["navfresh"] == 64
-    tests = ("navtest", "navhard", "navholdout", "navlong", "navfresh")
+    tests = ("navtest", "navhard", "navholdout", "navlong", "navfresh", "navholdout-long")
     training = tokens["navtrain"] | tokens["navtrain-long"]
     for index, name in enumerate(tests):  # the test splits and the hold-outs share no scene, nor with training's
         assert not tokens[name] & training and all(not tokens[name] & tokens[o] for o in tests[index + 1:])
@@ -47,8 +47,9 @@ def test_split_sizes_and_disjoint_seeds():
         assert not seeds[name] & seeds[other], (name, other, sorted(seeds[name] & seeds[other])[:5])
     assert min(seeds["navlong"]) >= 4000 and max(seeds["navlong"]) < 5000  # the ranges docs/scenarios.md gives
     assert min(seeds["navfresh"]) >= 6000 and max(seeds["navfresh"]) < 7000
+    assert min(seeds["navholdout-long"]) >= 7000 and max(seeds["navholdout-long"]) < 8000
     base = {"highway_sparse", "highway_dense", "merge", "exit", "roundabout", "intersection"}
-    tested = {s.family for name in tests if name != "navlong" for s in split_scenes(name)}
+    tested = {s.family for name in tests if name not in ("navlong", "navholdout-long") for s in split_scenes(name)}
     train = {s.family for s in split_scenes("navtrain")}
     assert train == base | tested  # training covers what the stage-one splits test
     # navlong's closed-loop families go beyond navtrain: the three it lacks are navtrain-long's, which DiffVLA's
@@ -56,6 +57,7 @@ def test_split_sizes_and_disjoint_seeds():
     extra = {s.family for s in split_scenes("navtrain-long")}
     assert {s.family for s in split_scenes("navlong")} - train == extra == {"exit_hard", "intersection_signalised",
                                                                             "two_way"}
+    assert {s.family for s in split_scenes("navholdout-long")} - train <= extra  # its validation: covered too
     assert {s.family for s in split_scenes("navtest-mini")} == {s.family for s in split_scenes("navtest")}
     assert {s.family for s in split_scenes("navfresh")} == {s.family for s in split_scenes("navtest")}
     holdout = {s.token for s in split_scenes(str(ROOT / "examples" / "base-holdout.toml"))}  # DiffVLA's own
@@ -75,13 +77,13 @@ def test_recipes_screen_seed_ranges_of_their_own():
 
 
 def test_curated_splits_name_every_seed_and_how_they_were_chosen():
-    for name in ("navtest", "navhard", "navtest-mini", "navholdout", "navlong", "navfresh"):
+    for name in ("navtest", "navhard", "navtest-mini", "navholdout", "navlong", "navfresh", "navholdout-long"):
         split = load_split(name)
         assert all(entry.seeds is not None for entry in split.scenes)  # listed, not a range
         curation = split.curation
         assert curation.kept == len(split_scenes(name)) <= curation.screened and curation.code_version
         if name != "navtest-mini":  # the filter says which protocol screened
-            protocol = "closed-loop-long" if name == "navlong" else "stage-one"
+            protocol = "closed-loop-long" if name in ("navlong", "navholdout-long") else "stage-one"
             assert curation.filter.startswith(f"{protocol} EPDMS (protocol {protocol}"), name
     assert load_split("navtest").curation.thresholds["trivial_max"] <= 0.8
     assert load_split("navtest-mini").curation.subset_of == "navtest"
@@ -333,7 +335,7 @@ def test_any_file_content_gives_a_scenario_error_or_a_family(tmp_path):
 def test_shipped_scenes_are_unchanged():
     assert {name: len(split_scenes(name)) for name in split_names()} == {
         "navhard": 206, "navholdout": 64, "navtest": 320, "navtest-mini": 32, "navtrain": 2200, "navlong": 180,
-        "navfresh": 64, "navtrain-long": 300}
+        "navfresh": 64, "navtrain-long": 300, "navholdout-long": 88}
 
 
 def test_a_broken_packaged_file_is_named(tmp_path, monkeypatch):

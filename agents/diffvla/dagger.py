@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import shapely
-from simdrive.scenarios import split_scenes
+from simdrive.scenarios import family_names, parse_token, split_scenes
 
 from simdrive import frames
 from simdrive.eval.settings import EvalSettings
@@ -48,7 +48,8 @@ from .features import FUTURE_STEPS, features_from_snapshot
 @dataclass(frozen=True)
 class Round:
     """One DAgger round's collection: `scenes` training scenes of the base's split and `extra_scenes` of
-    `extra_split` (draws seeded by `seed` and the round number), a sample every `every` steps of each drive."""
+    `extra_split` (draws seeded by `seed` and the round number), a sample every `every` steps of each drive;
+    `families`, when given, restricts both draws to those families (a round aimed at where the model fails)."""
 
     number: int
     scenes: int = 600
@@ -56,25 +57,45 @@ class Round:
     seed: int = 0
     extra_split: str = ""  # training scenes of families the base's split lacks (navtrain-long)
     extra_scenes: int = 0
+    families: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        fields = asdict(self)
+        if self.families:
+            fields["families"] = list(self.families)
+        else:
+            del fields["families"]  # rounds recorded before there were aimed rounds compare equal
+        return fields
+
+    def draw_seed(self, name: str) -> list[int]:
+        """The seed of a draw from split `name`: the round, and its families when it is aimed at some."""
+        return [self.seed, self.number, zlib.crc32(name.encode())] + (
+            [zlib.crc32(",".join(self.families).encode())] if self.families else [])
+
+    def __post_init__(self):
+        unknown = sorted(set(self.families) - set(family_names()))
+        if unknown:
+            raise ValueError(f"Round.families: unknown family {unknown[0]!r} (known: {', '.join(family_names())})")
+
+    def wanted(self, token: str) -> bool:
+        return not self.families or parse_token(token)[0] in self.families
 
 
 def round_scenes(base: DiffVLADataset, spec: Round) -> list[int]:
     """Indices (into the base's scene list) of the training scenes the round drives, in scene order."""
     _, val = base.held_out(HELD_OUT, seed=spec.seed)
     held = set(np.unique(base.scene_index[val]).tolist())
-    training = [k for k in range(len(base.meta["scenes"])) if k not in held]
-    rng = np.random.default_rng([spec.seed, spec.number, zlib.crc32(b"dagger")])
+    training = [k for k, token in enumerate(base.meta["scenes"]) if k not in held and spec.wanted(token)]
+    rng = np.random.default_rng(spec.draw_seed("dagger"))
     chosen = rng.choice(len(training), size=min(spec.scenes, len(training)), replace=False)
     return sorted(training[k] for k in chosen)
 
 
 def extra_round_scenes(spec: Round) -> list:
     """The round's scenes of `spec.extra_split`, none of them held out (`dataset.held_out_scene`), split order."""
-    training = [scene for scene in split_scenes(spec.extra_split) if not held_out_scene(scene.token)]
-    rng = np.random.default_rng([spec.seed, spec.number, zlib.crc32(spec.extra_split.encode())])
+    training = [scene for scene in split_scenes(spec.extra_split)
+                if not held_out_scene(scene.token) and spec.wanted(scene.token)]
+    rng = np.random.default_rng(spec.draw_seed(spec.extra_split))
     chosen = rng.choice(len(training), size=min(spec.extra_scenes, len(training)), replace=False)
     return [training[k] for k in sorted(chosen)]
 
@@ -155,30 +176,44 @@ def collect_round(base_dir, checkpoint_path, out_dir, spec: Round, workers: int 
                          scene_indices=indices, made=("dagger",))
 
 
-def validate(checkpoint_path, split: str, out_dir, workers: int = 2) -> dict:
-    """The checkpoint's closed-loop-long scores on `split` (a validation split: it chooses between rounds)."""
+def validate(checkpoint_path, splits, out_dir, workers: int = 2) -> dict:
+    """The checkpoint's closed-loop-long scores on `splits` (a name or several: validation splits, which choose
+    between rounds): per split, and over all their scenes together (`epdms`, `episode_score`). The first split's
+    run goes to `out_dir`, another's beside it (`<out_dir>-<split>`)."""
     from simdrive.eval.runner import run_eval
     from simdrive.report.leaderboard import episode_values, read_run
 
-    summary = run_eval("diffvla", split, EvalSettings(protocol="closed-loop-long"), out=out_dir, workers=workers,
-                       resume=True, agent_args={"checkpoint_path": str(checkpoint_path)})
-    episode = episode_values(read_run(summary.out))["episode_score"]  # an invalid scene counts 0
-    return {"split": split, "epdms": round(float(summary.combined), 4),
-            "episode_score": round(float(episode.mean()), 4), "scenes": int(summary.evaluated),
-            "out": str(summary.out)}
+    names = [splits] if isinstance(splits, str) else list(splits)
+    parts = []
+    for k, split in enumerate(names):
+        out = Path(out_dir) if k == 0 else Path(out_dir).with_name(f"{Path(out_dir).name}-{split}")
+        summary = run_eval("diffvla", split, EvalSettings(protocol="closed-loop-long"), out=out, workers=workers,
+                           resume=True, agent_args={"checkpoint_path": str(checkpoint_path)})
+        episode = episode_values(read_run(summary.out))["episode_score"]  # an invalid scene counts 0
+        parts.append({"split": split, "epdms": round(float(summary.combined), 4),
+                      "episode_score": round(float(episode.mean()), 4), "scenes": int(summary.evaluated),
+                      "out": str(summary.out)})
+    if len(parts) == 1:
+        return parts[0]
+    scenes = sum(part["scenes"] for part in parts)
+    return {"split": "+".join(names), "scenes": scenes, "splits": parts,
+            **{key: round(sum(part[key] * part["scenes"] for part in parts) / scenes, 4)
+               for key in ("epdms", "episode_score")}}
 
 
 def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs: int = 2, workers: int = 2,
-               threads: int = 2, validation: str = "navholdout", config=None, progress: bool = True,
-               extra_split: str = "", extra_scenes: int = 0) -> dict:
+               threads: int = 2, validation="navholdout", config=None, progress: bool = True,
+               extra_split: str = "", extra_scenes: int = 0, families=(), prior=()) -> dict:
     """DAgger from `init`: round k collects the states the round k-1 model (round 0: `init`) reaches driving
     `scenes` training scenes (and `extra_scenes` of `extra_split`: families the base lacks), aggregates every
     round so far with the base data and trains stage 3 for `epochs` on top of the round k-1 model; then scores
-    the new model closed-loop-long on `validation`. It stops after `rounds`, or earlier at the first round whose
-    validation EPDMS does not rise. Everything lands in `root` (round k: `round{k}/` and
-    `round{k}-<extra_split>/` data, `round{k}.pt`, `eval-round{k}/`) and `root/rounds.json` records it. A rerun
-    skips what is finished; a round whose data had to be collected again (another driver, other settings) is
-    trained again. Returns the record, whose `best` names the checkpoint with the highest validation EPDMS."""
+    the new model closed-loop-long on `validation` (one split or several, `validate`). It stops after `rounds`,
+    or earlier at the first round whose validation EPDMS does not rise. `families`: rounds aimed at these
+    families (`Round.families`); `prior`: earlier rounds' data folders (of another root) aggregated too.
+    Everything lands in `root` (round k: `round{k}/` and `round{k}-<extra_split>/` data, `round{k}.pt`,
+    `eval-round{k}/`) and `root/rounds.json` records it. A rerun skips what is finished; a round whose data had to
+    be collected again (another driver, other settings) is trained again. Returns the record, whose `best` names
+    the checkpoint with the highest validation EPDMS."""
     from .config import DiffVLAConfig
     from .train import train_diffvla
 
@@ -186,11 +221,14 @@ def run_rounds(base_dir, init, root, rounds: int = 3, scenes: int = 600, epochs:
     root.mkdir(parents=True, exist_ok=True)
     config = (config or DiffVLAConfig()).replace(guidance_epochs=epochs)
     record = {"init": str(init), "base": str(base_dir), "validation": validation, "rounds": []}
+    if families or prior:
+        record.update(families=list(families), prior=[str(folder) for folder in prior])
     record["init_validation"] = validate(init, validation, root / "eval-round0", workers)
     driver, best = Path(init), (record["init_validation"]["epdms"], str(init))
-    folders = []
+    folders = [Path(folder) for folder in prior]
     for number in range(1, rounds + 1):
-        spec = Round(number, scenes=scenes, seed=config.seed, extra_split=extra_split, extra_scenes=extra_scenes)
+        spec = Round(number, scenes=scenes, seed=config.seed, extra_split=extra_split, extra_scenes=extra_scenes,
+                     families=tuple(families))
         parts = [(root / f"round{number}", False)] + ([(root / f"round{number}-{extra_split}", True)]
                                                        if extra_scenes else [])
         model = root / f"round{number}.pt"
