@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test eval bench lint baselines results splits study collect train clean
+.PHONY: setup test eval bench lint baselines results splits study collect train train-sensor clean
 
 setup: $(STAMP)
 
@@ -87,9 +87,14 @@ study: setup
 # DiffVLA's training data: the human driver on navtrain every 0.5 s, and every 1.5 s a perturbed state labelled
 # by PDM-Closed (git-ignored, 2.2 GB, ~13 min on 2 cores, 2026-12-24; 24 min on 2026-12-19).
 DATA := data/navtrain
-collect: $(DATA)/meta.json
+# The sensor DiffVLA's data: the same samples with their rendered front cameras and LiDAR too (git-ignored, 13.5 GB,
+# ~22 min on 2 cores, 2026-12-24).
+SENSOR_DATA := data/navtrain-sensors
+collect: $(DATA)/meta.json $(SENSOR_DATA)/meta.json
 $(DATA)/meta.json: | setup
 	$(VENV)/bin/simdrive collect --split navtrain --out $(DATA) --workers 2
+$(SENSOR_DATA)/meta.json: | setup
+	$(VENV)/bin/simdrive collect --split navtrain --out $(SENSOR_DATA) --workers 2 --sensors
 
 # Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: ego_mlp, DiffVLA's
 # three stages (runs/train/diffvla-base.pt), then DAgger rounds on top (runs/train/dagger/: the model drives navtrain
@@ -109,9 +114,19 @@ train: setup collect $(TRAIN)/diffvla-base.pt
 	$(VENV)/bin/simdrive dagger --data $(DATA) --init $(TRAIN)/dagger-best.pt --root $(TRAIN)/dagger-aimed --rounds 2 \
 		--scenes 600 --extra-split navtrain-long --extra-scenes 150 --epochs 1 --validation navholdout navholdout-long \
 		--families $(AIMED_FAMILIES) --prior $(TRAIN)/dagger/round[0-9]/ $(TRAIN)/dagger/round[0-9]-*/ --out agents/diffvla/weights/diffvla.pt
+	$(MAKE) train-sensor
 
-$(TRAIN)/diffvla-base.pt: $(DATA)/meta.json | setup
-	$(VENV)/bin/simdrive train diffvla --data $(DATA) --threads 2 --out $@
+# The sensor DiffVLA on top of the shipped ground-truth one (its planner's start): perception and VLM for an epoch,
+# then everything together; then an epoch of everything with the lane head (added after the first run: the shipped
+# model was made so; agents/diffvla/train_sensor.py, docs/diffvla.md "The sensor model"). About 30 + 20 min on
+# 2 cores; each run resumes from its last saved step when interrupted.
+SENSOR_TRAIN := runs/train/sensor
+SENSOR_ARGS := --data $(SENSOR_DATA) --init agents/diffvla/weights/diffvla.pt --threads 2
+train-sensor: setup $(SENSOR_DATA)/meta.json
+	test -f $(SENSOR_TRAIN)/stage1.pt || $(VENV)/bin/simdrive train diffvla_sensor $(SENSOR_ARGS) \
+		--perception-epochs 1 --joint-epochs 1 --out $(SENSOR_TRAIN)/stage1.pt
+	$(VENV)/bin/simdrive train diffvla_sensor $(SENSOR_ARGS) --perception-epochs 0 --joint-epochs 1 \
+		--proceed $(SENSOR_TRAIN)/stage1.pt --out agents/diffvla/weights/diffvla_sensor.pt
 
 lint: setup
 	$(VENV)/bin/ruff check simdrive agents metrics scenarios tests benchmarks

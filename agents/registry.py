@@ -30,6 +30,11 @@ BUILTIN = {
     "diffvla_sparse_only": "simdrive.agents.diffvla.agent:DiffVLASparseOnly",
     "diffvla_no_decel": "simdrive.agents.diffvla.agent:DiffVLANoDecel",
     "diffvla_oracle": "simdrive.agents.diffvla.agent:DiffVLAOracle",
+    "diffvla_sensor": "simdrive.agents.diffvla.agent:DiffVLASensorAgent",
+    "diffvla_sensor_no_vlm": "simdrive.agents.diffvla.agent:DiffVLASensorNoVLM",
+    "diffvla_sensor_dense_only": "simdrive.agents.diffvla.agent:DiffVLASensorDenseOnly",
+    "diffvla_sensor_sparse_only": "simdrive.agents.diffvla.agent:DiffVLASensorSparseOnly",
+    "diffvla_sensor_oracle": "simdrive.agents.diffvla.agent:DiffVLASensorOracle",
 }
 ENTRY_POINT_GROUP = "simdrive.agents"
 

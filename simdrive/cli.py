@@ -288,7 +288,7 @@ def _cmd_collect(args) -> int:
         print(f"simdrive collect: error: {error}", file=sys.stderr)
         return 2
     out = collect(args.split, args.out, workers=args.workers, limit=args.limit, noise=noise if noise.active else None,
-                  recovery=None if args.no_recovery else Recovery())
+                  recovery=None if args.no_recovery else Recovery(), sensors=args.sensors)
     dataset = DiffVLADataset(out)
     size = sum(f.stat().st_size for f in Path(out).iterdir() if f.is_file())
     sources = ", ".join(f"{name} {entry['samples']}" for name, entry in dataset.meta["label_sources"].items())
@@ -305,6 +305,13 @@ def _cmd_train(args) -> int:
         from simdrive.agents.diffvla.train import train_ego_mlp
 
         path = train_ego_mlp(args.data, out, seed=args.seed, threads=args.threads)
+    elif args.model == "diffvla_sensor":
+        from simdrive.agents.diffvla.train_sensor import SensorTraining, train_sensor
+
+        changes = {name: getattr(args, name) for name in ("perception_epochs", "joint_epochs")
+                   if getattr(args, name) is not None}
+        path = train_sensor(args.data, out, args.init or shipped("diffvla"),
+                            SensorTraining(seed=args.seed, **changes), threads=args.threads, proceed=args.proceed)
     else:
         from simdrive.agents.diffvla.train import train_diffvla
 
@@ -322,6 +329,40 @@ def _cmd_train(args) -> int:
         path = train_diffvla(args.data, out, DiffVLAConfig().replace(**overrides), threads=args.threads,
                              init=args.init, relabel=args.relabel, dagger=args.dagger)
     print(f"{args.model} -> {path} (metadata {Path(path).with_suffix('.json')})")
+    return 0
+
+
+def _cmd_perception(args) -> int:
+    import json
+
+    from simdrive.agents.diffvla.agent import load_diffvla
+    from simdrive.agents.diffvla.checkpoint import shipped
+    from simdrive.agents.diffvla.dataset import DiffVLADataset
+    from simdrive.agents.diffvla.perception_eval import (
+        evaluate_perception,
+        held_out_samples,
+        plot_detections,
+        write_report,
+    )
+
+    model, config = load_diffvla(args.checkpoint or shipped("diffvla_sensor"))
+    if not config.sensors:
+        print(f"simdrive perception: error: {args.checkpoint}: not a sensor DiffVLA checkpoint", file=sys.stderr)
+        return 2
+    dataset = DiffVLADataset(args.data)
+    samples = held_out_samples(dataset, args.samples)
+    results = evaluate_perception(model, dataset, samples)
+    write_report({"checkpoint": str(args.checkpoint), "data": str(args.data), **results}, args.out)
+    agents, elements = results["agents"], results["map"]
+    print(f"{len(samples)} held-out samples: agent mAP {agents['map']:.3f} "
+          f"(AP@2m {agents['ap'][2.0]:.3f}, ATE {agents['ate']:.2f} m, AVE {agents['ave']:.2f} m/s), "
+          f"map mAP {elements['map']:.3f}, seg IoU {results['segmentation']['mean']:.3f}, "
+          f"raster IoU {results['raster']['mean']:.3f} -> {args.out}")
+    print(json.dumps(results["vlm"]))
+    if args.plot:
+        for k, index in enumerate(samples[:: max(1, len(samples) // max(1, args.plots))][: args.plots]):
+            print(plot_detections(model, dataset, int(index), Path(args.plot).with_name(
+                f"{Path(args.plot).stem}-{k}{Path(args.plot).suffix}")))
     return 0
 
 
@@ -509,10 +550,13 @@ def build_parser() -> argparse.ArgumentParser:
                                      "heading_sigma, miss_probability, range_limit")
     collect_parser.add_argument("--no-recovery", action="store_true",
                                 help="the human's samples only, no perturbed states labelled by PDM-Closed")
+    collect_parser.add_argument("--sensors", action="store_true",
+                                help="also render every sample's cameras and LiDAR (the sensor DiffVLA's data; "
+                                     "about 130 kB a sample)")
     collect_parser.set_defaults(func=_cmd_collect)
 
     train = commands.add_parser("train", help="train DiffVLA or the ego-status MLP on a collected dataset")
-    train.add_argument("model", choices=("diffvla", "ego_mlp"))
+    train.add_argument("model", choices=("diffvla", "ego_mlp", "diffvla_sensor"))
     train.add_argument("--data", default="data/navtrain", help="dataset folder from `simdrive collect`")
     train.add_argument("--out", default=None, help="checkpoint path (default: the shipped one in the package)")
     train.add_argument("--seed", type=int, default=0)
@@ -522,7 +566,14 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--guidance-epochs", type=int, default=None, help="stage 3 epochs (0: none; with --init, "
                        "its stage 3 is kept: --relabel --guidance-epochs 0 retrains the VLM alone)")
     train.add_argument("--init", default=None, help="a DiffVLA checkpoint trained on this data: keep its stages 1 "
-                       "and 2 and run stage 3 (guidance) on top of it")
+                       "and 2 and run stage 3 (guidance) on top of it; for diffvla_sensor: the ground-truth "
+                       "checkpoint its planner starts from (default: the shipped diffvla)")
+    train.add_argument("--perception-epochs", type=int, default=None, help="diffvla_sensor: epochs of perception "
+                       "and VLM alone (default 1)")
+    train.add_argument("--joint-epochs", type=int, default=None, help="diffvla_sensor: epochs of everything "
+                       "together (default 3)")
+    train.add_argument("--proceed", default=None, help="diffvla_sensor: go on from this earlier sensor checkpoint "
+                       "(trained on top of the same --init)")
     train.add_argument("--relabel", action="store_true", help="with --init: the decision labels were made anew on "
                        "the same samples; train stage 1 (the VLM) again before stage 3")
     train.add_argument("--without", nargs="+", choices=("vlm", "sparse", "dense"), default=(),
@@ -532,6 +583,16 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--dagger-share", type=float, default=None, help="the DAgger samples' share of stage 3's "
                        "draws (default 0.3)")
     train.set_defaults(func=_cmd_train)
+
+    perception = commands.add_parser("perception", help="the sensor DiffVLA's perception against the ground truth "
+                                     "on a sensor collection's held-out scenes (detection AP, map AP, BEV IoU)")
+    perception.add_argument("--checkpoint", default=None, help="sensor checkpoint (default: the shipped one)")
+    perception.add_argument("--data", default="data/navtrain-sensors", help="sensor collection (collect --sensors)")
+    perception.add_argument("--samples", type=_positive_int, default=None, help="at most N held-out samples")
+    perception.add_argument("--out", default="runs/perception/diffvla_sensor.json", help="report (JSON)")
+    perception.add_argument("--plot", default=None, help="also draw detections over the cameras: PNG path stem")
+    perception.add_argument("--plots", type=_positive_int, default=3, help="how many samples to draw")
+    perception.set_defaults(func=_cmd_perception)
 
     dagger = commands.add_parser("dagger", help="closed-loop training of DiffVLA: rounds of driving closed-loop-long "
                                  "on navtrain, PDM-Closed labelling the states reached, stage 3 on the aggregate")

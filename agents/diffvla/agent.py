@@ -13,18 +13,21 @@ import numpy as np
 import torch
 from simdrive.agents.base import Agent, Observation
 from simdrive.agents.diffvla import checkpoint
-from simdrive.agents.diffvla.config import BATCH_SPEC, CAMERA_PALETTE, VARIANTS, DiffVLAConfig
+from simdrive.agents.diffvla.config import BATCH_SPEC, CAMERA_PALETTE, SENSOR_VARIANTS, VARIANTS, DiffVLAConfig
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import (
     PROMPT_VOCAB,
     PerceptionNoise,
     decisions_from_future,
+    detokenize,
     ego_status,
     features_from_snapshot,
     noise_rng,
     plan_decisions,
     prompt_text,
 )
+from simdrive.agents.diffvla.sensing import SENSOR_CONFIG, model_inputs
+from simdrive.agents.diffvla.sensor_model import SENSOR_KEYS, perceived_lateral
 from simdrive.agents.diffvla.vlm import VLMAdapter, parse_answer
 from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
 
@@ -172,6 +175,80 @@ VARIANT_CLASSES = {"diffvla": DiffVLAAgent, "diffvla_no_vlm": DiffVLANoVLM, "dif
                    "diffvla_sparse_only": DiffVLASparseOnly, "diffvla_no_decel": DiffVLANoDecel,
                    "diffvla_oracle": DiffVLAOracle}
 assert set(VARIANT_CLASSES) == set(VARIANTS)
+
+
+class DiffVLASensorAgent(DiffVLAAgent):
+    """The sensor DiffVLA (sensor_model.py) and its variants (`SENSOR_VARIANTS`): it reads NAVSIM's `AgentInput`
+    (the three front cameras at 160 x 90 and the LiDAR of now and 0.5 s ago, `sensing.SENSOR_CONFIG`; the ego
+    statuses and the driving command) and nothing else. Only the oracle variant also gets the scene, for the
+    ground-truth decisions of the human's future."""
+
+    name = "diffvla_sensor"
+    inputs = frozenset({"cameras", "lidar"})
+    sensors = SENSOR_CONFIG
+
+    def __init__(self, checkpoint_path=None, threads: int = 1, vlm: VLMAdapter | None = None, **overrides):
+        torch.set_num_threads(threads)
+        self.noise = None
+        self.vlm = vlm
+        path = checkpoint_path or checkpoint.shipped("diffvla_sensor")
+        self.model, self.config = load_diffvla(path, {**SENSOR_VARIANTS[self.name], **overrides})
+        if not self.config.sensors:
+            raise checkpoint.CheckpointError(f"{path}: field 'config.sensors' is false: a ground-truth DiffVLA "
+                                             "checkpoint, not a sensor one")
+        self.model.trace_inference()
+        if self.config.oracle_decisions and not self.privileged:
+            raise ValueError("oracle decisions need the privileged agent `diffvla_sensor_oracle`")
+
+    def plan_batch(self, observations: Sequence[Observation]) -> list[Trajectory]:
+        arrays = [model_inputs(observation["agent_input"]) for observation in observations]
+        batch = {key: torch.from_numpy(np.stack([a[key] for a in arrays])) for key in SENSOR_KEYS}
+        decisions = None
+        if self.config.oracle_decisions:
+            decisions = _decisions([oracle_decisions(observation["snapshot"]) for observation in observations])
+        elif self.vlm is not None and self.config.use_vlm:  # an external VLM: the front images, the prompt as text
+            answers = [self.vlm.answer(list(a["images"]), detokenize(a["prompt"])) for a in arrays]
+            decisions = _decisions([parse_answer(answer) for answer in answers])
+        with torch.no_grad():
+            bev, _, decoded = self.model.perceive(batch)
+            perceived = self.model.perceived_batch(batch, bev, decoded)
+            decisions, strength = self.model.decide_with_strength(batch, decisions)
+            choose = perceived_choice(decoded, decisions, self.config.guided_candidates) if self.model.guided else None
+            poses = self.model.plan(perceived, decisions, choose=choose, strength=strength)
+        return [Trajectory(p) for p in poses.double().numpy()]
+
+
+def perceived_choice(decoded, decisions, candidates: int = 4):
+    """`guided_choice` against the perceived lane (`sensor_model.perceived_lateral`) instead of the lane graph."""
+    wanted = decisions[1].cpu().numpy()
+    lanes = decoded["lane_pose"].cpu().numpy()
+
+    def choose(trajectories, scores):
+        chosen = []
+        for index in range(len(wanted)):
+            order = torch.argsort(scores[index], descending=True)[:candidates].numpy()
+            lateral = perceived_lateral(trajectories[index, order].double().numpy(), lanes[index])
+            matching = order[lateral == wanted[index]]
+            chosen.append(int(matching[0]) if len(matching) else int(order[0]))
+        return np.asarray(chosen)
+    return choose
+
+
+def _sensor_variant(name: str, privileged: bool = False) -> type[DiffVLASensorAgent]:
+    inputs = DiffVLASensorAgent.inputs | ({"scene"} if privileged else set())
+    return type(f"DiffVLASensor_{name}", (DiffVLASensorAgent,), {"name": name, "privileged": privileged,
+                                                                 "inputs": frozenset(inputs), "__module__": __name__})
+
+
+DiffVLASensorNoVLM = _sensor_variant("diffvla_sensor_no_vlm")
+DiffVLASensorDenseOnly = _sensor_variant("diffvla_sensor_dense_only")
+DiffVLASensorSparseOnly = _sensor_variant("diffvla_sensor_sparse_only")
+DiffVLASensorOracle = _sensor_variant("diffvla_sensor_oracle", privileged=True)
+SENSOR_VARIANT_CLASSES = {"diffvla_sensor": DiffVLASensorAgent, "diffvla_sensor_no_vlm": DiffVLASensorNoVLM,
+                          "diffvla_sensor_dense_only": DiffVLASensorDenseOnly,
+                          "diffvla_sensor_sparse_only": DiffVLASensorSparseOnly,
+                          "diffvla_sensor_oracle": DiffVLASensorOracle}
+assert set(SENSOR_VARIANT_CLASSES) == set(SENSOR_VARIANTS)
 
 
 def load_ego_mlp(path=None) -> EgoStatusMLP:

@@ -86,6 +86,9 @@ class DiffVLAConfig:
     # the ego's pose against the lanes of its map input (`model.lane_pose`) joins the ego/command token: the way
     # back from stage two's off-centre starts depends on the offset from the lane centre
     lane_token: bool = True
+    # perception: False = the ground-truth model (`diffvla_gt`: true boxes, map and raster); True = the sensor model
+    # (`sensor_model.py`: cameras and LiDAR through its own perception heads)
+    sensors: bool = False
     # trajectory vocabulary and diffusion
     anchors: int = 32
     train_timesteps: int = 1000
@@ -161,4 +164,13 @@ VARIANTS = {
     "diffvla_sparse_only": {"use_dense": False},
     "diffvla_no_decel": {"decelerate": 1.0, "smooth_speed": False, "smooth_path": False},  # no re-distribution at all
     "diffvla_oracle": {"oracle_decisions": True},
+}
+
+# The sensor model's variants (sensor_model.py): the same inference switches on the sensor checkpoint.
+SENSOR_VARIANTS = {
+    "diffvla_sensor": {},
+    "diffvla_sensor_no_vlm": {"use_vlm": False},
+    "diffvla_sensor_dense_only": {"use_sparse": False},
+    "diffvla_sensor_sparse_only": {"use_dense": False},
+    "diffvla_sensor_oracle": {"oracle_decisions": True},
 }

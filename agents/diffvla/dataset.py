@@ -48,6 +48,7 @@ from .features import (
     seg_future,
     seg_target,
 )
+from .sensing import SENSOR_SPEC, sensor_inputs
 
 FORMAT_VERSION = 2
 SOURCES = ("human", "pdm_closed", "dagger")  # `source` index -> where the sample's labels come from
@@ -80,6 +81,18 @@ FIELDS = {
     "step": ((), "int32"),
     "source": ((), "int8"),  # index into SOURCES
 }
+
+
+# The rendered sensors (`sensing.py`), stored only by a collection with `sensors=True` (the sensor model's data; the
+# ground-truth fields stay: they are its perception heads' targets). lidar is bit-packed along its last axis.
+SENSOR_FIELDS = {
+    "images": SENSOR_SPEC["images"],
+    "lidar": ((SENSOR_SPEC["lidar"][0][0], BEV_SIZE, BEV_SIZE // 8), "uint8"),
+}
+
+
+def _fields(sensors: bool) -> dict:
+    return {**FIELDS, **SENSOR_FIELDS} if sensors else FIELDS
 
 
 @dataclass(frozen=True)
@@ -136,10 +149,15 @@ def _teacher_plan(snapshot) -> np.ndarray:
     return np.asarray(_teacher().plan(agent_observation(snapshot, _teacher())).poses, dtype=np.float32)
 
 
-def _add_inputs(rows: dict, features: dict, step: int, source: str) -> None:
+def _add_inputs(rows: dict, features: dict, step: int, source: str, snapshot=None) -> None:
+    """One sample's inputs; with `snapshot`, its rendered sensors too (a sensor collection)."""
     for name in ("ego_status", "command", "agents", "map_points", "map_types", "map_mask", "camera", "prompt"):
         rows[name].append(features[name])
     rows["bev"].append(np.packbits(features["bev"].astype(np.uint8), axis=-1))
+    if snapshot is not None:
+        sensors = sensor_inputs(snapshot)
+        rows["images"].append(sensors["images"])
+        rows["lidar"].append(np.packbits(sensors["lidar"], axis=-1))
     rows["step"].append(step)
     rows["source"].append(SOURCES.index(source))
 
@@ -157,17 +175,19 @@ def _add_labels(rows: dict, target: np.ndarray, speed: float, pose: np.ndarray, 
 
 
 def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
-                  recovery: Recovery | None = None) -> dict[str, np.ndarray]:
-    """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (scene_index left 0): the human's samples
-    in step order, then the recovery samples (when `recovery` is given) in step order."""
+                  recovery: Recovery | None = None, sensors: bool = False) -> dict[str, np.ndarray]:
+    """All samples of one scene: field -> (K, ...) arrays per `FIELDS` (and `SENSOR_FIELDS` with `sensors`;
+    scene_index left 0): the human's samples in step order, then the recovery samples (when `recovery` is given)
+    in step order."""
     # the world evaluation drives in: the same traffic engine and simulated radius as the scene cache
     settings = EvalSettings()
     world = World.from_scene(scene, traffic=settings.traffic or DEFAULT_ENGINE, radius=settings.traffic_radius)
     end = world.end_step
     sample_steps = list(range(0, end + 1, SAMPLE_EVERY))
     needed = {step + offset for step in sample_steps for offset in FUTURE_STEPS}
-    objects, rows = {}, {name: [] for name in FIELDS}
-    recovered = []  # (step, ego pose, speed, features, teacher plan) of the recovery samples
+    fields = _fields(sensors)
+    objects, rows = {}, {name: [] for name in fields}
+    recovered = []  # (step, ego pose, speed, features, teacher plan, snapshot) of the recovery samples
     while True:
         step = world.step_count
         if step in needed:
@@ -175,7 +195,7 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
         if step >= 0 and step % SAMPLE_EVERY == 0 and step <= end:
             snapshot = world.snapshot()
             _add_inputs(rows, features_from_snapshot(snapshot, noise, noise_rng(scene.token, step) if noise else None),
-                        step, "human")
+                        step, "human", snapshot if sensors else None)
             if recovery is not None and step % recovery.every == 0:
                 placed = _perturbed_world(world, recovery, np.random.default_rng([zlib.crc32(scene.token.encode()),
                                                                                   step, 1]))
@@ -183,7 +203,8 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
                     snapshot = placed.snapshot()
                     rng = noise_rng(scene.token, step + 1_000_000) if noise else None
                     recovered.append((step, placed.ego.state[:3].copy(), float(placed.ego.state[3]),
-                                      features_from_snapshot(snapshot, noise, rng), _teacher_plan(snapshot)))
+                                      features_from_snapshot(snapshot, noise, rng), _teacher_plan(snapshot),
+                                      snapshot if sensors else None))
         if step >= end + HORIZON:
             break
         world.step()
@@ -195,10 +216,10 @@ def collect_scene(scene: SceneRef, noise: PerceptionNoise | None = None,
         pose = ego.pose[here]
         target = poses_to_local(ego.pose[future_rows], pose)
         _add_labels(rows, target, ego.velocity[here, 0], pose, world, objects, step)
-    for step, pose, speed, features, plan in recovered:
-        _add_inputs(rows, features, step, "pdm_closed")
+    for step, pose, speed, features, plan, snapshot in recovered:
+        _add_inputs(rows, features, step, "pdm_closed", snapshot)
         _add_labels(rows, plan, speed, pose, world, objects, step)
-    return {name: np.asarray(values, dtype=FIELDS[name][1]).reshape(-1, *FIELDS[name][0])
+    return {name: np.asarray(values, dtype=fields[name][1]).reshape(-1, *fields[name][0])
             for name, values in rows.items()}
 
 
@@ -238,29 +259,32 @@ class _NpyWriter:
 
 
 def collect(split: str, out_dir, workers: int = 2, limit: int | None = None,
-            noise: PerceptionNoise | None = None, recovery: Recovery | None = Recovery()) -> Path:
+            noise: PerceptionNoise | None = None, recovery: Recovery | None = Recovery(),
+            sensors: bool = False) -> Path:
     """Collect the samples of `split` (its first `limit` scenes) into `out_dir`; returns the directory. The bytes
     written do not depend on `workers` (results are written in scene order). `recovery=None`: the human's
-    samples alone."""
+    samples alone; `sensors`: the rendered sensors of every sample too (`SENSOR_FIELDS`)."""
     scenes = split_scenes(split)
     if limit is not None:
         scenes = scenes[:limit]
     meta = {"split": split, "limit": limit, "noise": (noise or PerceptionNoise()).to_dict(),
-            "recovery": recovery.to_dict() if recovery is not None else None}
-    return write_dataset(out_dir, scenes, functools.partial(collect_scene, noise=noise, recovery=recovery),
+            "recovery": recovery.to_dict() if recovery is not None else None, "sensors": sensors}
+    return write_dataset(out_dir, scenes, functools.partial(collect_scene, noise=noise, recovery=recovery,
+                                                            sensors=sensors),
                          f"diffvla data {split}", workers, meta)
 
 
 def write_dataset(out_dir, scenes: list[SceneRef], collect_one, desc: str, workers: int, meta: dict,
                   scene_indices: list[int] | None = None, made: tuple[str, ...] = ("human", "pdm_closed")) -> Path:
     """Run `collect_one(scene) -> arrays` (a picklable function) over `scenes` in `workers` processes and write
-    the samples in scene order to `out_dir` (`FIELDS`, then `meta.json` last with `meta` in it and the sample
-    counts of the `made` sources). Each scene's samples get `scene_indices[k]` (default k) as their
-    `scene_index`."""
+    the samples in scene order to `out_dir` (`FIELDS`, and `SENSOR_FIELDS` where `meta["sensors"]`, then
+    `meta.json` last with `meta` in it and the sample counts of the `made` sources). Each scene's samples get
+    `scene_indices[k]` (default k) as their `scene_index`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "meta.json").unlink(missing_ok=True)  # the directory is incomplete until meta.json is back
-    writers = {name: _NpyWriter(out / f"{name}.npy", shape, dtype) for name, (shape, dtype) in FIELDS.items()}
+    fields = _fields(bool(meta.get("sensors")))
+    writers = {name: _NpyWriter(out / f"{name}.npy", shape, dtype) for name, (shape, dtype) in fields.items()}
     indices = list(range(len(scenes))) if scene_indices is None else list(scene_indices)
     tokens, steps, sources = [], [], np.zeros(len(SOURCES), np.int64)
     progress = tqdm(total=len(scenes), desc=desc, unit="scene", dynamic_ncols=True,
@@ -298,8 +322,8 @@ def write_dataset(out_dir, scenes: list[SceneRef], collect_one, desc: str, worke
         **meta,
         "count": len(tokens),
         "scenes": [scene.token for scene in scenes],
-        "fields": {name: {"shape": list(shape), "dtype": dtype} for name, (shape, dtype) in FIELDS.items()},
-        "packed": {"bev": BEV_SIZE, "seg_future": SEG_SIZE},
+        "fields": {name: {"shape": list(shape), "dtype": dtype} for name, (shape, dtype) in fields.items()},
+        "packed": {"bev": BEV_SIZE, "seg_future": SEG_SIZE, **({"lidar": BEV_SIZE} if "lidar" in fields else {})},
         "label_sources": {  # where the labels of how many samples come from
             name: {"samples": int(count), "labels": SOURCE_LABELS[name]}
             for name, count in zip(SOURCES, sources, strict=True) if name in made},
@@ -333,8 +357,9 @@ class DiffVLADataset:
             raise DatasetError(f"{meta_path}: format version {version!r}, this code reads {FORMAT_VERSION}; "
                                "collect the data again")
         self.count = int(self.meta["count"])
+        self.sensors = bool(self.meta.get("sensors"))
         self.arrays = {}
-        for name, (shape, dtype) in FIELDS.items():
+        for name, (shape, dtype) in _fields(self.sensors).items():
             file = self.path / f"{name}.npy"
             expected = (self.count, *shape)
             if not file.is_file():
@@ -358,8 +383,9 @@ class DiffVLADataset:
         return self.count
 
     def batch(self, indices, keys=None, label_keys=None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """Inputs and labels of the samples `indices`, exactly per BATCH_SPEC / LABEL_SPEC; `keys` and
-        `label_keys` restrict them to some fields (only what those need is read)."""
+        """Inputs and labels of the samples `indices`, exactly per BATCH_SPEC / LABEL_SPEC (and SENSOR_SPEC for the
+        `images` and `lidar` keys of a sensor collection); `keys` and `label_keys` restrict them to some fields
+        (only what those need is read)."""
         keys = tuple(BATCH_SPEC) if keys is None else tuple(keys)
         label_keys = tuple(LABEL_SPEC) if label_keys is None else tuple(label_keys)
         stored = {key for key in keys if key != "bev"} | {key for key in label_keys if key != "seg"}
@@ -373,7 +399,10 @@ class DiffVLADataset:
             a["bev"] = np.unpackbits(a["bev"], axis=-1, count=BEV_SIZE)
         if "seg" in label_keys:
             a["seg"] = seg_target(a["bev"], np.unpackbits(a["seg_future"], axis=-1, count=SEG_SIZE))
-        inputs = {key: a[key].astype(BATCH_SPEC[key][1], copy=False) for key in keys}
+        if "lidar" in a:
+            a["lidar"] = np.unpackbits(a["lidar"], axis=-1, count=BEV_SIZE)
+        spec = {**BATCH_SPEC, **SENSOR_SPEC}
+        inputs = {key: a[key].astype(spec[key][1], copy=False) for key in keys}
         labels = {key: a[key].astype(LABEL_SPEC[key][1], copy=False) for key in label_keys}
         return inputs, labels
 

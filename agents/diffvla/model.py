@@ -410,6 +410,8 @@ class DecoderLayer(nn.Module):
 
 
 class DiffVLA(nn.Module):
+    vlm_input = "camera"  # the batch key the VLM reads its image from
+
     def __init__(self, config: DiffVLAConfig, anchors, normaliser: TrajectoryNormaliser,
                  prompt_vocab_size: int = 64):
         super().__init__()
@@ -506,6 +508,10 @@ class DiffVLA(nn.Module):
         return {"vlm": vlm, "planner": total - vlm, "total": total}
 
     # -- encoding --------------------------------------------------------------------------------
+    def bev_features(self, batch) -> torch.Tensor:
+        """The dense branch's BEV features (B, C, 32, 32) of a batch."""
+        return self.bev_encoder(batch["bev"].float())
+
     def _keep_masks(self, b: int, device, generator):
         cfg = self.config
         keep_vlm, keep_sparse, keep_dense = ((torch.ones if flag else torch.zeros)(b, dtype=torch.bool, device=device)
@@ -533,7 +539,7 @@ class DiffVLA(nn.Module):
 
         seg = None
         if cfg.use_dense:
-            bev_raw = self.bev_encoder(batch["bev"].float())
+            bev_raw = self.bev_features(batch)
             seg = self.seg_head(bev_raw) if with_seg else None
             bev = bev_raw * keep_dense[:, None, None, None].to(bev_raw.dtype)
         else:
@@ -566,7 +572,8 @@ class DiffVLA(nn.Module):
                    ego_status * self.ego_scale]
         ego_tok = self.command_encoder(torch.cat(onehots, dim=-1))
         if cfg.lane_token and cfg.use_sparse:  # read from the map polylines: part of the sparse branch
-            lane = lane_pose(batch["map_points"], batch["map_types"], batch["map_mask"])
+            lane = batch["lane_pose"] if "lane_pose" in batch else lane_pose(batch["map_points"], batch["map_types"],
+                                                                               batch["map_mask"])
             ego_tok = ego_tok + self.lane_encoder(lane * keep_sparse[:, None].to(lane.dtype))
         origin = torch.zeros(b, 1, 2, device=device)
         ego_tok = ego_tok[:, None] + self.ego_bev(sample_bev_features(bev_flat, origin))
@@ -600,7 +607,7 @@ class DiffVLA(nn.Module):
         if not self.config.use_vlm:
             zero = torch.zeros(b, dtype=torch.long, device=device)
             return zero, zero
-        return self.vlm.decide(batch["camera"], batch["prompt"])
+        return self.vlm.decide(batch[self.vlm_input], batch["prompt"])
 
     # -- training --------------------------------------------------------------------------------
     def loss(self, batch, labels, decisions, generator: torch.Generator | None = None, lateral_weight: float = 1.0):
@@ -658,7 +665,7 @@ class DiffVLA(nn.Module):
         cfg = self.config
         if decisions is not None or not cfg.use_vlm or cfg.oracle_decisions or cfg.guidance_margin <= 0:
             return self._decisions(batch, decisions), None
-        logits = self._graph("vlm", self.vlm.decision_logits, batch["camera"], batch["prompt"])
+        logits = self._graph("vlm", self.vlm.decision_logits, batch[self.vlm_input], batch["prompt"])
         top = [torch.topk(part.softmax(-1), 2, dim=-1).values for part in logits]
         strength = torch.stack([(p[:, 0] - p[:, 1]) / cfg.guidance_margin for p in top], dim=-1).clamp(max=1.0)
         return (logits[0].argmax(-1), logits[1].argmax(-1)), strength

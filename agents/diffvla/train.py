@@ -387,6 +387,11 @@ def _shares(labels: np.ndarray, drawn: np.ndarray, classes: tuple[str, ...]) -> 
 
 
 def build_model(config: DiffVLAConfig, anchors: np.ndarray, normaliser: TrajectoryNormaliser) -> DiffVLA:
+    if config.sensors:
+        from simdrive.agents.diffvla.sensor_model import SensorDiffVLA
+
+        return SensorDiffVLA(config, torch.as_tensor(anchors, dtype=torch.float32), normaliser,
+                             prompt_vocab_size=len(PROMPT_VOCAB))
     return DiffVLA(config, torch.as_tensor(anchors, dtype=torch.float32), normaliser,
                    prompt_vocab_size=len(PROMPT_VOCAB))
 

@@ -166,6 +166,35 @@ class MiniVLM(nn.Module):
         return long_logits.argmax(-1), lat_logits.argmax(-1)
 
 
+class CameraVLM(MiniVLM):
+    """The sensor model's mini-VLM: the same encoder, answer decoder and loss, but its image tokens are patches of
+    the front camera images (B, cams, H, W, 3) uint8 (`sensing.SENSOR_CAMERAS`, all prompted together as Senna
+    prompts its multi-view images): a stride-4 and a stride-4 convolution give 16 x 16-pixel patches, each with a
+    learned position per camera."""
+
+    def __init__(self, prompt_vocab_size: int = 64, d_model: int = 96, layers: int = 3, heads: int = 4,
+                 decoder_layers: int = 1, image_size: tuple[int, int, int] = (3, 90, 160),
+                 class_weights: torch.Tensor | None = None):
+        super().__init__(prompt_vocab_size, d_model, layers, heads, decoder_layers, class_weights=class_weights)
+        del self.colour, self.patch_proj, self.patch_pos
+        cams, height, width = image_size
+        self.stem = nn.Sequential(nn.Conv2d(3, 24, 4, stride=4), nn.ReLU(), nn.Conv2d(24, d_model, 4, stride=4))
+        self.grid = (height // 16, width // 16)
+        self.patch_pos = nn.Parameter(torch.randn(cams * self.grid[0] * self.grid[1], d_model) * 0.02)
+
+    def encode(self, images: torch.Tensor, prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """images (B, cams, H, W, 3) uint8, prompt (B, 12) token ids -> (memory (B, patches + 12, d), mask)."""
+        b, cams = images.shape[:2]
+        rgb = images.permute(0, 1, 4, 2, 3).reshape(b * cams, 3, *images.shape[2:4]).float() / 255.0 - 0.5
+        patches = self.stem(rgb)[..., : self.grid[0], : self.grid[1]]  # (B * cams, d, gh, gw)
+        img = patches.flatten(2).transpose(1, 2).reshape(b, -1, patches.shape[1]) + self.patch_pos + self.modality[0]
+        prompt = prompt.long().clamp(0, self.prompt_vocab_size - 1)
+        txt = self.text(prompt) + self.text_pos + self.modality[1]
+        mask = torch.cat([torch.zeros(b, img.shape[1], dtype=torch.bool, device=images.device), prompt == 0], dim=1)
+        memory = self.enc_norm(self.encoder(torch.cat([img, txt], dim=1), src_key_padding_mask=mask))
+        return memory, mask
+
+
 # -- the adapter interface ---------------------------------------------------------------------------
 class VLMAdapter(Protocol):
     """What DiffVLA needs of a VLM: front-view images (H x W x 3 uint8, oldest first) and a prompt -> answer text
