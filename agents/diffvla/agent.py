@@ -100,6 +100,8 @@ class DiffVLAAgent(Agent):
     name = "diffvla"
     inputs = frozenset({"scene"})
     privileged = False
+    variants = VARIANTS  # agent name -> its inference switches
+    oracle = "diffvla_oracle"
 
     def __init__(self, checkpoint_path=None, threads: int = 1, noise: PerceptionNoise | None = None,
                  vlm: VLMAdapter | None = None, **overrides):
@@ -109,10 +111,10 @@ class DiffVLAAgent(Agent):
         torch.set_num_threads(threads)  # eval workers are processes: one thread each
         self.noise = noise if noise is not None and noise.active else None
         self.vlm = vlm
-        self.model, self.config = load_diffvla(checkpoint_path, {**VARIANTS[self.name], **overrides})
+        self.model, self.config = load_diffvla(checkpoint_path, {**self.variants[self.name], **overrides})
         self.model.trace_inference()  # the same plans, faster
         if self.config.oracle_decisions and not self.privileged:
-            raise ValueError("oracle decisions need the privileged agent `diffvla_oracle`")
+            raise ValueError(f"oracle decisions need the privileged agent `{self.oracle}`")
 
     def plan(self, observation: Observation) -> Trajectory:
         return self.plan_batch([observation])[0]
@@ -148,15 +150,20 @@ def guided_choice(snapshots, decisions, candidates: int = 4):
     trajectories, the best-scoring one that does what the decision says (`plan_decisions`: straight on, a
     lane change or a turn to a side); the best-scoring one when none does. (The longitudinal decision acts on
     the speed profile: `model.decision_bounds`.)"""
-    wanted = decisions[1].cpu().numpy()
+    def lateral_of(index, plans):
+        snapshot = snapshots[index]
+        return plan_decisions(plans, snapshot.ego.speed[-1], snapshot.map, snapshot.route, snapshot.ego_pose)[1]
+    return _choice(decisions[1].cpu().numpy(), lateral_of, candidates)
 
+
+def _choice(wanted, lateral_of, candidates: int):
+    """`choose(trajectories, scores)` for `DiffVLA.plan`: per frame, the best-scoring of the `candidates` best
+    trajectories whose `lateral_of(frame index, plans (K, 8, 3))` is the `wanted` lateral decision, else the best."""
     def choose(trajectories, scores):
         chosen = []
-        for index, snapshot in enumerate(snapshots):
+        for index in range(len(wanted)):
             order = torch.argsort(scores[index], descending=True)[:candidates].numpy()
-            _, lateral = plan_decisions(trajectories[index, order].double().numpy(), snapshot.ego.speed[-1],
-                                        snapshot.map, snapshot.route, snapshot.ego_pose)
-            matching = order[lateral == wanted[index]]
+            matching = order[lateral_of(index, trajectories[index, order].double().numpy()) == wanted[index]]
             chosen.append(int(matching[0]) if len(matching) else int(order[0]))
         return np.asarray(chosen)
     return choose
@@ -186,19 +193,15 @@ class DiffVLASensorAgent(DiffVLAAgent):
     name = "diffvla_sensor"
     inputs = frozenset({"cameras", "lidar"})
     sensors = SENSOR_CONFIG
+    variants = SENSOR_VARIANTS
+    oracle = "diffvla_sensor_oracle"
 
     def __init__(self, checkpoint_path=None, threads: int = 1, vlm: VLMAdapter | None = None, **overrides):
-        torch.set_num_threads(threads)
-        self.noise = None
-        self.vlm = vlm
         path = checkpoint_path or checkpoint.shipped("diffvla_sensor")
-        self.model, self.config = load_diffvla(path, {**SENSOR_VARIANTS[self.name], **overrides})
+        super().__init__(path, threads, None, vlm, **overrides)
         if not self.config.sensors:
             raise checkpoint.CheckpointError(f"{path}: field 'config.sensors' is false: a ground-truth DiffVLA "
                                              "checkpoint, not a sensor one")
-        self.model.trace_inference()
-        if self.config.oracle_decisions and not self.privileged:
-            raise ValueError("oracle decisions need the privileged agent `diffvla_sensor_oracle`")
 
     def plan_batch(self, observations: Sequence[Observation]) -> list[Trajectory]:
         arrays = [model_inputs(observation["agent_input"]) for observation in observations]
@@ -220,18 +223,9 @@ class DiffVLASensorAgent(DiffVLAAgent):
 
 def perceived_choice(decoded, decisions, candidates: int = 4):
     """`guided_choice` against the perceived lane (`sensor_model.perceived_lateral`) instead of the lane graph."""
-    wanted = decisions[1].cpu().numpy()
     lanes = decoded["lane_pose"].cpu().numpy()
-
-    def choose(trajectories, scores):
-        chosen = []
-        for index in range(len(wanted)):
-            order = torch.argsort(scores[index], descending=True)[:candidates].numpy()
-            lateral = perceived_lateral(trajectories[index, order].double().numpy(), lanes[index])
-            matching = order[lateral == wanted[index]]
-            chosen.append(int(matching[0]) if len(matching) else int(order[0]))
-        return np.asarray(chosen)
-    return choose
+    return _choice(decisions[1].cpu().numpy(), lambda index, plans: perceived_lateral(plans, lanes[index]),
+                   candidates)
 
 
 def _sensor_variant(name: str, privileged: bool = False) -> type[DiffVLASensorAgent]:

@@ -44,6 +44,7 @@ from .config import (
 )
 from .model import lane_pose
 from .sensing import IMAGE_HEIGHT, IMAGE_WIDTH, LIDAR_CHANNELS, SENSOR_CAMERAS
+from .vlm import camera_batch
 
 LIFT_HEIGHTS = (0.0, 4.45)  # [m] the ground and the lamp heads (simdrive.sensors.scene: head centre 4.45 m)
 IMAGE_CHANNELS = 16
@@ -121,12 +122,6 @@ class CameraEncoder(nn.Module):
         x = F.relu(self.stem(images - 0.5))
         x = F.relu(self.conv1(x)) + x
         return F.relu(self.conv2(x)) + x
-
-
-def camera_batch(images: torch.Tensor) -> torch.Tensor:
-    """(B, cams, H, W, 3) uint8 -> (B * cams, 3, H, W) float in [0, 1]."""
-    b, cams, h, w, _ = images.shape
-    return images.permute(0, 1, 4, 2, 3).reshape(b * cams, 3, h, w).float() / 255.0
 
 
 class SensorBEV(nn.Module):
@@ -397,6 +392,6 @@ def perception_loss(outputs: dict[str, torch.Tensor], truth: dict[str, torch.Ten
 
 
 __all__ = ["AgentHead", "CameraEncoder", "LIFT_HEIGHTS", "LaneHead", "MAP_QUERIES", "MapHead", "Perception",
-           "RASTER_CLASSES", "SensorBEV", "agent_loss", "agent_targets", "camera_batch", "cell_centres",
+           "RASTER_CLASSES", "SensorBEV", "agent_loss", "agent_targets", "cell_centres",
            "decode_agents", "decode_lane", "decode_map", "lane_loss", "lift_matrix", "map_loss", "perception_loss",
            "raster_target"]

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .checkpoint import _json_default
 from .config import BEV_BEHIND, BEV_RESOLUTION, BEV_SIZE, LATERAL, LONGITUDINAL, MAP_TYPES, SEG_CLASSES
 from .dataset import DiffVLADataset
 from .perception import RASTER_CLASSES, decode_agents, decode_map, raster_target
@@ -90,20 +91,10 @@ def held_out_samples(dataset: DiffVLADataset, count: int | None = None, seed: in
     return val
 
 
-def _plain(value):
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
 def write_report(results: dict, out) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(_plain(results), indent=1, allow_nan=True) + "\n")
+    out.write_text(json.dumps(results, indent=1, default=_json_default) + "\n")
     return out
 
 

@@ -23,6 +23,7 @@ from simdrive.sensors.lidar import INTENSITY
 from simdrive.sensors.scene import Semantic
 
 from .config import BEV_BEHIND, BEV_RESOLUTION, BEV_SIZE
+from .features import prompt_text, tokenize
 
 SENSOR_CAMERAS = ("cam_l0", "cam_f0", "cam_r0")
 IMAGE_WIDTH, IMAGE_HEIGHT = 160, 90
@@ -88,8 +89,6 @@ def model_inputs(agent_input) -> dict[str, np.ndarray]:
     """Everything the sensor model reads, from NAVSIM's `AgentInput` alone (`simdrive.sensors.to_agent_input` of
     `SENSOR_CONFIG`'s frames): `SENSOR_SPEC`'s images and LiDAR channels, and the ego status, command and prompt
     in the ground-truth model's layout (features.py; the same numbers, as NAVSIM's ego statuses carry them)."""
-    from .features import prompt_text, tokenize
-
     now, past = agent_input.lidars[-1].lidar_pc, agent_input.lidars[PAST_INDEX].lidar_pc
     if now is None or past is None:
         raise ValueError("the sensor DiffVLA needs the LiDAR of history frames 2 and 3 (SENSOR_CONFIG)")

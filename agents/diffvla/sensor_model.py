@@ -19,6 +19,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from simdrive.frames import wrap_angle
+
 from .config import DiffVLAConfig
 from .features import _lateral
 from .model import DiffVLA
@@ -41,9 +43,7 @@ class SensorDiffVLA(DiffVLA):
         self.perception = Perception(config.bev_channels)
 
     def bev_features(self, batch) -> torch.Tensor:
-        if "bev_features" in batch:  # perceived already (`perceived_batch`)
-            return batch["bev_features"]
-        return self.bev_encoder(batch["lidar"], batch["images"])
+        return batch["bev_features"]  # `_encode` perceives first (`perceived_batch`)
 
     def perceive(self, batch):
         """-> (BEV features (B, C, 32, 32), the heads' raw outputs, their decoded detections)."""
@@ -103,8 +103,7 @@ def perceived_lateral(candidates, lane) -> np.ndarray:
     """LATERAL indices (K,) of what candidate plans (K, 8, 3) do against the perceived lane (`plan_decisions`'s
     lateral rule)."""
     poses = np.asarray(candidates, dtype=np.float64)
-    turn = np.arctan2(np.sin(poses[:, -1, 2]), np.cos(poses[:, -1, 2]))
-    return _lateral(turn, perceived_lane_shifts(lane, poses[:, -1, :2]))
+    return _lateral(wrap_angle(poses[:, -1, 2]), perceived_lane_shifts(lane, poses[:, -1, :2]))
 
 
 __all__ = ["PERCEPTION_WEIGHTS", "SENSOR_KEYS", "SensorDiffVLA", "TRUTH_KEYS", "perceived_lane_shifts",

@@ -55,7 +55,7 @@ class SensorTraining:
         return self.perception_epochs + self.joint_epochs
 
 
-def sensor_model_from(init, anchors=None) -> SensorDiffVLA:
+def sensor_model_from(init) -> SensorDiffVLA:
     """A sensor model whose planner, guidance inputs and segmentation head are the ground-truth checkpoint's
     `init` (every weight of the same name and shape outside NEW_MODULES)."""
     from .agent import load_diffvla  # the agent module imports train's build_model
@@ -132,8 +132,8 @@ def train_sensor(data_dir, out, init, settings: SensorTraining | None = None, th
     val_idx = np.sort(val_idx)
     torch.manual_seed(settings.seed)
     model = sensor_model_from(init)
-    if proceed is not None:
-        earlier = checkpoint.read(proceed, "diffvla")
+    earlier = None if proceed is None else checkpoint.read(proceed, "diffvla")
+    if earlier is not None:
         own = model.state_dict()
         model.load_state_dict({name: value for name, value in earlier["state_dict"].items()
                                if name in own and own[name].shape == value.shape}, strict=False)
@@ -198,8 +198,8 @@ def train_sensor(data_dir, out, init, settings: SensorTraining | None = None, th
     metadata = {
         "commit": _commit(), "init": {"path": str(init), "metadata": checkpoint.read(init, "diffvla")["metadata"].get(
             "final")},
-        "proceed": None if proceed is None else {"path": str(proceed), **{
-            key: checkpoint.read(proceed, "diffvla")["metadata"].get(key) for key in ("settings", "seconds", "curve")}},
+        "proceed": None if earlier is None else {"path": str(proceed), **{
+            key: earlier["metadata"].get(key) for key in ("settings", "seconds", "curve")}},
         "data": {"path": str(data_dir), "samples": len(dataset), "train_samples": int(len(train_idx)),
                  "val_samples": int(len(val_idx)), "label_sources": dataset.meta.get("label_sources")},
         "settings": asdict(settings), "seconds": seconds, "curve": curve, "final": curve[-1]["val"],

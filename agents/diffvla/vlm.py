@@ -112,16 +112,22 @@ class MiniVLM(nn.Module):
         causal = torch.triu(torch.ones(ANSWER_LEN, ANSWER_LEN, dtype=torch.bool), diagonal=1)
         self.register_buffer("causal", causal, persistent=False)
 
-    def encode(self, camera: torch.Tensor, prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """camera (B, 64, 64) palette ids, prompt (B, 12) token ids -> (memory (B, 76, d), padding mask)."""
+    def image_tokens(self, camera: torch.Tensor) -> torch.Tensor:
+        """camera (B, 64, 64) palette ids -> (B, 64, d) patch tokens."""
         b = camera.shape[0]
         p, g = self.patch, CAMERA_SIZE // self.patch
         x = self.colour(camera.long().clamp(0, len(CAMERA_PALETTE) - 1))  # (B, 64, 64, c)
         x = x.reshape(b, g, p, g, p, -1).permute(0, 1, 3, 2, 4, 5).reshape(b, g * g, -1)
-        img = self.patch_proj(x) + self.patch_pos + self.modality[0]
+        return self.patch_proj(x) + self.patch_pos + self.modality[0]
+
+    def encode(self, camera: torch.Tensor, prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """camera (its `image_tokens`' input), prompt (B, 12) token ids -> (memory (B, images + 12, d), padding
+        mask)."""
+        img = self.image_tokens(camera)
+        b = img.shape[0]
         prompt = prompt.long().clamp(0, self.prompt_vocab_size - 1)
         txt = self.text(prompt) + self.text_pos + self.modality[1]
-        mask = torch.cat([torch.zeros(b, g * g, dtype=torch.bool, device=camera.device), prompt == 0], dim=1)
+        mask = torch.cat([torch.zeros(b, img.shape[1], dtype=torch.bool, device=img.device), prompt == 0], dim=1)
         memory = self.enc_norm(self.encoder(torch.cat([img, txt], dim=1), src_key_padding_mask=mask))
         return memory, mask
 
@@ -166,6 +172,12 @@ class MiniVLM(nn.Module):
         return long_logits.argmax(-1), lat_logits.argmax(-1)
 
 
+def camera_batch(images: torch.Tensor) -> torch.Tensor:
+    """(B, cams, H, W, 3) uint8 -> (B * cams, 3, H, W) float in [0, 1]."""
+    b, cams, h, w, _ = images.shape
+    return images.permute(0, 1, 4, 2, 3).reshape(b * cams, 3, h, w).float() / 255.0
+
+
 class CameraVLM(MiniVLM):
     """The sensor model's mini-VLM: the same encoder, answer decoder and loss, but its image tokens are patches of
     the front camera images (B, cams, H, W, 3) uint8 (`sensing.SENSOR_CAMERAS`, all prompted together as Senna
@@ -182,17 +194,11 @@ class CameraVLM(MiniVLM):
         self.grid = (height // 16, width // 16)
         self.patch_pos = nn.Parameter(torch.randn(cams * self.grid[0] * self.grid[1], d_model) * 0.02)
 
-    def encode(self, images: torch.Tensor, prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """images (B, cams, H, W, 3) uint8, prompt (B, 12) token ids -> (memory (B, patches + 12, d), mask)."""
-        b, cams = images.shape[:2]
-        rgb = images.permute(0, 1, 4, 2, 3).reshape(b * cams, 3, *images.shape[2:4]).float() / 255.0 - 0.5
-        patches = self.stem(rgb)[..., : self.grid[0], : self.grid[1]]  # (B * cams, d, gh, gw)
-        img = patches.flatten(2).transpose(1, 2).reshape(b, -1, patches.shape[1]) + self.patch_pos + self.modality[0]
-        prompt = prompt.long().clamp(0, self.prompt_vocab_size - 1)
-        txt = self.text(prompt) + self.text_pos + self.modality[1]
-        mask = torch.cat([torch.zeros(b, img.shape[1], dtype=torch.bool, device=images.device), prompt == 0], dim=1)
-        memory = self.enc_norm(self.encoder(torch.cat([img, txt], dim=1), src_key_padding_mask=mask))
-        return memory, mask
+    def image_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, cams, H, W, 3) uint8 -> (B, cams * patches, d) patch tokens."""
+        patches = self.stem(camera_batch(images) - 0.5)[..., : self.grid[0], : self.grid[1]]  # (B * cams, d, gh, gw)
+        b = images.shape[0]
+        return patches.flatten(2).transpose(1, 2).reshape(b, -1, patches.shape[1]) + self.patch_pos + self.modality[0]
 
 
 # -- the adapter interface ---------------------------------------------------------------------------
