@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test eval bench lint baselines results splits study collect train train-sensor clean
+.PHONY: setup system-deps test eval bench lint baselines results splits study collect train train-sensor clean
 
 setup: $(STAMP)
 
@@ -17,11 +17,22 @@ $(STAMP): pyproject.toml
 	cp simdrive-editable-first.pth "$$($(PY) -c 'import sysconfig; print(sysconfig.get_path("purelib"))')/"
 	touch $(STAMP)
 
-test: setup
+test: setup system-deps
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
-# The main job: the two-stage EPDMS of the shipped DiffVLA checkpoint on navtest-mini (runs/navtest-mini/diffvla).
-eval: setup
+# The cameras render through headless EGL on Mesa's software rasteriser (no GPU): Debian's packages where they are
+# missing and apt can install them (sudo without a password, or root); otherwise a warning, and what needs the
+# cameras says what to install.
+system-deps:
+	@if ! ldconfig -p 2>/dev/null | grep -q libEGL_mesa && command -v apt-get >/dev/null 2>&1; then \
+		sudo=""; [ "$$(id -u)" = 0 ] || sudo="sudo -n"; \
+		{ timeout 600 $$sudo apt-get update -qq && timeout 900 $$sudo apt-get install -y -qq --no-install-recommends \
+			libegl1 libegl-mesa0 libgl1-mesa-dri; } || echo "EGL could not be installed: the cameras will not render"; \
+	fi
+
+# The main job: the two-stage EPDMS of the shipped DiffVLA, which drives from its cameras and LiDAR, on navtest-mini
+# (runs/navtest-mini/diffvla).
+eval: setup system-deps
 	$(VENV)/bin/simdrive eval --agent diffvla --split navtest-mini --workers 2
 
 bench: setup
@@ -35,7 +46,7 @@ bench: setup
 	$(PY) benchmarks/bench_diffvla.py
 	$(PY) benchmarks/bench_sensors.py
 
-BASELINE_AGENTS := constant_velocity human pdm_closed ego_mlp diffvla
+BASELINE_AGENTS := constant_velocity human pdm_closed ego_mlp diffvla diffvla_gt
 
 # After an intended change of scores: re-evaluate navtest-mini under both protocols and rewrite the committed
 # baselines (a two-stage and a closed-loop-long row per agent).
@@ -55,14 +66,16 @@ splits: setup
 		$(VENV)/bin/simdrive curate $$split --workers 2 --out scenarios/splits/$$split.toml || exit 1; \
 	done
 
-RESULT_AGENTS := $(BASELINE_AGENTS) diffvla_no_vlm diffvla_dense_only diffvla_sparse_only diffvla_no_decel diffvla_oracle
+RESULT_AGENTS := $(BASELINE_AGENTS) diffvla_no_vlm diffvla_dense_only diffvla_sparse_only diffvla_oracle \
+	diffvla_gt_no_vlm diffvla_gt_dense_only diffvla_gt_sparse_only diffvla_gt_no_decel diffvla_gt_oracle
 # navtest, navhard: test splits; navlong: the closed-loop one; navfresh: fresh seeds for reporting a final model
 # once (never for choosing anything). navholdout chose between DAgger rounds: a validation split, not reported here.
 RESULT_SPLITS := navtest navhard navlong navfresh
 
 # docs/results.md's runs: every agent on every result split under both protocols (runs/<split>/<agent> and
 # runs/<split>-closed-loop/<agent>, resumable), the leaderboards (runs/leaderboard-<split>) and diffvla against
-# pdm_closed scene by scene under each protocol (runs/compare-<split>[-closed-loop]).
+# pdm_closed and against diffvla_gt scene by scene under each protocol (runs/compare-<split>[-closed-loop],
+# runs/compare-gt-<split>[-closed-loop]).
 results: setup
 	for split in $(RESULT_SPLITS); do \
 		for agent in $(RESULT_AGENTS); do \
@@ -77,6 +90,10 @@ results: setup
 			--out runs/compare-$$split || exit 1; \
 		$(VENV)/bin/simdrive leaderboard --compare runs/$$split-closed-loop/diffvla runs/$$split-closed-loop/pdm_closed \
 			--out runs/compare-$$split-closed-loop || exit 1; \
+		$(VENV)/bin/simdrive leaderboard --compare runs/$$split/diffvla runs/$$split/diffvla_gt \
+			--out runs/compare-gt-$$split || exit 1; \
+		$(VENV)/bin/simdrive leaderboard --compare runs/$$split-closed-loop/diffvla runs/$$split-closed-loop/diffvla_gt \
+			--out runs/compare-gt-$$split-closed-loop || exit 1; \
 	done
 
 # Pseudo-simulation against the closed loop (docs/evaluation.md, "The pseudo-vs-closed study"): every study agent
@@ -96,8 +113,8 @@ $(DATA)/meta.json: | setup
 $(SENSOR_DATA)/meta.json: | setup
 	$(VENV)/bin/simdrive collect --split navtrain --out $(SENSOR_DATA) --workers 2 --sensors
 
-# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: ego_mlp, DiffVLA's
-# three stages (runs/train/diffvla-base.pt), then DAgger rounds on top (runs/train/dagger/: the model drives navtrain
+# Rebuild the shipped checkpoints (agents/diffvla/weights/, with their metadata JSON) from scratch: ego_mlp, DiffVLA on
+# ground truth (diffvla_gt): its three stages (runs/train/diffvla-base.pt), then DAgger rounds on top (runs/train/dagger/: the model drives navtrain
 # closed-loop-long, PDM-Closed labels the states it reaches, stage 3 on the aggregate; the round with the best
 # closed-loop EPDMS on navholdout goes on), then rounds aimed at the families it fails (the best on navholdout and
 # navholdout-long is shipped). About 110 min + 35 min a round on 2 cores; an interrupted `make train`
@@ -113,20 +130,29 @@ train: setup collect $(TRAIN)/diffvla-base.pt
 		--scenes 600 --extra-split navtrain-long --extra-scenes 150 --epochs 1 --out $(TRAIN)/dagger-best.pt
 	$(VENV)/bin/simdrive dagger --data $(DATA) --init $(TRAIN)/dagger-best.pt --root $(TRAIN)/dagger-aimed --rounds 2 \
 		--scenes 600 --extra-split navtrain-long --extra-scenes 150 --epochs 1 --validation navholdout navholdout-long \
-		--families $(AIMED_FAMILIES) --prior $(TRAIN)/dagger/round[0-9]/ $(TRAIN)/dagger/round[0-9]-*/ --out agents/diffvla/weights/diffvla.pt
+		--families $(AIMED_FAMILIES) --prior $(TRAIN)/dagger/round[0-9]/ $(TRAIN)/dagger/round[0-9]-*/ --out agents/diffvla/weights/diffvla_gt.pt
 	$(MAKE) train-sensor
+$(TRAIN)/diffvla-base.pt: $(DATA)/meta.json | setup
+	$(VENV)/bin/simdrive train diffvla_gt --data $(DATA) --threads 2 --out $@
 
-# The sensor DiffVLA on top of the shipped ground-truth one (its planner's start): perception and VLM for an epoch,
-# then everything together; then an epoch of everything with the lane head (added after the first run: the shipped
-# model was made so; agents/diffvla/train_sensor.py, docs/diffvla.md "The sensor model"). About 30 + 20 min on
-# 2 cores; each run resumes from its last saved step when interrupted.
+# The sensor DiffVLA (diffvla) on top of the shipped ground-truth one (its planner's start): perception and VLM for an
+# epoch, then everything together (stage1); then runs of one more epoch of everything, each going on from the one
+# before (--proceed: a new warm-up and cosine schedule each), the last shipped. The shipped model was made so, its
+# first run before the lane head existed (agents/diffvla/train_sensor.py, docs/diffvla.md "The sensor model").
+# About 30 min, then 20-25 min a run, on 2 cores; each run resumes from its last saved step when interrupted and
+# is skipped once made.
 SENSOR_TRAIN := runs/train/sensor
-SENSOR_ARGS := --data $(SENSOR_DATA) --init agents/diffvla/weights/diffvla.pt --threads 2
+SENSOR_ARGS := --data $(SENSOR_DATA) --init agents/diffvla/weights/diffvla_gt.pt --threads 2
+SENSOR_RUNS := 2 3 4
 train-sensor: setup $(SENSOR_DATA)/meta.json
-	test -f $(SENSOR_TRAIN)/stage1.pt || $(VENV)/bin/simdrive train diffvla_sensor $(SENSOR_ARGS) \
+	test -f $(SENSOR_TRAIN)/stage1.pt || $(VENV)/bin/simdrive train diffvla $(SENSOR_ARGS) \
 		--perception-epochs 1 --joint-epochs 1 --out $(SENSOR_TRAIN)/stage1.pt
-	$(VENV)/bin/simdrive train diffvla_sensor $(SENSOR_ARGS) --perception-epochs 0 --joint-epochs 1 \
-		--proceed $(SENSOR_TRAIN)/stage1.pt --out agents/diffvla/weights/diffvla_sensor.pt
+	for k in $(SENSOR_RUNS); do \
+		test -f $(SENSOR_TRAIN)/stage$$k.pt || $(VENV)/bin/simdrive train diffvla $(SENSOR_ARGS) --perception-epochs 0 \
+			--joint-epochs 1 --proceed $(SENSOR_TRAIN)/stage$$((k - 1)).pt --out $(SENSOR_TRAIN)/stage$$k.pt || exit 1; \
+	done
+	last=$(SENSOR_TRAIN)/stage$(lastword $(SENSOR_RUNS)); cp $$last.pt agents/diffvla/weights/diffvla.pt && \
+		cp $$last.json agents/diffvla/weights/diffvla.json
 
 lint: setup
 	$(VENV)/bin/ruff check simdrive agents metrics scenarios tests benchmarks

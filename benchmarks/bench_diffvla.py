@@ -1,6 +1,6 @@
-"""Time DiffVLA's inference: features per frame, one plan at batch 1 on one thread (2 DDIM steps, VLM
-included; traced, as the agent runs it, and eager) and batched throughput; then the sensor DiffVLA's whole agent
-call (its inputs from NAVSIM's AgentInput, perception, VLM, planner) with the rendering timed apart.
+"""Time DiffVLA on ground truth (diffvla_gt): features per frame, one plan at batch 1 on one thread (2 DDIM steps,
+VLM included; traced, as the agent runs it, and eager) and batched throughput; then the sensor DiffVLA's (diffvla)
+whole agent call (its inputs from NAVSIM's AgentInput, perception, VLM, planner) with the rendering timed apart.
 
 Run: python benchmarks/bench_diffvla.py [--repeat N] [--checkpoint PATH] [--sensor-checkpoint PATH]. Prints
 milliseconds (median and best) and plans per second. No assertions: this is a measurement.

@@ -301,16 +301,17 @@ def _cmd_train(args) -> int:
     from simdrive.agents.diffvla.config import DiffVLAConfig
 
     out = args.out or shipped(args.model)
+    args.data = args.data or ("data/navtrain-sensors" if args.model == "diffvla" else "data/navtrain")
     if args.model == "ego_mlp":
         from simdrive.agents.diffvla.train import train_ego_mlp
 
         path = train_ego_mlp(args.data, out, seed=args.seed, threads=args.threads)
-    elif args.model == "diffvla_sensor":
+    elif args.model == "diffvla":  # the sensor model
         from simdrive.agents.diffvla.train_sensor import SensorTraining, train_sensor
 
         changes = {name: getattr(args, name) for name in ("perception_epochs", "joint_epochs")
                    if getattr(args, name) is not None}
-        path = train_sensor(args.data, out, args.init or shipped("diffvla"),
+        path = train_sensor(args.data, out, args.init or shipped("diffvla_gt"),
                             SensorTraining(seed=args.seed, **changes), threads=args.threads, proceed=args.proceed)
     else:
         from simdrive.agents.diffvla.train import train_diffvla
@@ -345,7 +346,7 @@ def _cmd_perception(args) -> int:
         write_report,
     )
 
-    model, config = load_diffvla(args.checkpoint or shipped("diffvla_sensor"))
+    model, config = load_diffvla(args.checkpoint or shipped("diffvla"))
     if not config.sensors:
         print(f"simdrive perception: error: {args.checkpoint}: not a sensor DiffVLA checkpoint", file=sys.stderr)
         return 2
@@ -358,7 +359,7 @@ def _cmd_perception(args) -> int:
           f"(AP@2m {agents['ap'][2.0]:.3f}, ATE {agents['ate']:.2f} m, AVE {agents['ave']:.2f} m/s), "
           f"map mAP {elements['map']:.3f}, seg IoU {results['segmentation']['mean']:.3f}, "
           f"raster IoU {results['raster']['mean']:.3f} -> {args.out}")
-    print(json.dumps(results["vlm"]))
+    print(json.dumps({"lane": results["lane"], "vlm": results["vlm"]}))
     if args.plot:
         for k, index in enumerate(samples[:: max(1, len(samples) // max(1, args.plots))][: args.plots]):
             print(plot_detections(model, dataset, int(index), Path(args.plot).with_name(
@@ -555,9 +556,11 @@ def build_parser() -> argparse.ArgumentParser:
                                      "about 130 kB a sample)")
     collect_parser.set_defaults(func=_cmd_collect)
 
-    train = commands.add_parser("train", help="train DiffVLA or the ego-status MLP on a collected dataset")
-    train.add_argument("model", choices=("diffvla", "ego_mlp", "diffvla_sensor"))
-    train.add_argument("--data", default="data/navtrain", help="dataset folder from `simdrive collect`")
+    train = commands.add_parser("train", help="train DiffVLA (from sensors: diffvla; on ground truth: diffvla_gt) or "
+                                "the ego-status MLP on a collected dataset")
+    train.add_argument("model", choices=("diffvla", "diffvla_gt", "ego_mlp"))
+    train.add_argument("--data", default=None, help="dataset folder from `simdrive collect` (default: "
+                       "data/navtrain-sensors for diffvla, data/navtrain otherwise)")
     train.add_argument("--out", default=None, help="checkpoint path (default: the shipped one in the package)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -566,13 +569,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--guidance-epochs", type=int, default=None, help="stage 3 epochs (0: none; with --init, "
                        "its stage 3 is kept: --relabel --guidance-epochs 0 retrains the VLM alone)")
     train.add_argument("--init", default=None, help="a DiffVLA checkpoint trained on this data: keep its stages 1 "
-                       "and 2 and run stage 3 (guidance) on top of it; for diffvla_sensor: the ground-truth "
-                       "checkpoint its planner starts from (default: the shipped diffvla)")
-    train.add_argument("--perception-epochs", type=int, default=None, help="diffvla_sensor: epochs of perception "
+                       "and 2 and run stage 3 (guidance) on top of it; for diffvla: the ground-truth checkpoint "
+                       "its planner starts from (default: the shipped diffvla_gt)")
+    train.add_argument("--perception-epochs", type=int, default=None, help="diffvla: epochs of perception "
                        "and VLM alone (default 1)")
-    train.add_argument("--joint-epochs", type=int, default=None, help="diffvla_sensor: epochs of everything "
+    train.add_argument("--joint-epochs", type=int, default=None, help="diffvla: epochs of everything "
                        "together (default 3)")
-    train.add_argument("--proceed", default=None, help="diffvla_sensor: go on from this earlier sensor checkpoint "
+    train.add_argument("--proceed", default=None, help="diffvla: go on from this earlier sensor checkpoint "
                        "(trained on top of the same --init)")
     train.add_argument("--relabel", action="store_true", help="with --init: the decision labels were made anew on "
                        "the same samples; train stage 1 (the VLM) again before stage 3")
@@ -589,7 +592,7 @@ def build_parser() -> argparse.ArgumentParser:
     perception.add_argument("--checkpoint", default=None, help="sensor checkpoint (default: the shipped one)")
     perception.add_argument("--data", default="data/navtrain-sensors", help="sensor collection (collect --sensors)")
     perception.add_argument("--samples", type=_positive_int, default=None, help="at most N held-out samples")
-    perception.add_argument("--out", default="runs/perception/diffvla_sensor.json", help="report (JSON)")
+    perception.add_argument("--out", default="runs/perception/diffvla.json", help="report (JSON)")
     perception.add_argument("--plot", default=None, help="also draw detections over the cameras: PNG path stem")
     perception.add_argument("--plots", type=_positive_int, default=3, help="how many samples to draw")
     perception.set_defaults(func=_cmd_perception)

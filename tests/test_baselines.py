@@ -12,9 +12,14 @@ from simdrive.report.leaderboard import write_leaderboard
 from simdrive.report.regress import regress_main
 
 BASELINE = os.path.join(os.path.dirname(__file__), "baselines", "navtest-mini.csv")
-AGENTS = ("constant_velocity", "human", "pdm_closed", "ego_mlp", "diffvla")  # as `make baselines`
+AGENTS = ("constant_velocity", "human", "pdm_closed", "ego_mlp", "diffvla", "diffvla_gt")  # as `make baselines`
 SEQUENTIAL = ("constant_velocity", "human", "pdm_closed")  # re-run one frame at a time: the same bytes
 TOLERANCE = "1e-4"  # identical code gives identical scores; this only absorbs float noise across machines
+# The sensor diffvla sees camera images that Mesa's llvmpipe renders with the host's vector instructions: on another
+# CPU a colour may round the other way and move a plan by a hair, enough to tip a frame's pass / fail sub-metric
+# (one frame of navtest-mini moves a score by up to about 0.01). A broken perception costs tens of points.
+RENDERED = ("diffvla",)
+RENDERED_TOLERANCE = "0.02"
 
 
 def test_navtest_mini_scores_match_the_committed_baselines(tmp_path, capsys):
@@ -27,10 +32,12 @@ def test_navtest_mini_scores_match_the_committed_baselines(tmp_path, capsys):
             summary = run_eval(agent, "navtest-mini", protocol, out=out, workers=2, cache_root=str(tmp_path / "cache"))
             assert summary.invalid == 0
             runs.append(summary.out)
-    write_leaderboard(runs, str(tmp_path / "leaderboard"), allow_mixed=True)
-    code = regress_main(["--baseline", BASELINE, "--candidate", str(tmp_path / "leaderboard.csv"),
-                         "--tolerance", TOLERANCE])
-    assert code == 0, capsys.readouterr().out
+    for name, tolerance, kept in (("exact", TOLERANCE, lambda run: run.name.split("-")[0] not in RENDERED),
+                                  ("rendered", RENDERED_TOLERANCE, lambda run: run.name.split("-")[0] in RENDERED)):
+        write_leaderboard([run for run in runs if kept(run)], str(tmp_path / name), allow_mixed=True)
+        code = regress_main(["--baseline", BASELINE, "--candidate", str(tmp_path / f"{name}.csv"), "--only-candidate",
+                             "--tolerance", tolerance])
+        assert code == 0, capsys.readouterr().out
     # The batched frames (the default) against one world at a time: byte-identical reports, the same scene files
     # (but for their timings).
     sequential = dataclasses.replace(settings, frames="sequential")

@@ -25,7 +25,7 @@ from simdrive.scenarios import split_scenes
 from simdrive.world import World
 from tests.test_diffvla_train import TINY
 
-SHIPPED = str(checkpoint.shipped("diffvla"))
+SHIPPED = str(checkpoint.shipped("diffvla_gt"))
 
 
 @pytest.fixture(scope="module")

@@ -120,7 +120,7 @@ def test_other_anchors_are_refused(tiny, tmp_path):
 
 
 def test_the_shipped_checkpoints_load_weights_only_with_their_metadata():
-    for kind in ("diffvla", "ego_mlp"):
+    for kind in ("diffvla_gt", "ego_mlp"):
         path = checkpoint.shipped(kind)
         assert path.stat().st_size < 20e6
         payload = torch.load(path, map_location="cpu", weights_only=True)
@@ -129,7 +129,7 @@ def test_the_shipped_checkpoints_load_weights_only_with_their_metadata():
         assert meta["data"]["label_sources"]["pdm_closed"]["samples"] > 0  # trained with recovery samples
         curve = meta["curve"] if kind == "ego_mlp" else meta["planner"]["curve"]
         assert curve[-1]["val_ade"] < curve[0]["val_ade"]  # it learned
-    meta = torch.load(checkpoint.shipped("diffvla"), weights_only=True)["metadata"]
+    meta = torch.load(checkpoint.shipped("diffvla_gt"), weights_only=True)["metadata"]
     assert set(meta["vlm"]["val_f1"]["lateral"]) == {"STRAIGHT", "LEFT_CHANGE", "RIGHT_CHANGE", "LEFT_TURN",
                                                      "RIGHT_TURN"}
 
@@ -139,10 +139,10 @@ def test_every_variant_and_ego_mlp_is_registered():
     for name in [*VARIANT_CLASSES, "ego_mlp"]:
         agent = load_agent(name)
         assert agent.name == name
-    assert load_agent("diffvla_sparse_only").config.use_dense is False
-    assert load_agent("diffvla_dense_only").config.use_sparse is False
-    assert load_agent("diffvla_no_decel").config.decelerate == 1.0
-    assert load_agent("diffvla_no_decel").config.smooth_speed is False
+    assert load_agent("diffvla_gt_sparse_only").config.use_dense is False
+    assert load_agent("diffvla_gt_dense_only").config.use_sparse is False
+    assert load_agent("diffvla_gt_no_decel").config.decelerate == 1.0
+    assert load_agent("diffvla_gt_no_decel").config.smooth_speed is False
 
 
 def test_the_shipped_diffvla_drives_two_scenes_closed_loop():
@@ -192,7 +192,7 @@ def test_oracle_decisions_are_the_labels_on_the_log_and_ignore_the_egos_offset_f
 
 
 def test_the_oracle_alone_is_privileged():
-    others = [cls for name, cls in VARIANT_CLASSES.items() if name != "diffvla_oracle"]
+    others = [cls for name, cls in VARIANT_CLASSES.items() if name != "diffvla_gt_oracle"]
     assert DiffVLAOracle.privileged and not any(cls.privileged for cls in others)
     assert not EgoMLPAgent.privileged
 
@@ -292,13 +292,13 @@ def test_forcing_a_decision_changes_the_shipped_plan_as_it_should(scene_snapshot
     from simdrive.agents.diffvla.agent import _stack, guided_choice
     from simdrive.agents.diffvla.config import LONGITUDINAL
 
-    agent = load_agent("diffvla")
+    agent = load_agent("diffvla_gt")
     snapshot = scene_snapshots[1]  # t = 2 s, driving
     batch = _stack([features_from_snapshot(snapshot)])
     lateral = agent.model.decide(batch)[1]
     ends, last_speed = {}, {}
     for name in (*LONGITUDINAL, "ACCELERATE guided"):
-        model = load_agent("diffvla", guide_accelerate=True).model if name.endswith("guided") else agent.model
+        model = load_agent("diffvla_gt", guide_accelerate=True).model if name.endswith("guided") else agent.model
         decisions = (torch.tensor([LONGITUDINAL.index(name.split()[0])]), lateral)
         plan = model.plan(batch, decisions, choose=guided_choice([snapshot], decisions))[0].double().numpy()
         ends[name] = np.hypot(*np.diff(np.r_[[[0.0, 0.0]], plan[:, :2]], axis=0).T).sum()
@@ -308,7 +308,7 @@ def test_forcing_a_decision_changes_the_shipped_plan_as_it_should(scene_snapshot
     assert ends["STOP"] < 0.75 * ends["KEEP"] and ends["STOP"] < ends["DECELERATE"] < ends["KEEP"]
     # unguided, ACCELERATE reaches the plan through the command encoder only; guided, its bound adds metres
     assert ends["ACCELERATE guided"] > max(ends["KEEP"], ends["ACCELERATE"]) + 1.0
-    unguided = load_agent("diffvla", guided_choice=False).model.plan(batch, (torch.tensor([0]), lateral))
+    unguided = load_agent("diffvla_gt", guided_choice=False).model.plan(batch, (torch.tensor([0]), lateral))
     keep = agent.model.plan(batch, (torch.tensor([0]), lateral))
     torch.testing.assert_close(keep, unguided)  # KEEP never overrules the planner's own profile
 
@@ -320,7 +320,7 @@ def test_forcing_a_lane_change_moves_the_plan_to_that_side(scene_snapshots):
     from simdrive.agents.diffvla.agent import _stack, guided_choice
     from simdrive.agents.diffvla.config import LATERAL
 
-    agent = load_agent("diffvla")
+    agent = load_agent("diffvla_gt")
     snapshot = scene_snapshots[1]  # t = 2 s on a highway
     batch = _stack([features_from_snapshot(snapshot)])
     longitudinal = agent.model.decide(batch)[0]
@@ -351,16 +351,16 @@ def test_guidance_strength_follows_the_vlms_margin(scene_snapshots, monkeypatch)
     by the margin or more as the answer itself, and one in between in between: an answer that changes between
     two frames no longer jumps the plan."""
     snapshot = scene_snapshots[1]  # t = 2 s, driving
-    observation = [agent_observation(snapshot, load_agent("diffvla"))]
+    observation = [agent_observation(snapshot, load_agent("diffvla_gt"))]
     margin = 0.4
     plans = {}
     for label, answer_margin in (("none", 0.0), ("half", margin / 2), ("full", margin)):
-        agent = load_agent("diffvla", guidance_margin=margin)
+        agent = load_agent("diffvla_gt", guidance_margin=margin)
         _answer(monkeypatch, agent, "STOP", "STRAIGHT", answer_margin)
         plans[label] = agent.plan_batch(observation)[0].poses
-    no_vlm = load_agent("diffvla_no_vlm").plan_batch(observation)[0].poses
+    no_vlm = load_agent("diffvla_gt_no_vlm").plan_batch(observation)[0].poses
     np.testing.assert_allclose(plans["none"], no_vlm, atol=1e-5)
-    hard = load_agent("diffvla", guidance_margin=0.0)  # every answer at full strength
+    hard = load_agent("diffvla_gt", guidance_margin=0.0)  # every answer at full strength
     _answer(monkeypatch, hard, "STOP", "STRAIGHT", 0.01)
     np.testing.assert_allclose(plans["full"], hard.plan_batch(observation)[0].poses, atol=1e-5)
     length = {k: np.hypot(*np.diff(np.r_[[[0.0, 0.0]], v[:, :2]], axis=0).T).sum() for k, v in plans.items()}

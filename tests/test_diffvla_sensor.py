@@ -24,7 +24,11 @@ from simdrive.agents.diffvla.perception import (
     map_loss,
 )
 from simdrive.agents.diffvla.sensing import LIDAR_CHANNELS, SENSOR_CAMERAS, lidar_bev, model_inputs, sensor_inputs
-from simdrive.agents.diffvla.sensor_model import perceived_lane_shifts
+from simdrive.agents.diffvla.sensor_model import (
+    footprint_corners,
+    on_perceived_road,
+    perceived_lane_shifts,
+)
 from simdrive.agents.diffvla.train import train_diffvla
 from simdrive.agents.diffvla.train_sensor import SensorTraining, train_sensor
 from simdrive.scenarios import split_scenes
@@ -187,6 +191,21 @@ def test_lane_shifts_are_read_across_the_perceived_lanes_direction():
     np.testing.assert_allclose(perceived_lane_shifts(np.zeros(6), ends), ends[:, 1])  # nothing: the ego's heading
 
 
+def test_lane_errors_are_in_metres_and_radians_over_the_samples_where_both_found_a_lane():
+    from simdrive.agents.diffvla.perception_eval import lane_errors
+
+    # `lane_pose` units: centerline offset x 0.5, route offset x 0.25, headings x 5
+    truth = np.array([[0.5, 0.5, 1, 1.0, 0.0, 1], [0.0, 0.0, 1, 0.0, 0.0, 1], [0.0, 0.0, 0, 0.0, 0.0, 0]])
+    predicted = np.array([[0.6, 0.5, 1, 1.0, 0.1, 1], [0.1, 0.25, 1, 0.0, 0.0, 0], [0.3, 0.0, 1, 0.0, 0.0, 0]])
+    errors = lane_errors(predicted, truth)
+    centerline, route = errors["centerline"], errors["route"]
+    assert centerline["samples"] == 2 and centerline["found"] == 1.0  # the third sample has no true lane
+    assert centerline["offset_median"] == pytest.approx(0.2)  # 0.1 / 0.5 m in both
+    assert centerline["heading_median"] == pytest.approx(0.025)  # 0 and 0.25 / 5 rad
+    assert route["samples"] == 1 and route["found"] == 0.5  # found in one of the two with a true route
+    assert route["offset_median"] == pytest.approx(0.0) and route["heading_median"] == pytest.approx(0.02)
+
+
 def test_the_lane_head_decodes_found_flags_and_its_loss_vanishes_on_the_truth():
     raw = torch.tensor([[0.4, 0.5, 3.0, -0.2, 0.1, -3.0]])
     decoded = decode_lane(raw)
@@ -195,6 +214,86 @@ def test_the_lane_head_decodes_found_flags_and_its_loss_vanishes_on_the_truth():
     sure = torch.tensor([[0.4, 0.5, 20.0, 5.0, 9.0, -20.0]])  # offsets / headings of a missing route do not count
     assert float(lane_loss(sure, truth)) < 1e-6
     assert float(lane_loss(sure + torch.tensor([[0.3, 0, 0, 0, 0, 0]]), truth)) == pytest.approx(0.15, abs=1e-5)
+
+
+def _plan(y_end: float, heading: float = 0.0) -> np.ndarray:
+    """(8, 3) poses 5 m apart to x = 40 m, moving linearly to `y_end`."""
+    x = np.linspace(5.0, 40.0, 8)
+    return np.column_stack([x, y_end * x / 40.0, np.full(8, heading)])
+
+
+def test_the_footprint_is_the_ego_box_around_its_centre_ahead_of_the_rear_axle():
+    from simdrive.frames import EGO_LENGTH, EGO_WIDTH, box_corners, center_from_rear_axle
+
+    poses = torch.tensor([[[3.0, -1.0, 0.4], [10.0, 2.0, -1.2]]], dtype=torch.float64)
+    corners = footprint_corners(poses)[0].reshape(2, 4, 2).numpy()
+    for pose, mine in zip(poses[0].numpy(), corners, strict=True):
+        centre = center_from_rear_axle(pose[None, :2], pose[None, 2])
+        theirs = box_corners(centre, pose[None, 2], EGO_LENGTH, EGO_WIDTH)[0]
+        assert sorted(map(tuple, np.round(mine, 9))) == sorted(map(tuple, np.round(theirs, 9)))
+
+
+def test_a_plan_is_admissible_only_while_its_footprint_stays_on_the_perceived_road():
+    drivable = torch.zeros(1, 32, 32)
+    drivable[0, :, 14:18] = 1.0  # columns 14..17: y from +4 m to -4 m (2 m cells, column 0 at y = +32 m)
+    plans = torch.tensor(np.stack([_plan(0.0), _plan(1.0), _plan(4.0), _plan(-8.0)]))[None]
+    np.testing.assert_array_equal(on_perceived_road(drivable, plans).numpy(), [[True, True, False, False]])
+    turned = torch.tensor(np.stack([_plan(2.5), _plan(2.5, heading=0.6)]))[None]  # the same path, turned across
+    np.testing.assert_array_equal(on_perceived_road(drivable, turned).numpy(), [[True, False]])
+    assert on_perceived_road(drivable, plans, floor=0.0).all()
+    # beyond the window (48 m) the road goes on along the lane: the drift to y = +4.5 m at 80 m is caught
+    drifting = torch.tensor(np.stack([_plan(0.0) * [2.0, 1, 1], _plan(8.0) * [2.0, 1, 1] - [0, 3.5, 0]]))[None]
+    assert on_perceived_road(drivable, drifting[:, 1:, :4]).all()  # its first 20 m stay on the road
+    np.testing.assert_array_equal(on_perceived_road(drivable, drifting).numpy(), [[True, False]])
+    # a lane turning 0.1 rad to the right: the straight plan leaves it beyond the window, the turning one follows it
+    turning = np.column_stack([_plan(0.0)[:, 0] * 2.0, -0.1 * _plan(0.0)[:, 0] * 2.0, np.full(8, -0.1)])
+    both = torch.tensor(np.stack([_plan(0.0) * [2.0, 1, 1], turning]))[None]
+    right = torch.zeros(1, 32, 32)
+    right[0, :, 14:23] = 1.0  # y from +4 m to -14 m in the window: room for the turning lane up to 48 m
+    np.testing.assert_array_equal(on_perceived_road(right, both, heading=torch.tensor([-0.1])).numpy(),
+                                  [[False, True]])
+
+
+def test_rejected_candidates_rank_below_every_admissible_one(truth_checkpoint):
+    model, _ = load_diffvla(truth_checkpoint, {"guided_choice": False})
+    features = features_from_snapshot(_snapshot())
+    batch = {key: torch.from_numpy(np.asarray(value)[None]) for key, value in features.items()}
+    seen = {}
+
+    def reject_the_best_two(candidates):
+        keep = torch.ones(candidates.shape[:2], dtype=torch.bool)
+        keep[0, seen["order"][:2]] = False
+        return keep
+
+    def spy(candidates, scores):
+        seen["order"] = torch.argsort(scores[0], descending=True)
+        return scores.argmax(-1)
+
+    model.plan(batch, choose=spy)  # the unfiltered order
+    order = seen["order"]
+    filtered = model.plan(batch, choose=spy, admissible=reject_the_best_two)
+    assert torch.equal(seen["order"][:-2], order[2:])  # the two rejected are last, the others keep their order
+    assert torch.equal(seen["order"][-2:], order[:2])
+    nothing = model.plan(batch, choose=spy, admissible=lambda c: torch.zeros(c.shape[:2], dtype=torch.bool))
+    assert torch.equal(seen["order"], order)  # none admissible: the order stands
+    assert not torch.equal(filtered, nothing)
+
+
+def test_the_shipped_diffvla_is_the_sensor_model_and_diffvla_gt_the_ground_truth_one():
+    from simdrive.agents.diffvla.sensor_model import DRIVABLE_FLOOR, SensorDiffVLA
+    from simdrive.agents.registry import load_agent
+
+    path = checkpoint.shipped("diffvla")
+    assert path.stat().st_size <= 30e6
+    agent = load_agent("diffvla")
+    assert isinstance(agent.model, SensorDiffVLA) and agent.config.sensors
+    assert agent.inputs == {"cameras", "lidar"} and not agent.privileged
+    assert agent.config.drivable_floor == DRIVABLE_FLOOR
+    meta = torch.load(path, map_location="cpu", weights_only=True)["metadata"]
+    assert meta["data"]["samples"] > meta["data"]["train_samples"] > 0 and meta["commit"]
+    assert meta["init"]["metadata"]  # the ground-truth checkpoint its planner started from
+    truth = load_agent("diffvla_gt")
+    assert not truth.config.sensors and truth.inputs == {"scene"}
 
 
 # -- training and the agent -----------------------------------------------------------------------------------

@@ -136,7 +136,7 @@ def test_stage_three_grows_a_lane_token_onto_a_checkpoint_without_one(data, tmp_
 
 
 def test_all_three_stages_equal_stage_three_on_top_of_the_saved_stage_two(data, tmp_path):
-    # `make train` and `simdrive train diffvla --init <its stages 1 and 2>` give the same model
+    # `make train` and `simdrive train diffvla_gt --init <its stages 1 and 2>` give the same model
     whole = train_diffvla(data, tmp_path / "whole.pt", TINY, threads=1, progress=False)
     stage_two = train_diffvla(data, tmp_path / "two.pt", TINY.replace(guidance_epochs=0), threads=1, progress=False)
     on_top = train_diffvla(data, tmp_path / "three.pt", TINY, threads=1, progress=False, init=stage_two)

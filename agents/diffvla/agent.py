@@ -6,6 +6,7 @@ features; only the oracle variant is privileged, to derive ground-truth decision
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -13,7 +14,14 @@ import numpy as np
 import torch
 from simdrive.agents.base import Agent, Observation
 from simdrive.agents.diffvla import checkpoint
-from simdrive.agents.diffvla.config import BATCH_SPEC, CAMERA_PALETTE, SENSOR_VARIANTS, VARIANTS, DiffVLAConfig
+from simdrive.agents.diffvla.config import (
+    BATCH_SPEC,
+    CAMERA_PALETTE,
+    SEG_CLASSES,
+    SENSOR_VARIANTS,
+    VARIANTS,
+    DiffVLAConfig,
+)
 from simdrive.agents.diffvla.ego_mlp import EgoStatusMLP
 from simdrive.agents.diffvla.features import (
     PROMPT_VOCAB,
@@ -27,7 +35,13 @@ from simdrive.agents.diffvla.features import (
     prompt_text,
 )
 from simdrive.agents.diffvla.sensing import SENSOR_CONFIG, model_inputs
-from simdrive.agents.diffvla.sensor_model import SENSOR_KEYS, perceived_lateral
+from simdrive.agents.diffvla.sensor_model import (
+    DRIVABLE_FLOOR,
+    SENSOR_KEYS,
+    on_perceived_road,
+    perceived_lane_heading,
+    perceived_lateral,
+)
 from simdrive.agents.diffvla.vlm import VLMAdapter, parse_answer
 from simdrive.agents.diffvla.vocab import TrajectoryNormaliser
 
@@ -37,7 +51,7 @@ from simdrive.types import PLAN_DT, Trajectory
 # Inference switches that one trained model may run with; everything else must match the checkpoint.
 INFERENCE_SWITCHES = ("use_vlm", "use_sparse", "use_dense", "oracle_decisions", "decelerate", "smooth_speed",
                       "smooth_path", "guided_choice", "guidance_margin", "guide_accelerate",
-                      "guided_candidates")
+                      "guided_candidates", "drivable_floor")
 
 
 def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConfig | None = None):
@@ -45,7 +59,7 @@ def load_diffvla(path=None, overrides: dict | None = None, expected: DiffVLAConf
     the caller needs. Anything that does not fit is a `CheckpointError` naming the file and field."""
     from simdrive.agents.diffvla.train import build_model  # training code pulls sklearn; only needed here
 
-    path = Path(path or checkpoint.shipped("diffvla"))
+    path = Path(path or checkpoint.shipped("diffvla_gt"))
     payload = checkpoint.read(path, "diffvla")
     stored = payload["config"]
     if expected is not None:
@@ -95,13 +109,15 @@ def _stack(features: list[dict]) -> dict[str, torch.Tensor]:
 
 
 class DiffVLAAgent(Agent):
-    """`diffvla` and its variants (`VARIANTS`: one trained model, components switched off at inference)."""
+    """`diffvla_gt`, DiffVLA on ground truth (the scene snapshot less the human's future: the upper bound of what
+    perception costs the sensor `diffvla`), and its variants (`VARIANTS`: one trained model, components switched
+    off at inference)."""
 
-    name = "diffvla"
+    name = "diffvla_gt"
     inputs = frozenset({"scene"})
     privileged = False
     variants = VARIANTS  # agent name -> its inference switches
-    oracle = "diffvla_oracle"
+    oracle = "diffvla_gt_oracle"
 
     def __init__(self, checkpoint_path=None, threads: int = 1, noise: PerceptionNoise | None = None,
                  vlm: VLMAdapter | None = None, **overrides):
@@ -173,32 +189,32 @@ def _variant(name: str, privileged: bool = False) -> type[DiffVLAAgent]:
     return type(f"DiffVLA_{name}", (DiffVLAAgent,), {"name": name, "privileged": privileged, "__module__": __name__})
 
 
-DiffVLANoVLM = _variant("diffvla_no_vlm")
-DiffVLADenseOnly = _variant("diffvla_dense_only")
-DiffVLASparseOnly = _variant("diffvla_sparse_only")
-DiffVLANoDecel = _variant("diffvla_no_decel")
-DiffVLAOracle = _variant("diffvla_oracle", privileged=True)
-VARIANT_CLASSES = {"diffvla": DiffVLAAgent, "diffvla_no_vlm": DiffVLANoVLM, "diffvla_dense_only": DiffVLADenseOnly,
-                   "diffvla_sparse_only": DiffVLASparseOnly, "diffvla_no_decel": DiffVLANoDecel,
-                   "diffvla_oracle": DiffVLAOracle}
+DiffVLANoVLM = _variant("diffvla_gt_no_vlm")
+DiffVLADenseOnly = _variant("diffvla_gt_dense_only")
+DiffVLASparseOnly = _variant("diffvla_gt_sparse_only")
+DiffVLANoDecel = _variant("diffvla_gt_no_decel")
+DiffVLAOracle = _variant("diffvla_gt_oracle", privileged=True)
+VARIANT_CLASSES = {"diffvla_gt": DiffVLAAgent, "diffvla_gt_no_vlm": DiffVLANoVLM,
+                   "diffvla_gt_dense_only": DiffVLADenseOnly, "diffvla_gt_sparse_only": DiffVLASparseOnly,
+                   "diffvla_gt_no_decel": DiffVLANoDecel, "diffvla_gt_oracle": DiffVLAOracle}
 assert set(VARIANT_CLASSES) == set(VARIANTS)
 
 
 class DiffVLASensorAgent(DiffVLAAgent):
-    """The sensor DiffVLA (sensor_model.py) and its variants (`SENSOR_VARIANTS`): it reads NAVSIM's `AgentInput`
-    (the three front cameras at 160 x 90 and the LiDAR of now and 0.5 s ago, `sensing.SENSOR_CONFIG`; the ego
-    statuses and the driving command) and nothing else. Only the oracle variant also gets the scene, for the
+    """`diffvla`, the sensor DiffVLA (sensor_model.py), and its variants (`SENSOR_VARIANTS`): it reads NAVSIM's
+    `AgentInput` (the three front cameras at 160 x 90 and the LiDAR of now and 0.5 s ago, `sensing.SENSOR_CONFIG`;
+    the ego statuses and the driving command) and nothing else. Only the oracle variant also gets the scene, for the
     ground-truth decisions of the human's future."""
 
-    name = "diffvla_sensor"
+    name = "diffvla"
     inputs = frozenset({"cameras", "lidar"})
     sensors = SENSOR_CONFIG
     variants = SENSOR_VARIANTS
-    oracle = "diffvla_sensor_oracle"
+    oracle = "diffvla_oracle"
 
     def __init__(self, checkpoint_path=None, threads: int = 1, vlm: VLMAdapter | None = None, **overrides):
-        path = checkpoint_path or checkpoint.shipped("diffvla_sensor")
-        super().__init__(path, threads, None, vlm, **overrides)
+        path = checkpoint_path or checkpoint.shipped("diffvla")
+        super().__init__(path, threads, None, vlm, **{"drivable_floor": DRIVABLE_FLOOR, **overrides})
         if not self.config.sensors:
             raise checkpoint.CheckpointError(f"{path}: field 'config.sensors' is false: a ground-truth DiffVLA "
                                              "checkpoint, not a sensor one")
@@ -217,7 +233,14 @@ class DiffVLASensorAgent(DiffVLAAgent):
             perceived = self.model.perceived_batch(batch, bev, decoded)
             decisions, strength = self.model.decide_with_strength(batch, decisions)
             choose = perceived_choice(decoded, decisions, self.config.guided_candidates) if self.model.guided else None
-            poses = self.model.plan(perceived, decisions, choose=choose, strength=strength)
+            admissible = None
+            if self.config.drivable_floor > 0:  # never a plan off the road it sees, where it has another
+                drivable = torch.sigmoid(self.model.seg_head(bev)[:, SEG_CLASSES.index("drivable")])
+                headings = [perceived_lane_heading(lane) for lane in decoded["lane_pose"].numpy()]
+                heading = torch.tensor([0.0 if h is None else h for h in headings])
+                admissible = functools.partial(on_perceived_road, drivable, heading=heading,
+                                               floor=self.config.drivable_floor)
+            poses = self.model.plan(perceived, decisions, choose=choose, strength=strength, admissible=admissible)
         return [Trajectory(p) for p in poses.double().numpy()]
 
 
@@ -234,14 +257,13 @@ def _sensor_variant(name: str, privileged: bool = False) -> type[DiffVLASensorAg
                                                                  "inputs": frozenset(inputs), "__module__": __name__})
 
 
-DiffVLASensorNoVLM = _sensor_variant("diffvla_sensor_no_vlm")
-DiffVLASensorDenseOnly = _sensor_variant("diffvla_sensor_dense_only")
-DiffVLASensorSparseOnly = _sensor_variant("diffvla_sensor_sparse_only")
-DiffVLASensorOracle = _sensor_variant("diffvla_sensor_oracle", privileged=True)
-SENSOR_VARIANT_CLASSES = {"diffvla_sensor": DiffVLASensorAgent, "diffvla_sensor_no_vlm": DiffVLASensorNoVLM,
-                          "diffvla_sensor_dense_only": DiffVLASensorDenseOnly,
-                          "diffvla_sensor_sparse_only": DiffVLASensorSparseOnly,
-                          "diffvla_sensor_oracle": DiffVLASensorOracle}
+DiffVLASensorNoVLM = _sensor_variant("diffvla_no_vlm")
+DiffVLASensorDenseOnly = _sensor_variant("diffvla_dense_only")
+DiffVLASensorSparseOnly = _sensor_variant("diffvla_sparse_only")
+DiffVLASensorOracle = _sensor_variant("diffvla_oracle", privileged=True)
+SENSOR_VARIANT_CLASSES = {"diffvla": DiffVLASensorAgent, "diffvla_no_vlm": DiffVLASensorNoVLM,
+                          "diffvla_dense_only": DiffVLASensorDenseOnly, "diffvla_sparse_only": DiffVLASensorSparseOnly,
+                          "diffvla_oracle": DiffVLASensorOracle}
 assert set(SENSOR_VARIANT_CLASSES) == set(SENSOR_VARIANTS)
 
 

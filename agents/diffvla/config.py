@@ -111,6 +111,9 @@ class DiffVLAConfig:
     smooth_path: bool = True  # re-distribution: positions smoothed, headings turned half way (`model.smooth_path`)
     guided_choice: bool = True  # the plan is the best-scoring anchor trajectory that does what the decisions say
     guided_candidates: int = 4  # ... among the planner's best-scoring few (never an implausible one)
+    # the sensor model: plans with a footprint corner where its seg head's drivable probability is below this rank
+    # last (`sensor_model.on_perceived_road`); 0 admits every plan
+    drivable_floor: float = 0.0
     # the VLM's answers steer with strength min(1, probability margin over the runner-up / this); 0: always full
     guidance_margin: float = 0.3
     guide_accelerate: bool = False  # ACCELERATE also raises the speed profile's lower bound (else braking only)
@@ -158,19 +161,19 @@ class DiffVLAConfig:
 
 # Inference-time variants of one trained model: agent name -> config overrides.
 VARIANTS = {
-    "diffvla": {},
-    "diffvla_no_vlm": {"use_vlm": False},
-    "diffvla_dense_only": {"use_sparse": False},
-    "diffvla_sparse_only": {"use_dense": False},
-    "diffvla_no_decel": {"decelerate": 1.0, "smooth_speed": False, "smooth_path": False},  # no re-distribution at all
-    "diffvla_oracle": {"oracle_decisions": True},
+    "diffvla_gt": {},
+    "diffvla_gt_no_vlm": {"use_vlm": False},
+    "diffvla_gt_dense_only": {"use_sparse": False},
+    "diffvla_gt_sparse_only": {"use_dense": False},
+    "diffvla_gt_no_decel": {"decelerate": 1.0, "smooth_speed": False, "smooth_path": False},  # no re-distribution
+    "diffvla_gt_oracle": {"oracle_decisions": True},
 }
 
 # The sensor model's variants (sensor_model.py): the same inference switches on the sensor checkpoint.
 SENSOR_VARIANTS = {
-    "diffvla_sensor": {},
-    "diffvla_sensor_no_vlm": {"use_vlm": False},
-    "diffvla_sensor_dense_only": {"use_sparse": False},
-    "diffvla_sensor_sparse_only": {"use_dense": False},
-    "diffvla_sensor_oracle": {"oracle_decisions": True},
+    "diffvla": {},
+    "diffvla_no_vlm": {"use_vlm": False},
+    "diffvla_dense_only": {"use_sparse": False},
+    "diffvla_sparse_only": {"use_dense": False},
+    "diffvla_oracle": {"oracle_decisions": True},
 }

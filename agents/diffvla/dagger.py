@@ -187,7 +187,7 @@ def validate(checkpoint_path, splits, out_dir, workers: int = 2) -> dict:
     parts = []
     for k, split in enumerate(names):
         out = Path(out_dir) if k == 0 else Path(out_dir).with_name(f"{Path(out_dir).name}-{split}")
-        summary = run_eval("diffvla", split, EvalSettings(protocol="closed-loop-long"), out=out, workers=workers,
+        summary = run_eval("diffvla_gt", split, EvalSettings(protocol="closed-loop-long"), out=out, workers=workers,
                            resume=True, agent_args={"checkpoint_path": str(checkpoint_path)})
         episode = episode_values(read_run(summary.out))["episode_score"]  # an invalid scene counts 0
         parts.append({"split": split, "epdms": round(float(summary.combined), 4),

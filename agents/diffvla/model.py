@@ -686,14 +686,16 @@ class DiffVLA(nn.Module):
 
     @torch.inference_mode()
     def plan(self, batch, decisions=None, generator: torch.Generator | None = None, choose=None,
-             strength=None) -> torch.Tensor:
+             strength=None, admissible=None) -> torch.Tensor:
         """Plan (B, 8, 3) (x, y, heading) in metres / radians, ego frame. Deterministic by default (the
         inference noise comes from a generator seeded with config.seed unless one is given, the same for every
         sample of the batch). `choose(candidates (B, K, 8, 3), scores (B, K)) -> (B,)` picks each plan among the
         K anchors' trajectories (default: the best-scoring one). `strength` (B, 2) in [0, 1]: how strongly the
         longitudinal and lateral decisions steer (`decide_with_strength`, which also gives it without
         `decisions`); at s the decision's one-hot enters scaled by s, the chosen trajectory lies the share s
-        of the way from the best-scoring one, and the speed profile the share s from the unbounded one."""
+        of the way from the best-scoring one, and the speed profile the share s from the unbounded one.
+        `admissible(candidates (B, K, 8, 3)) -> (B, K) bool`: candidates it rejects rank below every other (where
+        it leaves any), for the choice and as the best-scoring one alike."""
         was_training = self.training
         if was_training:  # switching every module's mode costs about a tenth of a batch-1 plan: only when needed
             self.eval()
@@ -709,6 +711,10 @@ class DiffVLA(nn.Module):
             cls, poses = self._graph(("denoise", keys), functools.partial(self._denoise, keys), noise, decisions[0],
                                      decisions[1], strength, *(batch[key] for key in keys))
             rows = torch.arange(b, device=poses.device)
+            if admissible is not None:
+                keep = torch.as_tensor(admissible(self.normaliser.denormalise(poses)), device=cls.device)
+                keep = keep | ~keep.any(-1, keepdim=True)  # none admissible: all stay
+                cls = torch.where(keep, cls, cls - 1e4)  # below every admissible one, their order kept
             if choose is None:
                 chosen = cls.argmax(-1)
             else:

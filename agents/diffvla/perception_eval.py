@@ -6,6 +6,8 @@ the camera ring.
   heading and velocity errors (`perception_metrics.detection_ap`), over the true agents inside the BEV window;
 - map elements: MapTR's Chamfer AP per element type at 0.5 / 1.0 / 1.5 m (`perception_metrics.chamfer_ap`);
 - BEV segmentation IoU of the seg head (SEG_CLASSES) and the raster head (RASTER_CLASSES) at probability 0.5;
+- the ego's lane (the lane head): the error of its offset [m] and heading [rad] against the nearest centerline
+  heading the ego's way and the route, where both have one, and how often it finds one when there is one;
 - the VLM's decisions: accuracy against the labels.
 """
 
@@ -20,7 +22,8 @@ import torch
 from .checkpoint import _json_default
 from .config import BEV_BEHIND, BEV_RESOLUTION, BEV_SIZE, LATERAL, LONGITUDINAL, MAP_TYPES, SEG_CLASSES
 from .dataset import DiffVLADataset
-from .perception import RASTER_CLASSES, decode_agents, decode_map, raster_target
+from .model import lane_pose
+from .perception import RASTER_CLASSES, decode_agents, decode_lane, decode_map, raster_target
 from .perception_metrics import chamfer_ap, detection_ap, segmentation_iou
 from .sensor_model import SENSOR_KEYS, TRUTH_KEYS
 from .train_sensor import LABEL_KEYS
@@ -28,6 +31,28 @@ from .train_sensor import LABEL_KEYS
 SCORE_FLOOR = 0.05  # detections and elements down to this score enter the AP curves
 X_RANGE = (-BEV_BEHIND, BEV_SIZE * BEV_RESOLUTION - BEV_BEHIND)
 Y_RANGE = (-BEV_SIZE * BEV_RESOLUTION / 2, BEV_SIZE * BEV_RESOLUTION / 2)
+
+
+_LANE_UNITS = {"centerline": (0, 0.5), "route": (3, 0.25)}  # lane_pose's column and offset scale per kind
+
+
+def lane_errors(predicted: np.ndarray, truth: np.ndarray) -> dict:
+    """The lane head's `lane_pose` features (N, 6) against the true ones: per kind, the median and 90th
+    percentile of the offset error [m] and the heading error [rad] where both found a lane, and the share of the
+    samples with a true lane in which the head found one."""
+    out = {}
+    for kind, (column, scale) in _LANE_UNITS.items():
+        both = (predicted[:, column + 2] > 0.5) & (truth[:, column + 2] > 0.5)
+        offset = np.abs(predicted[both, column] - truth[both, column]) / scale
+        heading = np.abs(predicted[both, column + 1] - truth[both, column + 1]) / 5.0
+        present = truth[:, column + 2] > 0.5
+        out[kind] = {"offset_median": float(np.median(offset)) if both.any() else float("nan"),
+                     "offset_p90": float(np.quantile(offset, 0.9)) if both.any() else float("nan"),
+                     "heading_median": float(np.median(heading)) if both.any() else float("nan"),
+                     "heading_p90": float(np.quantile(heading, 0.9)) if both.any() else float("nan"),
+                     "found": float((predicted[present, column + 2] > 0.5).mean()) if present.any() else float("nan"),
+                     "samples": int(both.sum())}
+    return out
 
 
 def _true_agents(rows: np.ndarray) -> np.ndarray:
@@ -44,7 +69,7 @@ def evaluate_perception(model, dataset: DiffVLADataset, indices, batch: int = 64
     model.eval()
     detections, truths, map_predictions, map_truths = [], [], [], []
     seg_pred, seg_true, raster_pred, raster_true = [], [], [], []
-    decided, labelled = [], []
+    decided, labelled, lanes, true_lanes = [], [], [], []
     for start in range(0, len(indices), batch):
         chunk = np.asarray(indices[start:start + batch])
         inputs, labels = dataset.batch(chunk, keys=SENSOR_KEYS + TRUTH_KEYS, label_keys=LABEL_KEYS)
@@ -67,6 +92,8 @@ def evaluate_perception(model, dataset: DiffVLADataset, indices, batch: int = 64
         seg_true.append(labels["seg"] > 0.5)
         raster_pred.append(torch.sigmoid(outputs["raster"]).numpy() > 0.5)
         raster_true.append(raster_target(tensors["bev"]).numpy() > 0.5)
+        lanes.append(decode_lane(outputs["lane"]).numpy())
+        true_lanes.append(lane_pose(tensors["map_points"], tensors["map_types"], tensors["map_mask"]).numpy())
         long_idx, lat_idx = model.vlm.decide(tensors["images"], tensors["prompt"])
         decided.append(np.stack([long_idx.numpy(), lat_idx.numpy()], axis=1))
         labelled.append(np.stack([labels["longitudinal"], labels["lateral"]], axis=1))
@@ -77,6 +104,7 @@ def evaluate_perception(model, dataset: DiffVLADataset, indices, batch: int = 64
         "map": chamfer_ap(map_predictions, map_truths, dict(enumerate(MAP_TYPES))),
         "segmentation": segmentation_iou(np.concatenate(seg_pred), np.concatenate(seg_true), list(SEG_CLASSES)),
         "raster": segmentation_iou(np.concatenate(raster_pred), np.concatenate(raster_true), list(RASTER_CLASSES)),
+        "lane": lane_errors(np.concatenate(lanes), np.concatenate(true_lanes)),
         "vlm": {"longitudinal_accuracy": float((decided[:, 0] == labelled[:, 0]).mean()),
                 "lateral_accuracy": float((decided[:, 1] == labelled[:, 1]).mean()),
                 "longitudinal_classes": list(LONGITUDINAL), "lateral_classes": list(LATERAL)},

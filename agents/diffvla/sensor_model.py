@@ -19,11 +19,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from simdrive.frames import wrap_angle
+from simdrive.frames import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER, wrap_angle
 
-from .config import DiffVLAConfig
+from .config import BEV_BEHIND, BEV_RESOLUTION, BEV_SIZE, DiffVLAConfig
 from .features import _lateral
-from .model import DiffVLA
+from .model import DiffVLA, sample_bev
 from .perception import Perception, SensorBEV, perception_loss
 from .vlm import CameraVLM
 
@@ -84,17 +84,56 @@ class SensorDiffVLA(DiffVLA):
         return total, out
 
 
+DRIVABLE_FLOOR = 0.5  # the perceived drivable probability every footprint corner of an admissible plan keeps
+
+
+def footprint_corners(poses: torch.Tensor) -> torch.Tensor:
+    """(..., 8, 3) rear-axle poses -> (..., 8 * 4, 2) the ego box's corners at each pose."""
+    c, s = poses[..., 2].cos(), poses[..., 2].sin()
+    centre = poses[..., :2] + REAR_AXLE_TO_CENTER * torch.stack([c, s], dim=-1)
+    corners = []
+    for along, across in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
+        dx, dy = along * EGO_LENGTH / 2, across * EGO_WIDTH / 2
+        corners.append(centre + torch.stack([c * dx - s * dy, s * dx + c * dy], dim=-1))
+    return torch.stack(corners, dim=-2).flatten(-3, -2)
+
+
+def on_perceived_road(drivable: torch.Tensor, candidates: torch.Tensor, heading: torch.Tensor | None = None,
+                      floor: float = DRIVABLE_FLOOR) -> torch.Tensor:
+    """(B, K) bool: which candidate plans (B, K, 8, 3) keep every footprint corner where the seg head's drivable
+    probability (B, 32, 32) is at least `floor` (bilinear between its 2 m cells). Beyond the BEV window's far
+    edge (a highway plan's last 2 s) the road is taken to go on straight along the perceived lane's `heading`
+    (B,) [rad] (default: the ego's): a corner there is tried where it meets the window's last row moving back
+    along the lane. Corners beside or behind the window pass."""
+    b, k = candidates.shape[:2]
+    corners = footprint_corners(candidates.float()).reshape(b, -1, 2)
+    x, y = corners[..., 0], corners[..., 1]
+    far = BEV_SIZE * BEV_RESOLUTION - BEV_BEHIND - BEV_RESOLUTION * 4 / 2  # the last 2 m row's centre
+    if heading is not None:
+        y = y - (x - far).clamp(min=0.0) * torch.tan(heading.float().clamp(-1.0, 1.0))[:, None]
+    x = x.clamp(max=far)
+    probability = sample_bev(drivable[:, None].float(), torch.stack([x, y], dim=-1))[..., 0]
+    seen = (x > -BEV_BEHIND) & (x <= far) & (y.abs() < BEV_SIZE * BEV_RESOLUTION / 2)
+    return ((probability >= floor) | ~seen).reshape(b, k, -1).all(-1)
+
+
+def perceived_lane_heading(lane) -> float | None:
+    """[rad] the perceived lane's direction from `lane_pose` features (6,): the centerline's, else the route's,
+    else None."""
+    if lane[2] > 0.5:
+        return float(lane[1]) / 5.0
+    if lane[5] > 0.5:
+        return float(lane[4]) / 5.0
+    return None
+
+
 def perceived_lane_shifts(lane, ends) -> np.ndarray:
     """[m] (K,) how far plan endpoints (K, 2) end left of where the ego is in its own lane, as `lane_shifts` but
     against the perceived lane (`lane_pose` features (6,) from the lane head): its centerline taken straight
     from where the ego is, in its perceived direction (else the route's; else the ego's own heading line)."""
     ends = np.atleast_2d(np.asarray(ends, dtype=np.float64))
-    lane = np.asarray(lane, dtype=np.float64)
-    if lane[2] > 0.5:
-        heading = lane[1] / 5.0
-    elif lane[5] > 0.5:
-        heading = lane[4] / 5.0
-    else:
+    heading = perceived_lane_heading(np.asarray(lane, dtype=np.float64))
+    if heading is None:
         return ends[:, 1].copy()
     return -np.sin(heading) * ends[:, 0] + np.cos(heading) * ends[:, 1]  # across the lane's direction
 
@@ -106,5 +145,6 @@ def perceived_lateral(candidates, lane) -> np.ndarray:
     return _lateral(wrap_angle(poses[:, -1, 2]), perceived_lane_shifts(lane, poses[:, -1, :2]))
 
 
-__all__ = ["PERCEPTION_WEIGHTS", "SENSOR_KEYS", "SensorDiffVLA", "TRUTH_KEYS", "perceived_lane_shifts",
-           "perceived_lateral"]
+__all__ = ["DRIVABLE_FLOOR", "PERCEPTION_WEIGHTS", "SENSOR_KEYS", "SensorDiffVLA", "TRUTH_KEYS",
+           "footprint_corners", "on_perceived_road", "perceived_lane_heading",
+           "perceived_lane_shifts", "perceived_lateral"]

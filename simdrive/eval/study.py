@@ -34,10 +34,11 @@ from simdrive.metrics.aggregate import SIGMA2
 
 log = logging.getLogger(__name__)
 
-# 12 agents across the quality range: the baselines, DiffVLA and three variants, the human degraded four ways
-# (its plans cost nothing, where PDM-Closed's degraded versions would cost as much as PDM-Closed four times over)
-STUDY_AGENTS = ("constant_velocity", "ego_mlp", "human", "pdm_closed", "diffvla", "diffvla_no_vlm",
-                "diffvla_no_decel", "diffvla_oracle", "human_noisy", "human_delayed", "human_slow",
+# 12 agents across the quality range: the baselines, DiffVLA on ground truth and three variants, the human
+# degraded four ways (its plans cost nothing, where PDM-Closed's degraded versions would cost as much as PDM-Closed
+# four times over)
+STUDY_AGENTS = ("constant_velocity", "ego_mlp", "human", "pdm_closed", "diffvla_gt", "diffvla_gt_no_vlm",
+                "diffvla_gt_no_decel", "diffvla_gt_oracle", "human_noisy", "human_delayed", "human_slow",
                 "human_left_bias")
 PSEUDO, CLOSED = "two-stage", "closed-loop-long"
 PREDICTORS = ("two_stage", "stage_one", "ade", "fde")  # the pseudo-simulation, then the open-loop metrics
