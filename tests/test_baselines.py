@@ -5,11 +5,13 @@ change of scores)."""
 import dataclasses
 import json
 import os
+import warnings
 
 from simdrive.eval.runner import build_cache, run_eval
 from simdrive.eval.settings import EvalSettings
 from simdrive.report.leaderboard import write_leaderboard
 from simdrive.report.regress import regress_main
+from simdrive.sensors.camera import available
 
 BASELINE = os.path.join(os.path.dirname(__file__), "baselines", "navtest-mini.csv")
 AGENTS = ("constant_velocity", "human", "pdm_closed", "ego_mlp", "diffvla", "diffvla_gt")  # as `make baselines`
@@ -23,17 +25,23 @@ RENDERED_TOLERANCE = "0.02"
 
 
 def test_navtest_mini_scores_match_the_committed_baselines(tmp_path, capsys):
+    rendered, why = available()  # the sensor agent's rows need the cameras (EGL): checked where they render
+    agents = AGENTS if rendered else tuple(agent for agent in AGENTS if agent not in RENDERED)
+    if not rendered:
+        warnings.warn(f"navtest-mini baselines: {', '.join(RENDERED)} not checked: {why}", stacklevel=1)
     settings = EvalSettings()
     build_cache("navtest-mini", settings, cache_root=str(tmp_path / "cache"), workers=2)
     runs = []
     closed_loop = dataclasses.replace(settings, protocol="closed-loop-long")
-    for agent in AGENTS:  # a two-stage and a closed-loop-long row each, as `make baselines`
+    for agent in agents:  # a two-stage and a closed-loop-long row each, as `make baselines`
         for protocol, out in ((settings, tmp_path / agent), (closed_loop, tmp_path / f"{agent}-closed-loop")):
             summary = run_eval(agent, "navtest-mini", protocol, out=out, workers=2, cache_root=str(tmp_path / "cache"))
             assert summary.invalid == 0
             runs.append(summary.out)
     for name, tolerance, kept in (("exact", TOLERANCE, lambda run: run.name.split("-")[0] not in RENDERED),
                                   ("rendered", RENDERED_TOLERANCE, lambda run: run.name.split("-")[0] in RENDERED)):
+        if not any(kept(run) for run in runs):
+            continue
         write_leaderboard([run for run in runs if kept(run)], str(tmp_path / name), allow_mixed=True)
         code = regress_main(["--baseline", BASELINE, "--candidate", str(tmp_path / f"{name}.csv"), "--only-candidate",
                              "--tolerance", tolerance])
