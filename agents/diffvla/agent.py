@@ -185,8 +185,12 @@ def _choice(wanted, lateral_of, candidates: int):
     return choose
 
 
-def _variant(name: str, privileged: bool = False) -> type[DiffVLAAgent]:
-    return type(f"DiffVLA_{name}", (DiffVLAAgent,), {"name": name, "privileged": privileged, "__module__": __name__})
+def _variant(name: str, privileged: bool = False, base: type[DiffVLAAgent] | None = None) -> type[DiffVLAAgent]:
+    """A variant class of `base` (default `DiffVLAAgent`) named `name`; a privileged one also gets the scene."""
+    base = base or DiffVLAAgent
+    inputs = frozenset(base.inputs | ({"scene"} if privileged else set()))
+    return type(f"{base.__name__.removesuffix('Agent')}_{name}", (base,),
+                {"name": name, "privileged": privileged, "inputs": inputs, "__module__": __name__})
 
 
 DiffVLANoVLM = _variant("diffvla_gt_no_vlm")
@@ -251,16 +255,10 @@ def perceived_choice(decoded, decisions, candidates: int = 4):
                    candidates)
 
 
-def _sensor_variant(name: str, privileged: bool = False) -> type[DiffVLASensorAgent]:
-    inputs = DiffVLASensorAgent.inputs | ({"scene"} if privileged else set())
-    return type(f"DiffVLASensor_{name}", (DiffVLASensorAgent,), {"name": name, "privileged": privileged,
-                                                                 "inputs": frozenset(inputs), "__module__": __name__})
-
-
-DiffVLASensorNoVLM = _sensor_variant("diffvla_no_vlm")
-DiffVLASensorDenseOnly = _sensor_variant("diffvla_dense_only")
-DiffVLASensorSparseOnly = _sensor_variant("diffvla_sparse_only")
-DiffVLASensorOracle = _sensor_variant("diffvla_oracle", privileged=True)
+DiffVLASensorNoVLM = _variant("diffvla_no_vlm", base=DiffVLASensorAgent)
+DiffVLASensorDenseOnly = _variant("diffvla_dense_only", base=DiffVLASensorAgent)
+DiffVLASensorSparseOnly = _variant("diffvla_sparse_only", base=DiffVLASensorAgent)
+DiffVLASensorOracle = _variant("diffvla_oracle", privileged=True, base=DiffVLASensorAgent)
 SENSOR_VARIANT_CLASSES = {"diffvla": DiffVLASensorAgent, "diffvla_no_vlm": DiffVLASensorNoVLM,
                           "diffvla_dense_only": DiffVLASensorDenseOnly, "diffvla_sparse_only": DiffVLASensorSparseOnly,
                           "diffvla_oracle": DiffVLASensorOracle}

@@ -270,6 +270,12 @@ def sample_bev_features(bev, xy: torch.Tensor) -> torch.Tensor:
     return sample_bev_flat(flat, b, h, w, xy)
 
 
+# `lane_pose`'s units: per kind, its first column and the scale of its offset [1 / m]; headings [rad] x 5
+LANE_COLUMNS = {"centerline": 0, "route": 3}
+LANE_OFFSET_SCALE = {"centerline": 0.5, "route": 0.25}
+LANE_HEADING_SCALE = 5.0
+
+
 def lane_pose(map_points, map_types, map_mask, max_heading: float = 0.8) -> torch.Tensor:
     """Where the ego (the origin) stands against the lanes of its map input: (B, 6) = for the nearest centerline
     segment heading the ego's way (within `max_heading` rad) and for the nearest route segment, the ego's signed
@@ -288,13 +294,14 @@ def lane_pose(map_points, map_types, map_mask, max_heading: float = 0.8) -> torc
     heading = torch.atan2(along[..., 1], along[..., 0])
     usable = map_mask.bool()[..., None] & (length2 > 1e-6) & (heading.abs() < max_heading)
     features = []
-    for kind, clip, scale in ((_CENTERLINE, 4.0, 0.5), (_ROUTE, 8.0, 0.25)):
+    for kind, clip, scale in ((_CENTERLINE, 4.0, LANE_OFFSET_SCALE["centerline"]),
+                              (_ROUTE, 8.0, LANE_OFFSET_SCALE["route"])):
         chosen = usable & (map_types.long() == kind)[..., None]
         score = torch.where(chosen, distance2, torch.full_like(distance2, 1e9)).flatten(1)
         best = score.argmin(-1, keepdim=True)
         valid = (score.gather(1, best) < 1e8).float()
         features += [offset.flatten(1).gather(1, best).clamp(-clip, clip) * scale * valid,
-                     heading.flatten(1).gather(1, best) * 5.0 * valid, valid]
+                     heading.flatten(1).gather(1, best) * LANE_HEADING_SCALE * valid, valid]
     return torch.cat(features, dim=-1)
 
 

@@ -22,7 +22,7 @@ import torch
 from .checkpoint import _json_default
 from .config import BEV_BEHIND, BEV_RESOLUTION, BEV_SIZE, LATERAL, LONGITUDINAL, MAP_TYPES, SEG_CLASSES
 from .dataset import DiffVLADataset
-from .model import lane_pose
+from .model import LANE_COLUMNS, LANE_HEADING_SCALE, LANE_OFFSET_SCALE, lane_pose
 from .perception import RASTER_CLASSES, decode_agents, decode_lane, decode_map, raster_target
 from .perception_metrics import chamfer_ap, detection_ap, segmentation_iou
 from .sensor_model import SENSOR_KEYS, TRUTH_KEYS
@@ -33,18 +33,16 @@ X_RANGE = (-BEV_BEHIND, BEV_SIZE * BEV_RESOLUTION - BEV_BEHIND)
 Y_RANGE = (-BEV_SIZE * BEV_RESOLUTION / 2, BEV_SIZE * BEV_RESOLUTION / 2)
 
 
-_LANE_UNITS = {"centerline": (0, 0.5), "route": (3, 0.25)}  # lane_pose's column and offset scale per kind
-
-
 def lane_errors(predicted: np.ndarray, truth: np.ndarray) -> dict:
     """The lane head's `lane_pose` features (N, 6) against the true ones: per kind, the median and 90th
     percentile of the offset error [m] and the heading error [rad] where both found a lane, and the share of the
     samples with a true lane in which the head found one."""
     out = {}
-    for kind, (column, scale) in _LANE_UNITS.items():
+    for kind, column in LANE_COLUMNS.items():
+        scale = LANE_OFFSET_SCALE[kind]
         both = (predicted[:, column + 2] > 0.5) & (truth[:, column + 2] > 0.5)
         offset = np.abs(predicted[both, column] - truth[both, column]) / scale
-        heading = np.abs(predicted[both, column + 1] - truth[both, column + 1]) / 5.0
+        heading = np.abs(predicted[both, column + 1] - truth[both, column + 1]) / LANE_HEADING_SCALE
         present = truth[:, column + 2] > 0.5
         out[kind] = {"offset_median": float(np.median(offset)) if both.any() else float("nan"),
                      "offset_p90": float(np.quantile(offset, 0.9)) if both.any() else float("nan"),

@@ -23,7 +23,7 @@ from simdrive.frames import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER, wrap_ang
 
 from .config import BEV_BEHIND, BEV_RESOLUTION, BEV_SIZE, DiffVLAConfig
 from .features import _lateral
-from .model import DiffVLA, sample_bev
+from .model import LANE_COLUMNS, LANE_HEADING_SCALE, DiffVLA, sample_bev
 from .perception import Perception, SensorBEV, perception_loss
 from .vlm import CameraVLM
 
@@ -120,10 +120,9 @@ def on_perceived_road(drivable: torch.Tensor, candidates: torch.Tensor, heading:
 def perceived_lane_heading(lane) -> float | None:
     """[rad] the perceived lane's direction from `lane_pose` features (6,): the centerline's, else the route's,
     else None."""
-    if lane[2] > 0.5:
-        return float(lane[1]) / 5.0
-    if lane[5] > 0.5:
-        return float(lane[4]) / 5.0
+    for column in LANE_COLUMNS.values():  # the centerline's, then the route's
+        if lane[column + 2] > 0.5:
+            return float(lane[column + 1]) / LANE_HEADING_SCALE
     return None
 
 
